@@ -1,0 +1,58 @@
+//! The two heads at every cell: `π = σ(nonground·φ + b)` and `d = preference·φ + b`, plus the
+//! site adapter's `residual·φ + b` when one is active. Kernel: `shaders/heads.wgsl`.
+
+use super::{grid_1d, Access, Dispatch, Kernel};
+use crate::gpu::Gpu;
+use anyhow::Result;
+
+const SRC: &str = include_str!("../../shaders/heads.wgsl");
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
+pub struct Params {
+    pub cells: u32,
+    pub c: u32,
+    pub _pad: [u32; 2],
+}
+
+pub struct Heads {
+    kernel: Kernel,
+}
+
+impl Heads {
+    pub fn new(gpu: &Gpu) -> Result<Heads> {
+        let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite];
+        Ok(Heads { kernel: Kernel::new(gpu, "heads", SRC, "main", &[], &access)? })
+    }
+
+    /// `phi` [cells, C′], `w` [3, C′] (nonground, preference, residual), `b` [4] → `pi`, `d` [cells].
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        phi: &wgpu::Buffer,
+        w: &wgpu::Buffer,
+        b: &wgpu::Buffer,
+        pi: &wgpu::Buffer,
+        d: &wgpu::Buffer,
+        cells: usize,
+        c: usize,
+    ) -> Dispatch {
+        let params = Params { cells: cells as u32, c: c as u32, _pad: [0; 2] };
+        self.kernel.dispatch(gpu, &params, &[phi, w, b, pi, d], grid_1d(cells, 64))
+    }
+}
+
+/// CPU reference: returns (π, d′).
+pub fn cpu(phi: &[f32], w: &[f32], b: &[f32], cells: usize, c: usize) -> (Vec<f32>, Vec<f32>) {
+    let mut pi = vec![0f32; cells];
+    let mut d = vec![0f32; cells];
+    for i in 0..cells {
+        let f = &phi[i * c..(i + 1) * c];
+        let dot = |row: usize| f.iter().zip(&w[row * c..(row + 1) * c]).map(|(&a, &x)| a as f64 * x as f64).sum::<f64>();
+        let n = dot(0) + b[0] as f64;
+        pi[i] = (1.0 / (1.0 + (-n).exp())) as f32;
+        d[i] = ((dot(1) + b[1] as f64) + (dot(2) + b[2] as f64)) as f32;
+    }
+    (pi, d)
+}

@@ -1,0 +1,59 @@
+//! LayerNorm over the last dimension (torch.nn.LayerNorm). Kernel: `shaders/layernorm.wgsl`.
+
+use super::{grid_rows, Access, Dispatch, Kernel};
+use crate::gpu::Gpu;
+use anyhow::Result;
+
+const SRC: &str = include_str!("../../shaders/layernorm.wgsl");
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
+pub struct Params {
+    pub rows: u32,
+    pub d: u32,
+    pub eps: f32,
+    pub _pad: u32,
+}
+
+pub struct LayerNorm {
+    kernel: Kernel,
+}
+
+impl LayerNorm {
+    pub fn new(gpu: &Gpu) -> Result<LayerNorm> {
+        let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite];
+        Ok(LayerNorm { kernel: Kernel::new(gpu, "layernorm", SRC, "main", &[], &access)? })
+    }
+
+    /// Records `y = layernorm(x)` for `rows` rows of width `d`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        x: &wgpu::Buffer,
+        weight: &wgpu::Buffer,
+        bias: &wgpu::Buffer,
+        y: &wgpu::Buffer,
+        rows: usize,
+        d: usize,
+        eps: f32,
+    ) -> Dispatch {
+        let params = Params { rows: rows as u32, d: d as u32, eps, _pad: 0 };
+        self.kernel.dispatch(gpu, &params, &[x, weight, bias, y], grid_rows(rows))
+    }
+}
+
+/// CPU reference (f64).
+pub fn cpu(x: &[f32], weight: &[f32], bias: &[f32], rows: usize, d: usize, eps: f32) -> Vec<f32> {
+    let mut y = vec![0f32; rows * d];
+    for r in 0..rows {
+        let row = &x[r * d..(r + 1) * d];
+        let mean = row.iter().map(|&v| v as f64).sum::<f64>() / d as f64;
+        let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / d as f64;
+        let inv = 1.0 / (var + eps as f64).sqrt();
+        for i in 0..d {
+            y[r * d + i] = ((row[i] as f64 - mean) * inv * weight[i] as f64 + bias[i] as f64) as f32;
+        }
+    }
+    y
+}

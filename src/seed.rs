@@ -1,0 +1,62 @@
+//! A counter-based hash that turns (tensor name, element index) into a reproducible number, so
+//! large synthetic weights (the full-size parity test, benchmarks) need no files: the fixture
+//! generator (`tools/make_fixtures.py`) computes the same values with numpy.
+//!
+//! `u(name, i) = (splitmix64(fnv1a64(name) ^ i·φ64) >> 40) / 2²⁴` ∈ [0, 1), exact in f32.
+
+const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
+
+pub fn fnv1a64(s: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in s.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(GOLDEN);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Uniform in [0, 1) for element `i` of the tensor called `name`.
+pub fn unit(name: &str, i: u64) -> f32 {
+    let h = fnv1a64(name);
+    (splitmix64(h ^ i.wrapping_mul(GOLDEN)) >> 40) as f32 / 16_777_216.0
+}
+
+/// `len` values uniform in [offset − scale, offset + scale).
+pub fn tensor(name: &str, len: usize, scale: f32, offset: f32) -> Vec<f32> {
+    let h = fnv1a64(name);
+    (0..len as u64)
+        .map(|i| {
+            let u = (splitmix64(h ^ i.wrapping_mul(GOLDEN)) >> 40) as f32 / 16_777_216.0;
+            (2.0 * u - 1.0) * scale + offset
+        })
+        .collect()
+}
+
+/// A small deterministic generator for tests (xorshift64*).
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(splitmix64(seed) | 1)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D)
+    }
+    /// Uniform in [-1, 1).
+    pub fn uniform(&mut self) -> f32 {
+        ((self.next_u64() >> 40) as f32 / 16_777_216.0) * 2.0 - 1.0
+    }
+    pub fn vec(&mut self, len: usize, scale: f32) -> Vec<f32> {
+        (0..len).map(|_| self.uniform() * scale).collect()
+    }
+}

@@ -1,0 +1,262 @@
+//! Every GPU op against its plain CPU reference on random inputs with odd sizes
+//! (llama.cpp `test-backend-ops` style). Runs on whatever adapter the environment selects
+//! (lavapipe in CI); a missing adapter fails the test.
+
+use std::sync::{Arc, OnceLock};
+use travpro::gpu::Gpu;
+use travpro::ops::{self, attention, embed, glu, heads, layernorm, linear, pool, rope};
+use travpro::seed::Rng;
+
+fn gpu() -> Arc<Gpu> {
+    static G: OnceLock<Arc<Gpu>> = OnceLock::new();
+    G.get_or_init(|| Gpu::new().expect("a GPU adapter is required for the tests (install mesa-vulkan-drivers)"))
+        .clone()
+}
+
+/// max |a − b| / max(std(b), 1e-6): the error on the reference's own scale.
+fn rel_err(a: &[f32], b: &[f32]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let n = b.len() as f64;
+    let mean = b.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let std = (b.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let std = std.max(mean.abs()).max(1e-6);
+    let max = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).abs()).fold(0.0, f64::max);
+    assert!(a.iter().all(|v| v.is_finite()), "non-finite GPU output");
+    max / std
+}
+
+#[test]
+fn linear_all_epilogues_ragged() {
+    let g = gpu();
+    let lin = linear::Linear::new(&g).unwrap();
+    let mut rng = Rng::new(1);
+    for &(m, n, k) in &[(1, 1, 1), (65, 67, 17), (130, 5, 200), (7, 129, 48), (200, 96, 96)] {
+        for epi in [linear::Epilogue::Bias, linear::Epilogue::Gelu, linear::Epilogue::Residual, linear::Epilogue::Silu] {
+            let x = rng.vec(m * k, 1.0);
+            let w = rng.vec(n * k, 0.5);
+            let bias = rng.vec(n, 0.5);
+            let gamma = rng.vec(n, 1.0);
+            let y0 = rng.vec(m * n, 1.0);
+            let bx = g.upload("x", &x).unwrap();
+            let bw = g.upload("w", &w).unwrap();
+            let bb = g.upload("b", &bias).unwrap();
+            let bg = g.upload("g", &gamma).unwrap();
+            let by = g.upload("y", &y0).unwrap();
+            let sc = linear::Scatter::contiguous(m);
+            let dsp = lin.record(&g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), sc);
+            ops::run(&g, &[dsp]);
+            let got = g.download(&by, m * n).unwrap();
+            let mut want = y0.clone();
+            linear::cpu(epi, &x, &w, &bias, &gamma, &mut want, (m, n, k), sc);
+            let e = rel_err(&got, &want);
+            assert!(e < 1e-5, "linear {epi:?} {m}x{n}x{k}: rel err {e}");
+        }
+    }
+}
+
+#[test]
+fn linear_scattered_rows() {
+    // patch-embedding layout: 2 images × 6 patches written behind 3 prefix rows of 9-row sequences
+    let g = gpu();
+    let lin = linear::Linear::new(&g).unwrap();
+    let mut rng = Rng::new(2);
+    let (m, n, k) = (12, 10, 33);
+    let sc = linear::Scatter { rows_per_group: 6, group_stride: 9, group_offset: 3 };
+    let x = rng.vec(m * k, 1.0);
+    let w = rng.vec(n * k, 1.0);
+    let bias = rng.vec(n, 1.0);
+    let y0 = vec![7.0f32; 18 * n];
+    let (bx, bw, bb, by) = (
+        g.upload("x", &x).unwrap(),
+        g.upload("w", &w).unwrap(),
+        g.upload("b", &bias).unwrap(),
+        g.upload("y", &y0).unwrap(),
+    );
+    ops::run(&g, &[lin.record(&g, linear::Epilogue::Bias, &bx, &bw, &bb, &bb, &by, (m, n, k), sc)]);
+    let got = g.download(&by, 18 * n).unwrap();
+    let mut want = y0.clone();
+    linear::cpu(linear::Epilogue::Bias, &x, &w, &bias, &bias, &mut want, (m, n, k), sc);
+    assert!(rel_err(&got, &want) < 1e-5);
+    // prefix rows untouched
+    assert!(got[..3 * n].iter().all(|&v| v == 7.0));
+    assert!(got[9 * n..12 * n].iter().all(|&v| v == 7.0));
+}
+
+#[test]
+fn layernorm_odd_widths() {
+    let g = gpu();
+    let ln = layernorm::LayerNorm::new(&g).unwrap();
+    let mut rng = Rng::new(3);
+    for &(rows, d) in &[(1, 1), (3, 7), (37, 300), (5, 768), (2, 1000)] {
+        let x: Vec<f32> = rng.vec(rows * d, 3.0).iter().map(|v| v + 2.0).collect();
+        let w = rng.vec(d, 1.0);
+        let b = rng.vec(d, 1.0);
+        let (bx, bw, bb, by) = (
+            g.upload("x", &x).unwrap(),
+            g.upload("w", &w).unwrap(),
+            g.upload("b", &b).unwrap(),
+            g.storage("y", (rows * d * 4) as u64).unwrap(),
+        );
+        ops::run(&g, &[ln.record(&g, &bx, &bw, &bb, &by, rows, d, 1e-5)]);
+        let got = g.download(&by, rows * d).unwrap();
+        let want = layernorm::cpu(&x, &w, &b, rows, d, 1e-5);
+        let e = rel_err(&got, &want);
+        assert!(e < 2e-5, "layernorm {rows}x{d}: {e}");
+    }
+}
+
+#[test]
+fn embed_patchify_and_prefix() {
+    let g = gpu();
+    let emb = embed::Embed::new(&g).unwrap();
+    let mut rng = Rng::new(4);
+    // 2 images 3×40×56, patch 8 (a 5×7 grid), 4 registers; H, W not multiples of P are truncated
+    for &(h, w, p, regs) in &[(40, 56, 8, 4), (35, 20, 7, 0), (16, 16, 16, 1)] {
+        let s = embed::Shape { batch: 2, channels: 3, height: h, width: w, patch: p, prefix: 1 + regs, hidden: 5 };
+        let img = rng.vec(2 * 3 * h * w, 1.0);
+        let bimg = g.upload("img", &img).unwrap();
+        let np = s.hp() * s.wp();
+        let bpat = g.storage("pat", (2 * np * 3 * p * p * 4) as u64).unwrap();
+        ops::run(&g, &[emb.record_patchify(&g, &s, &bimg, &bpat)]);
+        assert_eq!(g.download(&bpat, 2 * np * 3 * p * p).unwrap(), embed::cpu_patchify(&s, &img));
+
+        let pre = rng.vec(s.prefix * 5, 1.0);
+        let x0 = rng.vec(2 * s.tokens() * 5, 1.0);
+        let (bpre, bx) = (g.upload("pre", &pre).unwrap(), g.upload("x", &x0).unwrap());
+        ops::run(&g, &[emb.record_prefix(&g, &s, &bpre, &bx)]);
+        let mut want = x0.clone();
+        embed::cpu_prefix(&s, &pre, &mut want);
+        assert_eq!(g.download(&bx, want.len()).unwrap(), want);
+    }
+}
+
+#[test]
+fn rope_head_dims_and_registers() {
+    let g = gpu();
+    let rp = rope::Rope::new(&g).unwrap();
+    let mut rng = Rng::new(5);
+    for &(hd, heads, regs, hp, wp) in &[(48, 2, 0, 3, 5), (64, 3, 1, 4, 4), (24, 1, 4, 2, 7)] {
+        let s = rope::Shape { batch: 2, tokens: 1 + regs + hp * wp, prefix: 1 + regs, hp, wp, heads, head_dim: hd };
+        let (cos, sin) = rope::tables(hp, wp, hd, 100.0);
+        let qkv = rng.vec(2 * s.tokens * 3 * heads * hd, 1.0);
+        let (bc, bs, bq) = (g.upload("c", &cos).unwrap(), g.upload("s", &sin).unwrap(), g.upload("q", &qkv).unwrap());
+        ops::run(&g, &[rp.record(&g, &s, &bc, &bs, &bq)]);
+        let got = g.download(&bq, qkv.len()).unwrap();
+        let mut want = qkv.clone();
+        rope::cpu(&s, &cos, &sin, &mut want);
+        assert!(rel_err(&got, &want) < 1e-6, "rope hd {hd}");
+        // prefix tokens and v are untouched
+        let d = heads * hd;
+        for b in 0..2 {
+            for t in 0..s.tokens {
+                let row = &got[(b * s.tokens + t) * 3 * d..][..3 * d];
+                let orig = &qkv[(b * s.tokens + t) * 3 * d..][..3 * d];
+                assert_eq!(&row[2 * d..], &orig[2 * d..]);
+                if t < s.prefix {
+                    assert_eq!(row, orig);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn rope_tables_match_formula() {
+    // first quarter from the row coordinate, second from the column, tiled twice
+    let (cos, sin) = rope::tables(2, 3, 8, 100.0);
+    let t = 4; // row 1, column 1
+    let y = (1.5f64 / 2.0) * 2.0 - 1.0;
+    let x = (1.5f64 / 3.0) * 2.0 - 1.0;
+    let inv = [1.0, 1.0 / 100f64.powf(0.5)];
+    let ang = [y * inv[0], y * inv[1], x * inv[0], x * inv[1]];
+    for k in 0..8 {
+        let a = 2.0 * std::f64::consts::PI * ang[k % 4];
+        assert!((cos[t * 8 + k] as f64 - a.cos()).abs() < 1e-6);
+        assert!((sin[t * 8 + k] as f64 - a.sin()).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn attention_head_dims_and_lengths() {
+    let g = gpu();
+    let mut rng = Rng::new(6);
+    for &(hd, heads, tokens, batch) in &[(48, 2, 37, 2), (64, 3, 130, 1), (24, 1, 5, 3), (64, 1, 1, 1)] {
+        let att = attention::Attention::new(&g, hd).unwrap();
+        let qkv = rng.vec(batch * tokens * 3 * heads * hd, 2.0);
+        let bq = g.upload("qkv", &qkv).unwrap();
+        let bo = g.storage("o", (batch * tokens * heads * hd * 4) as u64).unwrap();
+        ops::run(&g, &[att.record(&g, &bq, &bo, batch, tokens, heads)]);
+        let got = g.download(&bo, batch * tokens * heads * hd).unwrap();
+        let want = attention::cpu(&qkv, batch, tokens, heads, hd);
+        let e = rel_err(&got, &want);
+        assert!(e < 1e-5, "attention hd {hd} n {tokens}: {e}");
+    }
+}
+
+#[test]
+fn glu_both_acts() {
+    let g = gpu();
+    let mut rng = Rng::new(7);
+    for act in [glu::Act::Gelu, glu::Act::Silu] {
+        let k = glu::Glu::new(&g, act).unwrap();
+        let (rows, inter) = (13, 37);
+        let x = rng.vec(rows * 2 * inter, 4.0);
+        let (bx, by) = (g.upload("g", &x).unwrap(), g.storage("y", (rows * inter * 4) as u64).unwrap());
+        ops::run(&g, &[k.record(&g, &bx, &by, rows, inter)]);
+        let e = rel_err(&g.download(&by, rows * inter).unwrap(), &glu::cpu(act, &x, rows, inter));
+        assert!(e < 1e-5, "glu {act:?}: {e}");
+    }
+}
+
+#[test]
+fn pool_dividing_and_not() {
+    let g = gpu();
+    let pl = pool::Pool::new(&g).unwrap();
+    let mut rng = Rng::new(8);
+    for &(hp, wp, gh, gw, prefix) in &[(4, 6, 2, 3, 1), (5, 7, 3, 4, 5), (32, 32, 15, 28, 5), (3, 3, 3, 3, 2), (2, 5, 4, 7, 1)] {
+        let s = pool::Shape { batch: 2, tokens: prefix + hp * wp, prefix, hp, wp, gh, gw, d: 11 };
+        let src = rng.vec(2 * s.tokens * 11, 1.0);
+        let (bs, bd) = (g.upload("s", &src).unwrap(), g.storage("d", (2 * gh * gw * 11 * 4) as u64).unwrap());
+        ops::run(&g, &[pl.record(&g, &s, &bs, &bd)]);
+        let e = rel_err(&g.download(&bd, 2 * gh * gw * 11).unwrap(), &pool::cpu(&s, &src));
+        assert!(e < 1e-6, "pool {hp}x{wp}->{gh}x{gw}: {e}");
+    }
+}
+
+#[test]
+fn pool_windows_match_pytorch() {
+    // torch.nn.functional.adaptive_avg_pool2d windows for 32 -> 15 and 5 -> 3
+    assert_eq!(pool::window(0, 32, 15), (0, 3));
+    assert_eq!(pool::window(7, 32, 15), (14, 18));
+    assert_eq!(pool::window(14, 32, 15), (29, 32));
+    assert_eq!(pool::window(1, 5, 3), (1, 4));
+}
+
+#[test]
+fn heads_with_and_without_residual() {
+    let g = gpu();
+    let hk = heads::Heads::new(&g).unwrap();
+    let mut rng = Rng::new(9);
+    let (cells, c) = (70, 19);
+    let phi = rng.vec(cells * c, 1.0);
+    for with_res in [false, true] {
+        let mut w = rng.vec(3 * c, 1.0);
+        let mut b = rng.vec(4, 1.0);
+        if !with_res {
+            w[2 * c..].fill(0.0);
+            b[2] = 0.0;
+        }
+        let bufs = [g.upload("phi", &phi).unwrap(), g.upload("w", &w).unwrap(), g.upload("b", &b).unwrap()];
+        let (bpi, bd) = (g.storage("pi", cells as u64 * 4).unwrap(), g.storage("d", cells as u64 * 4).unwrap());
+        ops::run(&g, &[hk.record(&g, &bufs[0], &bufs[1], &bufs[2], &bpi, &bd, cells, c)]);
+        let (pi, d) = heads::cpu(&phi, &w, &b, cells, c);
+        assert!(rel_err(&g.download(&bpi, cells).unwrap(), &pi) < 1e-5);
+        assert!(rel_err(&g.download(&bd, cells).unwrap(), &d) < 1e-5);
+    }
+}
+
+#[test]
+fn grid_folds_past_dispatch_limit() {
+    assert_eq!(ops::grid_1d(256 * 70000, 256), [65535, 2, 1]);
+    assert_eq!(ops::grid_1d(0, 256), [1, 1, 1]);
+}
