@@ -6,3 +6,10 @@
 pub mod gpu;
 pub mod ops;
 pub mod seed;
+pub mod model;
+pub mod util;
+pub mod pipeline;
+
+/// The untrained demo model shipped in `weights/` (its maps mean nothing; it makes the README's
+/// first command work on a fresh clone).
+pub const DEMO_MODEL: &[u8] = include_bytes!("../weights/demo.safetensors");

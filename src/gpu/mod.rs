@@ -14,13 +14,13 @@ pub struct Gpu {
     pub limits: wgpu::Limits,
 }
 
-/// Backends selected by `WGPU_BACKEND` (default: all that wgpu was built with).
+/// The instance over the backends selected by `WGPU_BACKEND`.
 fn instance_from_env() -> wgpu::Instance {
     wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
 }
 
 fn backends_from_env() -> wgpu::Backends {
-    wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all())
+    wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY)
 }
 
 /// Every adapter the environment's backends offer.

@@ -1,0 +1,14 @@
+//! Layer 3: the model graph. Host weights and configuration ([`config`], [`weights`], [`lora`]),
+//! the site adapter ([`site`]) and the GPU student ([`student`]), written as the paper's equations.
+
+pub mod config;
+pub mod lora;
+pub mod site;
+pub mod student;
+pub mod synthetic;
+pub mod weights;
+
+pub use config::{BackboneConfig, HeadsConfig, ModelConfig};
+pub use site::Site;
+pub use student::{Maps, Student};
+pub use weights::StudentWeights;

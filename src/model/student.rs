@@ -1,0 +1,364 @@
+//! The student on the GPU: DINOv3 ViT (LoRA merged) → adaptive pooling to the output grid →
+//! φ = GELU(proj) → π = σ(nonground·φ), d = preference·φ (+ the site residual).
+//!
+//! Weights are uploaded once. For each batch size a [`Plan`] (activation buffers, bind groups,
+//! the recorded dispatch list) is built once and replayed: one submit per batch.
+
+use super::config::ModelConfig;
+use super::site::Site;
+use super::weights::StudentWeights;
+use crate::gpu::Gpu;
+use crate::ops::linear::{Epilogue, Scatter};
+use crate::ops::{attention, embed, glu, heads, layernorm, linear, pool, rope, Dispatch};
+use anyhow::{bail, Result};
+use std::collections::HashMap;
+use std::sync::Arc;
+
+/// The student's outputs for one image, at the output grid (row-major [grid_h, grid_w]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Maps {
+    pub grid_h: usize,
+    pub grid_w: usize,
+    /// π, non-ground probability
+    pub nonground: Vec<f32>,
+    /// d (or d′ when a site is active)
+    pub preference: Vec<f32>,
+    /// φ [grid_h, grid_w, C′], when asked for
+    pub features: Option<Vec<f32>>,
+}
+
+struct Kernels {
+    linear: linear::Linear,
+    layernorm: layernorm::LayerNorm,
+    embed: embed::Embed,
+    rope: rope::Rope,
+    attention: attention::Attention,
+    glu: Option<glu::Glu>,
+    pool: pool::Pool,
+    heads: heads::Heads,
+}
+
+struct LayerBuffers {
+    norm1: (wgpu::Buffer, wgpu::Buffer),
+    /// [3D, D] rows q, k, v and its bias (zeros where the config has none)
+    qkv: (wgpu::Buffer, wgpu::Buffer),
+    o: (wgpu::Buffer, wgpu::Buffer),
+    ls1: wgpu::Buffer,
+    norm2: (wgpu::Buffer, wgpu::Buffer),
+    /// [I, D], or [2I, D] (gate | up) for the gated MLP
+    up: (wgpu::Buffer, wgpu::Buffer),
+    down: (wgpu::Buffer, wgpu::Buffer),
+    ls2: wgpu::Buffer,
+}
+
+struct WeightBuffers {
+    prefix: wgpu::Buffer,
+    patch: (wgpu::Buffer, wgpu::Buffer),
+    layers: Vec<LayerBuffers>,
+    norm: (wgpu::Buffer, wgpu::Buffer),
+    proj: (wgpu::Buffer, wgpu::Buffer),
+    /// [3, C′]: nonground, preference, residual (the active site; zeros when none)
+    head_w: wgpu::Buffer,
+    /// [b_n, b_p, b_r, 0]
+    head_b: wgpu::Buffer,
+    cos: wgpu::Buffer,
+    sin: wgpu::Buffer,
+}
+
+/// Activation buffers and the recorded dispatches for one batch size.
+struct Plan {
+    image: wgpu::Buffer,
+    pi: wgpu::Buffer,
+    d: wgpu::Buffer,
+    phi: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    dispatches: Vec<Dispatch>,
+    _keep: Vec<wgpu::Buffer>,
+}
+
+pub struct Student {
+    gpu: Arc<Gpu>,
+    pub config: ModelConfig,
+    fingerprint: String,
+    kernels: Kernels,
+    w: WeightBuffers,
+    head_rows: (Vec<f32>, [f32; 2]),
+    plans: HashMap<usize, Plan>,
+}
+
+fn concat(parts: &[&[f32]]) -> Vec<f32> {
+    parts.iter().flat_map(|p| p.iter().copied()).collect()
+}
+
+impl Student {
+    /// Uploads the weights and compiles the kernels.
+    pub fn new(gpu: Arc<Gpu>, weights: &StudentWeights) -> Result<Student> {
+        weights.validate()?;
+        let c = weights.config.clone();
+        let b = &c.backbone;
+        let (d, inter, hd) = (b.hidden_size, b.intermediate_size, b.head_dim());
+        let act = b.activation()?;
+        let kernels = Kernels {
+            linear: linear::Linear::new(&gpu)?,
+            layernorm: layernorm::LayerNorm::new(&gpu)?,
+            embed: embed::Embed::new(&gpu)?,
+            rope: rope::Rope::new(&gpu)?,
+            attention: attention::Attention::new(&gpu, hd)?,
+            glu: if b.use_gated_mlp { Some(glu::Glu::new(&gpu, act)?) } else { None },
+            pool: pool::Pool::new(&gpu)?,
+            heads: heads::Heads::new(&gpu)?,
+        };
+        let up = |name: &str| gpu.upload(name, &weights.get(name).data);
+        let up_or_zeros = |name: &str, len: usize| gpu.upload(name, &weights.get_or_zeros(name, len));
+        let pair = |prefix: &str, len: usize| -> Result<(wgpu::Buffer, wgpu::Buffer)> {
+            Ok((up(&format!("{prefix}.weight"))?, up_or_zeros(&format!("{prefix}.bias"), len)?))
+        };
+        let mut layers = Vec::with_capacity(b.num_hidden_layers);
+        for l in 0..b.num_hidden_layers {
+            let n = |s: &str| format!("layer.{l}.{s}");
+            let qkv_w = concat(&[
+                &weights.get(&n("attention.q_proj.weight")).data,
+                &weights.get(&n("attention.k_proj.weight")).data,
+                &weights.get(&n("attention.v_proj.weight")).data,
+            ]);
+            let qkv_b = concat(&[
+                &weights.get_or_zeros(&n("attention.q_proj.bias"), d),
+                &weights.get_or_zeros(&n("attention.k_proj.bias"), d),
+                &weights.get_or_zeros(&n("attention.v_proj.bias"), d),
+            ]);
+            let up_pair = if b.use_gated_mlp {
+                let w = concat(&[&weights.get(&n("mlp.gate_proj.weight")).data, &weights.get(&n("mlp.up_proj.weight")).data]);
+                let bb = concat(&[
+                    &weights.get_or_zeros(&n("mlp.gate_proj.bias"), inter),
+                    &weights.get_or_zeros(&n("mlp.up_proj.bias"), inter),
+                ]);
+                (gpu.upload("gate_up", &w)?, gpu.upload("gate_up.bias", &bb)?)
+            } else {
+                pair(&n("mlp.up_proj"), inter)?
+            };
+            layers.push(LayerBuffers {
+                norm1: pair(&n("norm1"), d)?,
+                qkv: (gpu.upload("qkv", &qkv_w)?, gpu.upload("qkv.bias", &qkv_b)?),
+                o: pair(&n("attention.o_proj"), d)?,
+                ls1: up(&n("layer_scale1.lambda1"))?,
+                norm2: pair(&n("norm2"), d)?,
+                up: up_pair,
+                down: pair(&n("mlp.down_proj"), d)?,
+                ls2: up(&n("layer_scale2.lambda1"))?,
+            });
+        }
+        let prefix = concat(&[
+            &weights.get("embeddings.cls_token").data,
+            &weights.get_or_zeros("embeddings.register_tokens", 0),
+        ]);
+        let (hp, wp) = c.patch_grid();
+        let (cos, sin) = rope::tables(hp, wp, hd, b.rope_theta);
+        let cp = c.heads.channels;
+        let head_rows = (
+            concat(&[&weights.get("nonground.weight").data, &weights.get("preference.weight").data]),
+            [weights.get("nonground.bias").data[0], weights.get("preference.bias").data[0]],
+        );
+        let w = WeightBuffers {
+            prefix: gpu.upload("prefix", &prefix)?,
+            patch: pair("embeddings.patch_embeddings", d)?,
+            layers,
+            norm: pair("norm", d)?,
+            proj: pair("proj", cp)?,
+            head_w: gpu.storage("head_w", (3 * cp * 4) as u64)?,
+            head_b: gpu.storage("head_b", 16)?,
+            cos: gpu.upload("rope.cos", &cos)?,
+            sin: gpu.upload("rope.sin", &sin)?,
+        };
+        let mut s = Student { gpu, config: c, fingerprint: weights.fingerprint(), kernels, w, head_rows, plans: HashMap::new() };
+        s.set_site(None)?;
+        Ok(s)
+    }
+
+    pub fn gpu(&self) -> &Arc<Gpu> {
+        &self.gpu
+    }
+
+    /// A stable hash of the weights this student runs (site files record it).
+    pub fn fingerprint(&self) -> &str {
+        &self.fingerprint
+    }
+
+    /// Activates a site adapter (`Some`) or none: d′ = d + residual(φ). No reload, no rebuild.
+    pub fn set_site(&mut self, site: Option<&Site>) -> Result<()> {
+        let cp = self.config.heads.channels;
+        let mut w = self.head_rows.0.clone();
+        let mut b = vec![self.head_rows.1[0], self.head_rows.1[1], 0.0, 0.0];
+        match site {
+            Some(s) => {
+                if s.weight.len() != cp {
+                    bail!("site adapter has C′ = {}, the model has C′ = {cp}", s.weight.len());
+                }
+                w.extend_from_slice(&s.weight);
+                b[2] = s.bias;
+            }
+            None => w.extend(std::iter::repeat_n(0.0, cp)),
+        }
+        self.gpu.queue.write_buffer(&self.w.head_w, 0, bytemuck::cast_slice(&w));
+        self.gpu.queue.write_buffer(&self.w.head_b, 0, bytemuck::cast_slice(&b));
+        Ok(())
+    }
+
+    /// Bytes per image of the largest activation buffer (each must fit one storage binding).
+    fn largest_per_image(&self) -> u64 {
+        let b = &self.config.backbone;
+        let n = self.config.tokens() as u64;
+        let mlp = if b.use_gated_mlp { 2 } else { 1 } * b.intermediate_size as u64;
+        let (hp, wp) = self.config.patch_grid();
+        let patches = (hp * wp * b.num_channels * b.patch_size * b.patch_size) as u64;
+        4 * (n * mlp).max(n * 3 * b.hidden_size as u64).max(patches)
+    }
+
+    /// The largest batch whose activations fit this adapter's storage-binding limit.
+    pub fn max_batch(&self) -> usize {
+        (self.gpu.max_binding() / self.largest_per_image()).max(1) as usize
+    }
+
+    /// Input floats per image: normalized CHW at the model's input size.
+    pub fn input_len(&self) -> usize {
+        let h = &self.config.heads;
+        self.config.backbone.num_channels * h.image_h * h.image_w
+    }
+
+    fn build_plan(&self, batch: usize) -> Result<Plan> {
+        let g = &self.gpu;
+        let c = &self.config;
+        let b = &c.backbone;
+        let k = &self.kernels;
+        let (d, inter, heads) = (b.hidden_size, b.intermediate_size, b.num_attention_heads);
+        let (hp, wp) = c.patch_grid();
+        let (n, r1, np) = (c.tokens(), c.prefix_tokens(), hp * wp);
+        let m = batch * n;
+        let cp = c.heads.channels;
+        let cells = batch * c.cells();
+        let p = b.patch_size;
+        let f = 4u64;
+        let image = g.storage("image", (batch * self.input_len()) as u64 * f)?;
+        let patches = g.storage("patches", (batch * np * b.num_channels * p * p) as u64 * f)?;
+        let x = g.storage("x", (m * d) as u64 * f)?;
+        let xn = g.storage("xn", (m * d) as u64 * f)?;
+        let qkv = g.storage("qkv", (m * 3 * d) as u64 * f)?;
+        let att = g.storage("att", (m * d) as u64 * f)?;
+        let hidden = g.storage("mlp", (m * inter) as u64 * f)?;
+        let gated = if b.use_gated_mlp { Some(g.storage("gate_up", (m * 2 * inter) as u64 * f)?) } else { None };
+        let pooled = g.storage("pooled", (cells * d) as u64 * f)?;
+        let phi = g.storage("phi", (cells * cp) as u64 * f)?;
+        let pi = g.storage("pi", cells as u64 * f)?;
+        let dd = g.storage("d", cells as u64 * f)?;
+        let readback = g.readback("readback", (cells * (2 + cp)) as u64 * f);
+        let eps = b.layer_norm_eps as f32;
+        let w = &self.w;
+
+        let mut ds = Vec::new();
+        // tokens: [CLS, registers…, patches row-major]; patch embedding = patchify + GEMM
+        let es = embed::Shape {
+            batch,
+            channels: b.num_channels,
+            height: c.heads.image_h,
+            width: c.heads.image_w,
+            patch: p,
+            prefix: r1,
+            hidden: d,
+        };
+        ds.push(k.embed.record_patchify(g, &es, &image, &patches));
+        let into_seq = Scatter { rows_per_group: np, group_stride: n, group_offset: r1 };
+        ds.push(k.linear.record(g, Epilogue::Bias, &patches, &w.patch.0, &w.patch.1, &w.patch.1, &x, (batch * np, d, b.num_channels * p * p), into_seq));
+        ds.push(k.embed.record_prefix(g, &es, &w.prefix, &x));
+
+        let rs = rope::Shape { batch, tokens: n, prefix: r1, hp, wp, heads, head_dim: b.head_dim() };
+        let all = Scatter::contiguous(m);
+        for l in &w.layers {
+            // x += γ₁ ⊙ o_proj(attn(LN₁ x))
+            ds.push(k.layernorm.record(g, &x, &l.norm1.0, &l.norm1.1, &xn, m, d, eps));
+            ds.push(k.linear.record(g, Epilogue::Bias, &xn, &l.qkv.0, &l.qkv.1, &l.qkv.1, &qkv, (m, 3 * d, d), all));
+            ds.push(k.rope.record(g, &rs, &w.cos, &w.sin, &qkv));
+            ds.push(k.attention.record(g, &qkv, &att, batch, n, heads));
+            ds.push(k.linear.record(g, Epilogue::Residual, &att, &l.o.0, &l.o.1, &l.ls1, &x, (m, d, d), all));
+            // x += γ₂ ⊙ down(act(up(LN₂ x)))   (or down(act(gate)·up) when gated)
+            ds.push(k.layernorm.record(g, &x, &l.norm2.0, &l.norm2.1, &xn, m, d, eps));
+            match (&k.glu, &gated) {
+                (Some(glu), Some(gu)) => {
+                    ds.push(k.linear.record(g, Epilogue::Bias, &xn, &l.up.0, &l.up.1, &l.up.1, gu, (m, 2 * inter, d), all));
+                    ds.push(glu.record(g, gu, &hidden, m, inter));
+                }
+                _ => {
+                    let epi = match b.activation()? {
+                        glu::Act::Gelu => Epilogue::Gelu,
+                        glu::Act::Silu => Epilogue::Silu,
+                    };
+                    ds.push(k.linear.record(g, epi, &xn, &l.up.0, &l.up.1, &l.up.1, &hidden, (m, inter, d), all));
+                }
+            }
+            ds.push(k.linear.record(g, Epilogue::Residual, &hidden, &l.down.0, &l.down.1, &l.ls2, &x, (m, d, inter), all));
+        }
+        // final LayerNorm, patch tokens pooled to the grid, φ = GELU(proj), heads
+        ds.push(k.layernorm.record(g, &x, &w.norm.0, &w.norm.1, &xn, m, d, eps));
+        let ps = pool::Shape { batch, tokens: n, prefix: r1, hp, wp, gh: c.heads.grid_h, gw: c.heads.grid_w, d };
+        ds.push(k.pool.record(g, &ps, &xn, &pooled));
+        ds.push(k.linear.record(g, Epilogue::Gelu, &pooled, &w.proj.0, &w.proj.1, &w.proj.1, &phi, (cells, cp, d), Scatter::contiguous(cells)));
+        ds.push(k.heads.record(g, &phi, &w.head_w, &w.head_b, &pi, &dd, cells, cp));
+
+        let mut keep = vec![patches, x, xn, qkv, att, hidden, pooled];
+        keep.extend(gated);
+        Ok(Plan { image, pi, d: dd, phi, readback, dispatches: ds, _keep: keep })
+    }
+
+    /// Runs a batch. `images` holds `batch` normalized CHW images at the model's input size
+    /// ([`Student::input_len`] floats each). One submit; blocks until the maps are read back.
+    pub fn run(&mut self, images: &[f32], want_features: bool) -> Result<Vec<Maps>> {
+        let per = self.input_len();
+        if images.is_empty() || images.len() % per != 0 {
+            bail!("input holds {} floats, not a whole number of {per}-float images", images.len());
+        }
+        let batch = images.len() / per;
+        if batch > self.max_batch() {
+            let mut out = Vec::with_capacity(batch);
+            for chunk in images.chunks(self.max_batch() * per) {
+                out.extend(self.run(chunk, want_features)?);
+            }
+            return Ok(out);
+        }
+        if !self.plans.contains_key(&batch) {
+            let plan = self.build_plan(batch)?;
+            self.plans.insert(batch, plan);
+        }
+        let plan = &self.plans[&batch];
+        let g = &self.gpu;
+        let cells = self.config.cells();
+        let cp = self.config.heads.channels;
+        let total = batch * cells;
+        g.queue.write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
+        let mut enc = g.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            for d in &plan.dispatches {
+                d.encode(&mut pass);
+            }
+        }
+        let fb = 4u64;
+        enc.copy_buffer_to_buffer(&plan.pi, 0, &plan.readback, 0, Some(total as u64 * fb));
+        enc.copy_buffer_to_buffer(&plan.d, 0, &plan.readback, total as u64 * fb, Some(total as u64 * fb));
+        let len = if want_features {
+            enc.copy_buffer_to_buffer(&plan.phi, 0, &plan.readback, 2 * total as u64 * fb, Some((total * cp) as u64 * fb));
+            total * (2 + cp)
+        } else {
+            2 * total
+        };
+        g.queue.submit([enc.finish()]);
+        let data = g.read_mapped(&plan.readback, len)?;
+        let (gh, gw) = (self.config.heads.grid_h, self.config.heads.grid_w);
+        Ok((0..batch)
+            .map(|i| Maps {
+                grid_h: gh,
+                grid_w: gw,
+                nonground: data[i * cells..(i + 1) * cells].to_vec(),
+                preference: data[total + i * cells..total + (i + 1) * cells].to_vec(),
+                features: want_features.then(|| data[2 * total + i * cells * cp..2 * total + (i + 1) * cells * cp].to_vec()),
+            })
+            .collect())
+    }
+}

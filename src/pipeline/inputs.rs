@@ -1,0 +1,65 @@
+//! Input discovery (files and directories, recursive, sorted) and output naming:
+//! `OUT/<path relative to the input root>/<stem>.<kind>`.
+
+use anyhow::{bail, Result};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Extensions `score` picks up when walking a directory (files named explicitly are always tried).
+pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg"];
+
+/// One image to score and where its outputs go (without the `.kind.ext` suffix).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Job {
+    pub input: PathBuf,
+    /// `OUT/<rel dir>/<stem>`
+    pub output_stem: PathBuf,
+}
+
+fn is_image(p: &Path) -> bool {
+    p.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+/// Expands inputs into jobs. A file maps to `OUT/<stem>`; a directory's images map to
+/// `OUT/<path below the directory>/<stem>`. Two inputs with one output stem are an error
+/// before any work. Unreadable directory entries are reported in the second value.
+pub fn collect(inputs: &[PathBuf], out: &Path) -> Result<(Vec<Job>, Vec<String>)> {
+    let mut jobs = Vec::new();
+    let mut problems = Vec::new();
+    for input in inputs {
+        if input.is_dir() {
+            let mut found: Vec<PathBuf> = Vec::new();
+            for entry in walkdir::WalkDir::new(input).follow_links(true).sort_by_file_name() {
+                match entry {
+                    Ok(e) if e.file_type().is_file() && is_image(e.path()) => found.push(e.into_path()),
+                    Ok(_) => {}
+                    Err(e) => problems.push(format!("{}: {e}", e.path().unwrap_or(input).display())),
+                }
+            }
+            for f in found {
+                let rel = f.strip_prefix(input).unwrap_or(&f);
+                let stem = rel.with_extension("");
+                jobs.push(Job { output_stem: out.join(stem), input: f });
+            }
+        } else if input.exists() {
+            let stem = input.file_stem().map(PathBuf::from).unwrap_or_else(|| PathBuf::from("image"));
+            jobs.push(Job { output_stem: out.join(stem), input: input.clone() });
+        } else {
+            bail!("{}: no such file or directory", input.display());
+        }
+    }
+    let mut seen: BTreeMap<&Path, &Path> = BTreeMap::new();
+    for j in &jobs {
+        if let Some(prev) = seen.insert(&j.output_stem, &j.input) {
+            bail!(
+                "{} and {} would both write {}.*; rename one or score them into different output directories",
+                prev.display(),
+                j.input.display(),
+                j.output_stem.display()
+            );
+        }
+    }
+    Ok((jobs, problems))
+}

@@ -1,0 +1,8 @@
+//! Layer 4: the pipeline around the model: decoding and preprocessing ([`preprocess`]), finding
+//! inputs and naming outputs ([`inputs`]), writing maps ([`output`]), and the batch driver
+//! ([`score`]) behind `travpro score`.
+
+pub mod inputs;
+pub mod output;
+pub mod preprocess;
+pub mod score;

@@ -1,0 +1,56 @@
+//! Image decoding and preprocessing, as the training code's processor does it: decode (PNG, JPEG;
+//! gray, RGBA, 16-bit all become 8-bit RGB), resize to the model's input with bilinear +
+//! antialias (PIL `Image.resize(…, BILINEAR)`; the `image` crate's Triangle filter widens its
+//! support by the downscale factor as PIL does, agreeing within ±2 levels), skipped when the image
+//! already has that size; scale to [0, 1]; normalize with the ImageNet mean and std.
+
+use anyhow::{anyhow, Context, Result};
+use image::RgbImage;
+use std::path::Path;
+
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Decodes an image file to 8-bit RGB (format from the content, not the extension).
+pub fn decode(path: &Path) -> Result<RgbImage> {
+    let reader = image::ImageReader::open(path)
+        .with_context(|| format!("{}: cannot open", path.display()))?
+        .with_guessed_format()
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    if reader.format().is_none() {
+        return Err(anyhow!("{}: not a PNG or JPEG image", path.display()));
+    }
+    let img = reader.decode().map_err(|e| anyhow!("{}: cannot decode: {e}", path.display()))?;
+    Ok(img.to_rgb8())
+}
+
+/// Resizes to `width`×`height` like PIL's BILINEAR (antialiased); a no-op at that size.
+pub fn resize(img: &RgbImage, width: u32, height: u32) -> RgbImage {
+    if img.width() == width && img.height() == height {
+        return img.clone();
+    }
+    image::imageops::resize(img, width, height, image::imageops::FilterType::Triangle)
+}
+
+/// Writes `img` as normalized CHW floats into `out` (3·H·W values).
+pub fn normalize_into(img: &RgbImage, out: &mut [f32]) {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    debug_assert_eq!(out.len(), 3 * w * h);
+    for (i, px) in img.pixels().enumerate() {
+        for c in 0..3 {
+            out[c * w * h + i] = (px[c] as f32 / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+        }
+    }
+}
+
+/// decode → resize → normalize: the model input for one image file, and the decoded original.
+pub fn load(path: &Path, width: u32, height: u32) -> Result<(RgbImage, Vec<f32>)> {
+    let img = decode(path)?;
+    if img.width() == 0 || img.height() == 0 {
+        return Err(anyhow!("{}: image has no pixels", path.display()));
+    }
+    let resized = resize(&img, width, height);
+    let mut x = vec![0f32; 3 * width as usize * height as usize];
+    normalize_into(&resized, &mut x);
+    Ok((img, x))
+}

@@ -1,0 +1,138 @@
+//! The batch driver behind `travpro score`: decode the next batch on CPU threads while the GPU
+//! scores the current one, write every requested output, report failures by path and go on.
+
+use super::inputs::Job;
+use super::output::{write_all, SaveSet};
+use super::preprocess;
+use crate::model::Student;
+use image::RgbImage;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use rayon::prelude::*;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::time::Instant;
+
+#[derive(Clone, Debug)]
+pub struct ScoreOptions {
+    pub save: SaveSet,
+    pub batch: usize,
+    /// Draw a progress bar (only on a terminal).
+    pub progress: bool,
+}
+
+/// What a run did.
+#[derive(Debug, Default)]
+pub struct Summary {
+    pub scored: usize,
+    pub failed: Vec<(PathBuf, String)>,
+    pub seconds: f64,
+}
+
+impl Summary {
+    pub fn images_per_second(&self) -> f64 {
+        if self.seconds > 0.0 {
+            self.scored as f64 / self.seconds
+        } else {
+            0.0
+        }
+    }
+}
+
+struct Decoded {
+    jobs: Vec<Job>,
+    originals: Vec<RgbImage>,
+    input: Vec<f32>,
+    failed: Vec<(PathBuf, String)>,
+}
+
+fn decode_batch(jobs: &[Job], w: u32, h: u32) -> Decoded {
+    let results: Vec<_> = jobs.par_iter().map(|j| (j.clone(), preprocess::load(&j.input, w, h))).collect();
+    let mut d = Decoded { jobs: vec![], originals: vec![], input: vec![], failed: vec![] };
+    for (job, r) in results {
+        match r {
+            Ok((orig, x)) => {
+                d.jobs.push(job);
+                d.originals.push(orig);
+                d.input.extend_from_slice(&x);
+            }
+            Err(e) => d.failed.push((job.input, format!("{e:#}"))),
+        }
+    }
+    d
+}
+
+/// Scores `jobs` in batches of `opts.batch`. Never stops at a bad image: failures (decode, write)
+/// are collected with their path and the rest are scored. A GPU error fails the remaining images.
+pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summary {
+    let start = Instant::now();
+    let (w, h) = (student.config.heads.image_w as u32, student.config.heads.image_h as u32);
+    let channels = student.config.heads.channels;
+    let batch = opts.batch.clamp(1, student.max_batch());
+    let pb = if opts.progress && std::io::stderr().is_terminal() {
+        ProgressBar::with_draw_target(Some(jobs.len() as u64), ProgressDrawTarget::stderr())
+    } else {
+        ProgressBar::hidden()
+    };
+    pb.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} images  {per_sec}  eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut summary = Summary::default();
+    let report = |pb: &ProgressBar, path: &PathBuf, msg: &str| pb.suspend(|| eprintln!("travpro: skipped {}: {msg}", path.display()));
+
+    std::thread::scope(|scope| {
+        // one decoded batch in flight ahead of the GPU
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Decoded>(1);
+        let chunks: Vec<Vec<Job>> = jobs.chunks(batch).map(|c| c.to_vec()).collect();
+        scope.spawn(move || {
+            for c in chunks {
+                if tx.send(decode_batch(&c, w, h)).is_err() {
+                    break;
+                }
+            }
+        });
+        for d in rx {
+            for (p, e) in &d.failed {
+                report(&pb, p, e);
+            }
+            pb.inc(d.failed.len() as u64);
+            summary.failed.extend(d.failed);
+            if d.jobs.is_empty() {
+                continue;
+            }
+            let want_features = opts.save.features;
+            match student.run(&d.input, want_features) {
+                Ok(maps) => {
+                    let written: Vec<_> = d
+                        .jobs
+                        .par_iter()
+                        .zip(&d.originals)
+                        .zip(&maps)
+                        .map(|((j, orig), m)| (j, write_all(&j.output_stem, opts.save, orig, m, channels)))
+                        .collect();
+                    for (j, r) in written {
+                        match r {
+                            Ok(()) => summary.scored += 1,
+                            Err(e) => {
+                                let msg = format!("writing outputs: {e:#}");
+                                report(&pb, &j.input, &msg);
+                                summary.failed.push((j.input.clone(), msg));
+                            }
+                        }
+                    }
+                }
+                Err(e) => {
+                    for j in &d.jobs {
+                        let msg = format!("GPU error: {e:#}");
+                        report(&pb, &j.input, &msg);
+                        summary.failed.push((j.input.clone(), msg));
+                    }
+                }
+            }
+            pb.inc(d.jobs.len() as u64);
+        }
+    });
+    pb.finish_and_clear();
+    summary.seconds = start.elapsed().as_secs_f64();
+    summary
+}

@@ -1,0 +1,39 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock};
+use travpro::gpu::Gpu;
+use travpro::model::weights::{Tensor, TensorFile};
+
+/// The adapter the environment selects (lavapipe in CI). A missing adapter fails the test.
+pub fn gpu() -> Arc<Gpu> {
+    static G: OnceLock<Arc<Gpu>> = OnceLock::new();
+    G.get_or_init(|| Gpu::new().expect("a GPU adapter is required for the tests (install mesa-vulkan-drivers)"))
+        .clone()
+}
+
+pub fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests").join("fixtures").join(name)
+}
+
+pub fn read_tensors(path: &Path) -> std::collections::BTreeMap<String, Tensor> {
+    TensorFile::read(path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display())).tensors
+}
+
+/// max |got − want| / std(want): the error on the reference's own scale.
+pub fn rel_err(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len(), "length mismatch");
+    assert!(got.iter().all(|v| v.is_finite()), "non-finite output");
+    let n = want.len() as f64;
+    let mean = want.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let std = (want.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let max = got.iter().zip(want).map(|(&a, &b)| (a as f64 - b as f64).abs()).fold(0.0, f64::max);
+    max / std.max(1e-12)
+}
+
+/// Rows `i` of a tensor whose first dimension is the batch.
+pub fn item(t: &Tensor, i: usize) -> &[f32] {
+    let per = t.data.len() / t.shape[0];
+    &t.data[i * per..(i + 1) * per]
+}
