@@ -178,9 +178,11 @@ fn rope_tables_match_formula() {
 
 #[test]
 fn attention_head_dims_and_lengths() {
+    // 1029 tokens = ViT-B/16 at 512²: more than 16 key tiles, where an earlier kernel with
+    // scalar private arrays was miscompiled by lavapipe (outputs zero beyond lane 0).
     let g = gpu();
     let mut rng = Rng::new(6);
-    for &(hd, heads, tokens, batch) in &[(48, 2, 37, 2), (64, 3, 130, 1), (24, 1, 5, 3), (64, 1, 1, 1)] {
+    for &(hd, heads, tokens, batch) in &[(48, 2, 37, 2), (64, 3, 130, 1), (24, 1, 5, 3), (64, 1, 1, 1), (64, 2, 1029, 1)] {
         let att = attention::Attention::new(&g, hd).unwrap();
         let qkv = rng.vec(batch * tokens * 3 * heads * hd, 2.0);
         let bq = g.upload("qkv", &qkv).unwrap();

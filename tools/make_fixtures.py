@@ -244,6 +244,15 @@ def make_vitb():
     print("vitb16_512: done", tuple(last.shape))
 
 
+def make_seed_check():
+    """A few seeded tensors, so a Rust test can tell a seed-formula mismatch from an engine bug."""
+    out = os.path.join(FIX, "vitb16_512")
+    os.makedirs(out, exist_ok=True)
+    save_file({"image": torch.from_numpy(unit("image", 97)),
+               "layer.0.attention.q_proj.weight": seeded("layer.0.attention.q_proj.weight", [5, 7], 0.5, 0.25)},
+              os.path.join(out, "seed_check.safetensors"))
+
+
 # ---------------------------------------------------------------- PIL resize truth
 
 
@@ -319,6 +328,7 @@ def main():
                None, grid=(4, 5), channels=20, n_images=2, seed=13, site=False)
     make_resize()
     make_demo()
+    make_seed_check()
     if not args.skip_vitb:
         make_vitb()
 
