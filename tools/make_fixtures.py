@@ -267,7 +267,7 @@ def make_resize():
     src.save(os.path.join(out, "src.png"))
     cases = {}
     for (w, h) in [(96, 64), (48, 112), (224, 224)]:
-        cases[f"{h}x{w}"] = torch.from_numpy(np.asarray(src.resize((w, h), Image.BILINEAR)).copy())
+        cases[f"{h}x{w}"] = torch.from_numpy(np.asarray(src.resize((w, h), Image.BILINEAR)).astype(np.float32))
     save_file({k: v.contiguous() for k, v in cases.items()}, os.path.join(out, "expected.safetensors"))
     print("resize: done")
 
@@ -294,6 +294,15 @@ def make_demo():
         "preference.weight": torch.randn(1, c, generator=gen) / math.sqrt(c),
         "preference.bias": torch.zeros(1),
     }
+    # centre the untrained non-ground head on the sample images, so the overlay shows both classes
+    ex = os.path.join(ROOT, "examples", "images")
+    imgs = [np.asarray(Image.open(os.path.join(ex, f)).convert("RGB").resize((224, 224), Image.BILINEAR))
+            for f in sorted(os.listdir(ex)) if f.endswith((".png", ".jpg"))]
+    with torch.no_grad():
+        last = model(pixel_values=pixels(np.stack(imgs))).last_hidden_state
+        _, _, phi = heads_forward(last, cfg, heads, (7, 13))
+        logits = phi @ heads["nonground.weight"].T
+        heads["nonground.bias"] = -logits.median().reshape(1)
     save_file(heads, os.path.join(out, "heads.safetensors"),
               metadata={"grid_h": "7", "grid_w": "13", "image_h": "224", "image_w": "224"})
     print("demo parts:", out)
