@@ -4,11 +4,11 @@
 //! [`gpu`] → [`ops`] → [`model`] → [`pipeline`] → the `travpro` binary.
 
 pub mod gpu;
-pub mod ops;
-pub mod seed;
 pub mod model;
-pub mod util;
+pub mod ops;
 pub mod pipeline;
+pub mod seed;
+pub mod util;
 
 /// The untrained demo model shipped in `weights/` (its maps mean nothing; it makes the README's
 /// first command work on a fresh clone).

@@ -9,7 +9,11 @@ use travpro::model::{Site, Student, StudentWeights};
 use travpro::pipeline::{inputs, output::SaveSet, score};
 
 #[derive(Parser)]
-#[command(name = "travpro", version, about = "TravPro terrain-preference inference on any GPU (wgpu)")]
+#[command(
+    name = "travpro",
+    version,
+    about = "TravPro terrain-preference inference on any GPU (wgpu)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -97,7 +101,13 @@ fn run(cli: Cli) -> Result<(), Failure> {
             print!("{}", gpu::info_report());
             Ok(())
         }
-        Command::Convert { backbone, lora, heads, dtype, output } => {
+        Command::Convert {
+            backbone,
+            lora,
+            heads,
+            dtype,
+            output,
+        } => {
             let w = StudentWeights::from_parts(&backbone, lora.as_deref(), &heads)?;
             let dt = match dtype {
                 DType::F32 => safetensors::Dtype::F32,
@@ -126,7 +136,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
             );
             Ok(())
         }
-        Command::Score { model, adapter, output, save, batch, quiet, inputs } => {
+        Command::Score {
+            model,
+            adapter,
+            output,
+            save,
+            batch,
+            quiet,
+            inputs,
+        } => {
             if batch == 0 {
                 return Err(anyhow::anyhow!("--batch must be at least 1").into());
             }
@@ -145,16 +163,23 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 None => None,
             };
             let gpu = Gpu::new()?;
-            let mut student = Student::new(gpu.clone(), &weights).context("loading the model onto the GPU")?;
+            let mut student =
+                Student::new(gpu.clone(), &weights).context("loading the model onto the GPU")?;
             student.set_site(site.as_ref())?;
-            std::fs::create_dir_all(&output).with_context(|| format!("{}: cannot create the output directory", output.display()))?;
+            std::fs::create_dir_all(&output).with_context(|| {
+                format!("{}: cannot create the output directory", output.display())
+            })?;
             for p in &walk_problems {
                 eprintln!("travpro: skipped {p}");
             }
             if jobs.is_empty() {
                 eprintln!("travpro: no images found in the inputs");
             }
-            let opts = score::ScoreOptions { save, batch, progress: !quiet };
+            let opts = score::ScoreOptions {
+                save,
+                batch,
+                progress: !quiet,
+            };
             let summary = score::score(&mut student, &jobs, &opts);
             let failed = summary.failed.len() + walk_problems.len();
             println!(
@@ -163,7 +188,11 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 summary.seconds,
                 summary.images_per_second(),
                 gpu.describe(),
-                if failed > 0 { format!("; {failed} failed") } else { String::new() }
+                if failed > 0 {
+                    format!("; {failed} failed")
+                } else {
+                    String::new()
+                }
             );
             if failed > 0 {
                 Err(Failure::Inputs)

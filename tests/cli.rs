@@ -6,11 +6,18 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 fn travpro(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_travpro")).args(args).output().expect("running travpro")
+    Command::new(env!("CARGO_BIN_EXE_travpro"))
+        .args(args)
+        .output()
+        .expect("running travpro")
 }
 
 fn text(o: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
 }
 
 fn npy(path: &Path) -> (Vec<u64>, Vec<f32>) {
@@ -21,8 +28,22 @@ fn npy(path: &Path) -> (Vec<u64>, Vec<f32>) {
 
 fn convert(name: &str, lora: bool, out: &Path, dtype: &str) {
     let dir = fixture(name);
-    let (b, h, l) = (dir.join("backbone"), dir.join("heads.safetensors"), dir.join("lora"));
-    let mut args = vec!["convert", "--backbone", b.to_str().unwrap(), "--heads", h.to_str().unwrap(), "--dtype", dtype, "-o", out.to_str().unwrap()];
+    let (b, h, l) = (
+        dir.join("backbone"),
+        dir.join("heads.safetensors"),
+        dir.join("lora"),
+    );
+    let mut args = vec![
+        "convert",
+        "--backbone",
+        b.to_str().unwrap(),
+        "--heads",
+        h.to_str().unwrap(),
+        "--dtype",
+        dtype,
+        "-o",
+        out.to_str().unwrap(),
+    ];
     if lora {
         args.extend(["--lora", l.to_str().unwrap()]);
     }
@@ -38,10 +59,29 @@ fn convert_then_score_a_directory_matches_pytorch() {
     // inputs in nested folders: outputs mirror the relative paths
     let input = tmp.path().join("in");
     std::fs::create_dir_all(input.join("day1/cam0")).unwrap();
-    std::fs::copy(fixture("a_hd48_reg4").join("img0.png"), input.join("img0.png")).unwrap();
-    std::fs::copy(fixture("a_hd48_reg4").join("img1.png"), input.join("day1/cam0/img1.png")).unwrap();
+    std::fs::copy(
+        fixture("a_hd48_reg4").join("img0.png"),
+        input.join("img0.png"),
+    )
+    .unwrap();
+    std::fs::copy(
+        fixture("a_hd48_reg4").join("img1.png"),
+        input.join("day1/cam0/img1.png"),
+    )
+    .unwrap();
     let out = tmp.path().join("out");
-    let o = travpro(&["score", "--model", model.to_str().unwrap(), "-o", out.to_str().unwrap(), "--save", "preference,nonground,features,png", "--batch", "2", input.to_str().unwrap()]);
+    let o = travpro(&[
+        "score",
+        "--model",
+        model.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--save",
+        "preference,nonground,features,png",
+        "--batch",
+        "2",
+        input.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("scored 2 images in"), "{}", text(&o));
     let expected = read_tensors(&fixture("a_hd48_reg4").join("expected.safetensors"));
@@ -56,7 +96,11 @@ fn convert_then_score_a_directory_matches_pytorch() {
         assert_eq!(shape, vec![3, 4, 24]);
         assert!(rel_err(&f, item(&expected["features"], i)) < 1e-4);
         let png = image::open(format!("{s}.png")).unwrap();
-        assert_eq!((png.width(), png.height()), (96, 64), "the overlay has the image's size");
+        assert_eq!(
+            (png.width(), png.height()),
+            (96, 64),
+            "the overlay has the image's size"
+        );
     }
 }
 
@@ -68,13 +112,28 @@ fn score_with_a_site_adapter_writes_d_prime() {
     let dir = fixture("b_hd64_reg0");
     let out = tmp.path().join("out");
     let site = dir.join("site.safetensors");
-    let o = travpro(&["score", "-q", "--model", model.to_str().unwrap(), "--adapter", site.to_str().unwrap(), "-o", out.to_str().unwrap(), "--save", "preference", dir.to_str().unwrap()]);
+    let o = travpro(&[
+        "score",
+        "-q",
+        "--model",
+        model.to_str().unwrap(),
+        "--adapter",
+        site.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--save",
+        "preference",
+        dir.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", text(&o));
     let expected = read_tensors(&dir.join("expected.safetensors"));
     for i in 0..3 {
         let (_, d) = npy(&out.join(format!("img{i}.preference.npy")));
         assert!(rel_err(&d, item(&expected["preference_site"], i)) < 1e-4);
-        assert!(!out.join(format!("img{i}.nonground.npy")).exists(), "only what --save names is written");
+        assert!(
+            !out.join(format!("img{i}.nonground.npy")).exists(),
+            "only what --save names is written"
+        );
     }
 }
 
@@ -83,15 +142,27 @@ fn a_bad_image_is_reported_and_the_rest_are_scored() {
     let tmp = tempfile::tempdir().unwrap();
     let input = tmp.path().join("in");
     std::fs::create_dir_all(&input).unwrap();
-    std::fs::copy(fixture("a_hd48_reg4").join("img0.png"), input.join("good.png")).unwrap();
+    std::fs::copy(
+        fixture("a_hd48_reg4").join("img0.png"),
+        input.join("good.png"),
+    )
+    .unwrap();
     std::fs::write(input.join("broken.png"), b"\x89PNG\r\n\x1a\n truncated").unwrap();
     std::fs::write(input.join("empty.jpg"), b"").unwrap();
     let out = tmp.path().join("out");
-    let o = travpro(&["score", "-o", out.to_str().unwrap(), input.to_str().unwrap()]);
+    let o = travpro(&[
+        "score",
+        "-o",
+        out.to_str().unwrap(),
+        input.to_str().unwrap(),
+    ]);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(1), "{t}");
     assert!(t.contains("broken.png") && t.contains("empty.jpg"), "{t}");
-    assert!(t.contains("scored 1 images") && t.contains("2 failed"), "{t}");
+    assert!(
+        t.contains("scored 1 images") && t.contains("2 failed"),
+        "{t}"
+    );
     for kind in ["preference.npy", "nonground.npy", "png"] {
         assert!(out.join(format!("good.{kind}")).exists());
     }
@@ -104,11 +175,21 @@ fn two_inputs_with_one_output_name_fail_before_any_work() {
     let tmp = tempfile::tempdir().unwrap();
     for d in ["a", "b"] {
         std::fs::create_dir_all(tmp.path().join(d)).unwrap();
-        std::fs::copy(fixture("a_hd48_reg4").join("img0.png"), tmp.path().join(d).join("x.png")).unwrap();
+        std::fs::copy(
+            fixture("a_hd48_reg4").join("img0.png"),
+            tmp.path().join(d).join("x.png"),
+        )
+        .unwrap();
     }
     let out = tmp.path().join("out");
     let (a, b) = (tmp.path().join("a/x.png"), tmp.path().join("b/x.png"));
-    let o = travpro(&["score", "-o", out.to_str().unwrap(), a.to_str().unwrap(), b.to_str().unwrap()]);
+    let o = travpro(&[
+        "score",
+        "-o",
+        out.to_str().unwrap(),
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(text(&o).contains("would both write"), "{}", text(&o));
     assert!(!out.exists(), "no work before the check");
@@ -125,14 +206,40 @@ fn usage_and_model_errors_exit_2() {
     std::fs::write(&garbage, b"not a safetensors file at all").unwrap();
     let heads = fixture("a_hd48_reg4").join("heads.safetensors");
     let cases: Vec<(Vec<&str>, &str)> = vec![
-        (vec!["score", "--model", missing.to_str().unwrap(), "-o", o_, i], "nope.safetensors"),
-        (vec!["score", "--model", garbage.to_str().unwrap(), "-o", o_, i], "garbage.safetensors"),
-        (vec!["score", "--model", heads.to_str().unwrap(), "-o", o_, i], "not a packed travpro model"),
-        (vec!["score", "--save", "preference,colour", "-o", o_, i], "colour"),
+        (
+            vec!["score", "--model", missing.to_str().unwrap(), "-o", o_, i],
+            "nope.safetensors",
+        ),
+        (
+            vec!["score", "--model", garbage.to_str().unwrap(), "-o", o_, i],
+            "garbage.safetensors",
+        ),
+        (
+            vec!["score", "--model", heads.to_str().unwrap(), "-o", o_, i],
+            "not a packed travpro model",
+        ),
+        (
+            vec!["score", "--save", "preference,colour", "-o", o_, i],
+            "colour",
+        ),
         (vec!["score", "--batch", "0", "-o", o_, i], "--batch"),
-        (vec!["score", "-o", o_, "/no/such/input.png"], "/no/such/input.png"),
+        (
+            vec!["score", "-o", o_, "/no/such/input.png"],
+            "/no/such/input.png",
+        ),
         (vec!["score", "-o", o_], "INPUTS"),
-        (vec!["convert", "--backbone", "/no/dir", "--heads", heads.to_str().unwrap(), "-o", o_], "/no/dir"),
+        (
+            vec![
+                "convert",
+                "--backbone",
+                "/no/dir",
+                "--heads",
+                heads.to_str().unwrap(),
+                "-o",
+                o_,
+            ],
+            "/no/dir",
+        ),
     ];
     for (args, needle) in cases {
         let o = travpro(&args);
@@ -150,9 +257,22 @@ fn site_for_another_model_width_exits_2() {
     let site = fixture("a_hd48_reg4").join("site.safetensors"); // C′ = 24, the model has 20
     let img = fixture("c_hd24_reg1_gated").join("img0.png");
     let out = tmp.path().join("out");
-    let o = travpro(&["score", "--model", model.to_str().unwrap(), "--adapter", site.to_str().unwrap(), "-o", out.to_str().unwrap(), img.to_str().unwrap()]);
+    let o = travpro(&[
+        "score",
+        "--model",
+        model.to_str().unwrap(),
+        "--adapter",
+        site.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        img.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
-    assert!(text(&o).contains("residual.weight") && text(&o).contains("[1, 20]"), "{}", text(&o));
+    assert!(
+        text(&o).contains("residual.weight") && text(&o).contains("[1, 20]"),
+        "{}",
+        text(&o)
+    );
 }
 
 #[test]
@@ -160,10 +280,18 @@ fn the_embedded_demo_model_scores_the_examples() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("out");
     let examples = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("examples/images");
-    let o = travpro(&["score", "-o", out.to_str().unwrap(), examples.to_str().unwrap()]);
+    let o = travpro(&[
+        "score",
+        "-o",
+        out.to_str().unwrap(),
+        examples.to_str().unwrap(),
+    ]);
     let t = text(&o);
     assert!(o.status.success(), "{t}");
-    assert!(t.contains("untrained") && t.contains("scored 3 images"), "{t}");
+    assert!(
+        t.contains("untrained") && t.contains("scored 3 images"),
+        "{t}"
+    );
     for stem in ["grass", "gravel", "rocket"] {
         let (shape, d) = npy(&out.join(format!("{stem}.preference.npy")));
         assert_eq!(shape, vec![7, 13]);
@@ -181,5 +309,8 @@ fn info_lists_the_adapter() {
     let o = travpro(&["info"]);
     assert!(o.status.success(), "{}", text(&o));
     let t = text(&o);
-    assert!(t.contains("adapter 0:") && t.contains("max_storage_buffer_binding_size"), "{t}");
+    assert!(
+        t.contains("adapter 0:") && t.contains("max_storage_buffer_binding_size"),
+        "{t}"
+    );
 }

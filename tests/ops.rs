@@ -9,8 +9,10 @@ use travpro::seed::Rng;
 
 fn gpu() -> Arc<Gpu> {
     static G: OnceLock<Arc<Gpu>> = OnceLock::new();
-    G.get_or_init(|| Gpu::new().expect("a GPU adapter is required for the tests (install mesa-vulkan-drivers)"))
-        .clone()
+    G.get_or_init(|| {
+        Gpu::new().expect("a GPU adapter is required for the tests (install mesa-vulkan-drivers)")
+    })
+    .clone()
 }
 
 /// max |a − b| / max(std(b), 1e-6): the error on the reference's own scale.
@@ -20,7 +22,11 @@ fn rel_err(a: &[f32], b: &[f32]) -> f64 {
     let mean = b.iter().map(|&v| v as f64).sum::<f64>() / n;
     let std = (b.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
     let std = std.max(mean.abs()).max(1e-6);
-    let max = a.iter().zip(b).map(|(&x, &y)| (x as f64 - y as f64).abs()).fold(0.0, f64::max);
+    let max = a
+        .iter()
+        .zip(b)
+        .map(|(&x, &y)| (x as f64 - y as f64).abs())
+        .fold(0.0, f64::max);
     assert!(a.iter().all(|v| v.is_finite()), "non-finite GPU output");
     max / std
 }
@@ -30,8 +36,19 @@ fn linear_all_epilogues_ragged() {
     let g = gpu();
     let lin = linear::Linear::new(&g).unwrap();
     let mut rng = Rng::new(1);
-    for &(m, n, k) in &[(1, 1, 1), (65, 67, 17), (130, 5, 200), (7, 129, 48), (200, 96, 96)] {
-        for epi in [linear::Epilogue::Bias, linear::Epilogue::Gelu, linear::Epilogue::Residual, linear::Epilogue::Silu] {
+    for &(m, n, k) in &[
+        (1, 1, 1),
+        (65, 67, 17),
+        (130, 5, 200),
+        (7, 129, 48),
+        (200, 96, 96),
+    ] {
+        for epi in [
+            linear::Epilogue::Bias,
+            linear::Epilogue::Gelu,
+            linear::Epilogue::Residual,
+            linear::Epilogue::Silu,
+        ] {
             let x = rng.vec(m * k, 1.0);
             let w = rng.vec(n * k, 0.5);
             let bias = rng.vec(n, 0.5);
@@ -61,7 +78,11 @@ fn linear_scattered_rows() {
     let lin = linear::Linear::new(&g).unwrap();
     let mut rng = Rng::new(2);
     let (m, n, k) = (12, 10, 33);
-    let sc = linear::Scatter { rows_per_group: 6, group_stride: 9, group_offset: 3 };
+    let sc = linear::Scatter {
+        rows_per_group: 6,
+        group_stride: 9,
+        group_offset: 3,
+    };
     let x = rng.vec(m * k, 1.0);
     let w = rng.vec(n * k, 1.0);
     let bias = rng.vec(n, 1.0);
@@ -72,10 +93,32 @@ fn linear_scattered_rows() {
         g.upload("b", &bias).unwrap(),
         g.upload("y", &y0).unwrap(),
     );
-    ops::run(&g, &[lin.record(&g, linear::Epilogue::Bias, &bx, &bw, &bb, &bb, &by, (m, n, k), sc)]);
+    ops::run(
+        &g,
+        &[lin.record(
+            &g,
+            linear::Epilogue::Bias,
+            &bx,
+            &bw,
+            &bb,
+            &bb,
+            &by,
+            (m, n, k),
+            sc,
+        )],
+    );
     let got = g.download(&by, 18 * n).unwrap();
     let mut want = y0.clone();
-    linear::cpu(linear::Epilogue::Bias, &x, &w, &bias, &bias, &mut want, (m, n, k), sc);
+    linear::cpu(
+        linear::Epilogue::Bias,
+        &x,
+        &w,
+        &bias,
+        &bias,
+        &mut want,
+        (m, n, k),
+        sc,
+    );
     assert!(rel_err(&got, &want) < 1e-5);
     // prefix rows untouched
     assert!(got[..3 * n].iter().all(|&v| v == 7.0));
@@ -112,13 +155,24 @@ fn embed_patchify_and_prefix() {
     let mut rng = Rng::new(4);
     // 2 images 3×40×56, patch 8 (a 5×7 grid), 4 registers; H, W not multiples of P are truncated
     for &(h, w, p, regs) in &[(40, 56, 8, 4), (35, 20, 7, 0), (16, 16, 16, 1)] {
-        let s = embed::Shape { batch: 2, channels: 3, height: h, width: w, patch: p, prefix: 1 + regs, hidden: 5 };
+        let s = embed::Shape {
+            batch: 2,
+            channels: 3,
+            height: h,
+            width: w,
+            patch: p,
+            prefix: 1 + regs,
+            hidden: 5,
+        };
         let img = rng.vec(2 * 3 * h * w, 1.0);
         let bimg = g.upload("img", &img).unwrap();
         let np = s.hp() * s.wp();
         let bpat = g.storage("pat", (2 * np * 3 * p * p * 4) as u64).unwrap();
         ops::run(&g, &[emb.record_patchify(&g, &s, &bimg, &bpat)]);
-        assert_eq!(g.download(&bpat, 2 * np * 3 * p * p).unwrap(), embed::cpu_patchify(&s, &img));
+        assert_eq!(
+            g.download(&bpat, 2 * np * 3 * p * p).unwrap(),
+            embed::cpu_patchify(&s, &img)
+        );
 
         let pre = rng.vec(s.prefix * 5, 1.0);
         let x0 = rng.vec(2 * s.tokens() * 5, 1.0);
@@ -136,10 +190,22 @@ fn rope_head_dims_and_registers() {
     let rp = rope::Rope::new(&g).unwrap();
     let mut rng = Rng::new(5);
     for &(hd, heads, regs, hp, wp) in &[(48, 2, 0, 3, 5), (64, 3, 1, 4, 4), (24, 1, 4, 2, 7)] {
-        let s = rope::Shape { batch: 2, tokens: 1 + regs + hp * wp, prefix: 1 + regs, hp, wp, heads, head_dim: hd };
+        let s = rope::Shape {
+            batch: 2,
+            tokens: 1 + regs + hp * wp,
+            prefix: 1 + regs,
+            hp,
+            wp,
+            heads,
+            head_dim: hd,
+        };
         let (cos, sin) = rope::tables(hp, wp, hd, 100.0);
         let qkv = rng.vec(2 * s.tokens * 3 * heads * hd, 1.0);
-        let (bc, bs, bq) = (g.upload("c", &cos).unwrap(), g.upload("s", &sin).unwrap(), g.upload("q", &qkv).unwrap());
+        let (bc, bs, bq) = (
+            g.upload("c", &cos).unwrap(),
+            g.upload("s", &sin).unwrap(),
+            g.upload("q", &qkv).unwrap(),
+        );
         ops::run(&g, &[rp.record(&g, &s, &bc, &bs, &bq)]);
         let got = g.download(&bq, qkv.len()).unwrap();
         let mut want = qkv.clone();
@@ -182,11 +248,19 @@ fn attention_head_dims_and_lengths() {
     // scalar private arrays was miscompiled by lavapipe (outputs zero beyond lane 0).
     let g = gpu();
     let mut rng = Rng::new(6);
-    for &(hd, heads, tokens, batch) in &[(48, 2, 37, 2), (64, 3, 130, 1), (24, 1, 5, 3), (64, 1, 1, 1), (64, 2, 1029, 1)] {
+    for &(hd, heads, tokens, batch) in &[
+        (48, 2, 37, 2),
+        (64, 3, 130, 1),
+        (24, 1, 5, 3),
+        (64, 1, 1, 1),
+        (64, 2, 1029, 1),
+    ] {
         let att = attention::Attention::new(&g, hd).unwrap();
         let qkv = rng.vec(batch * tokens * 3 * heads * hd, 2.0);
         let bq = g.upload("qkv", &qkv).unwrap();
-        let bo = g.storage("o", (batch * tokens * heads * hd * 4) as u64).unwrap();
+        let bo = g
+            .storage("o", (batch * tokens * heads * hd * 4) as u64)
+            .unwrap();
         ops::run(&g, &[att.record(&g, &bq, &bo, batch, tokens, heads)]);
         let got = g.download(&bo, batch * tokens * heads * hd).unwrap();
         let want = attention::cpu(&qkv, batch, tokens, heads, hd);
@@ -203,9 +277,15 @@ fn glu_both_acts() {
         let k = glu::Glu::new(&g, act).unwrap();
         let (rows, inter) = (13, 37);
         let x = rng.vec(rows * 2 * inter, 4.0);
-        let (bx, by) = (g.upload("g", &x).unwrap(), g.storage("y", (rows * inter * 4) as u64).unwrap());
+        let (bx, by) = (
+            g.upload("g", &x).unwrap(),
+            g.storage("y", (rows * inter * 4) as u64).unwrap(),
+        );
         ops::run(&g, &[k.record(&g, &bx, &by, rows, inter)]);
-        let e = rel_err(&g.download(&by, rows * inter).unwrap(), &glu::cpu(act, &x, rows, inter));
+        let e = rel_err(
+            &g.download(&by, rows * inter).unwrap(),
+            &glu::cpu(act, &x, rows, inter),
+        );
         assert!(e < 1e-5, "glu {act:?}: {e}");
     }
 }
@@ -215,12 +295,33 @@ fn pool_dividing_and_not() {
     let g = gpu();
     let pl = pool::Pool::new(&g).unwrap();
     let mut rng = Rng::new(8);
-    for &(hp, wp, gh, gw, prefix) in &[(4, 6, 2, 3, 1), (5, 7, 3, 4, 5), (32, 32, 15, 28, 5), (3, 3, 3, 3, 2), (2, 5, 4, 7, 1)] {
-        let s = pool::Shape { batch: 2, tokens: prefix + hp * wp, prefix, hp, wp, gh, gw, d: 11 };
+    for &(hp, wp, gh, gw, prefix) in &[
+        (4, 6, 2, 3, 1),
+        (5, 7, 3, 4, 5),
+        (32, 32, 15, 28, 5),
+        (3, 3, 3, 3, 2),
+        (2, 5, 4, 7, 1),
+    ] {
+        let s = pool::Shape {
+            batch: 2,
+            tokens: prefix + hp * wp,
+            prefix,
+            hp,
+            wp,
+            gh,
+            gw,
+            d: 11,
+        };
         let src = rng.vec(2 * s.tokens * 11, 1.0);
-        let (bs, bd) = (g.upload("s", &src).unwrap(), g.storage("d", (2 * gh * gw * 11 * 4) as u64).unwrap());
+        let (bs, bd) = (
+            g.upload("s", &src).unwrap(),
+            g.storage("d", (2 * gh * gw * 11 * 4) as u64).unwrap(),
+        );
         ops::run(&g, &[pl.record(&g, &s, &bs, &bd)]);
-        let e = rel_err(&g.download(&bd, 2 * gh * gw * 11).unwrap(), &pool::cpu(&s, &src));
+        let e = rel_err(
+            &g.download(&bd, 2 * gh * gw * 11).unwrap(),
+            &pool::cpu(&s, &src),
+        );
         assert!(e < 1e-6, "pool {hp}x{wp}->{gh}x{gw}: {e}");
     }
 }
@@ -248,9 +349,19 @@ fn heads_with_and_without_residual() {
             w[2 * c..].fill(0.0);
             b[2] = 0.0;
         }
-        let bufs = [g.upload("phi", &phi).unwrap(), g.upload("w", &w).unwrap(), g.upload("b", &b).unwrap()];
-        let (bpi, bd) = (g.storage("pi", cells as u64 * 4).unwrap(), g.storage("d", cells as u64 * 4).unwrap());
-        ops::run(&g, &[hk.record(&g, &bufs[0], &bufs[1], &bufs[2], &bpi, &bd, cells, c)]);
+        let bufs = [
+            g.upload("phi", &phi).unwrap(),
+            g.upload("w", &w).unwrap(),
+            g.upload("b", &b).unwrap(),
+        ];
+        let (bpi, bd) = (
+            g.storage("pi", cells as u64 * 4).unwrap(),
+            g.storage("d", cells as u64 * 4).unwrap(),
+        );
+        ops::run(
+            &g,
+            &[hk.record(&g, &bufs[0], &bufs[1], &bufs[2], &bpi, &bd, cells, c)],
+        );
         let (pi, d) = heads::cpu(&phi, &w, &b, cells, c);
         assert!(rel_err(&g.download(&bpi, cells).unwrap(), &pi) < 1e-5);
         assert!(rel_err(&g.download(&bd, cells).unwrap(), &d) < 1e-5);

@@ -22,14 +22,21 @@ fn vitb16_512_matches_pytorch() {
     let mut s = Student::new(gpu(), &w).unwrap();
     let t = std::time::Instant::now();
     let maps = s.run(&x, true).unwrap();
-    println!("ViT-B/16 512² forward on {}: {:.1} s", gpu().describe(), t.elapsed().as_secs_f64());
+    println!(
+        "ViT-B/16 512² forward on {}: {:.1} s",
+        gpu().describe(),
+        t.elapsed().as_secs_f64()
+    );
     let m = &maps[0];
     assert_eq!((m.grid_h, m.grid_w), (15, 28));
     let e_pi = rel_err(&m.nonground, item(&expected["nonground"], 0));
     let e_d = rel_err(&m.preference, item(&expected["preference"], 0));
     let e_f = rel_err(m.features.as_ref().unwrap(), item(&expected["features"], 0));
     println!("rel err π {e_pi:.2e}, d {e_d:.2e}, φ {e_f:.2e}");
-    assert!(e_pi < 1e-4 && e_d < 1e-4 && e_f < 1e-4, "π {e_pi:e} d {e_d:e} φ {e_f:e}");
+    assert!(
+        e_pi < 1e-4 && e_d < 1e-4 && e_f < 1e-4,
+        "π {e_pi:e} d {e_d:e} φ {e_f:e}"
+    );
 }
 
 /// The seed formula agrees with the generator's numpy twin (diagnoses the test above).

@@ -41,7 +41,11 @@ fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
             .ok_or_else(|| {
                 anyhow!(
                     "WGPU_ADAPTER_NAME={name:?} matches no adapter; available: {}",
-                    if names.is_empty() { "none".to_string() } else { names.join(", ") }
+                    if names.is_empty() {
+                        "none".to_string()
+                    } else {
+                        names.join(", ")
+                    }
                 )
             });
     }
@@ -86,17 +90,28 @@ impl Gpu {
         device.on_uncaptured_error(Arc::new(|e| {
             eprintln!("travpro: GPU error: {e}");
         }));
-        Ok(Arc::new(Gpu { adapter, device, queue, info, limits }))
+        Ok(Arc::new(Gpu {
+            adapter,
+            device,
+            queue,
+            info,
+            limits,
+        }))
     }
 
     /// A one-line description: adapter name and backend.
     pub fn describe(&self) -> String {
-        format!("{} ({:?}, {:?})", self.info.name, self.info.backend, self.info.device_type)
+        format!(
+            "{} ({:?}, {:?})",
+            self.info.name, self.info.backend, self.info.device_type
+        )
     }
 
     /// The largest buffer that one storage binding may cover, in bytes.
     pub fn max_binding(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
     }
 
     /// A storage buffer of `bytes` bytes (rounded up to 4), zero-initialised.
@@ -178,13 +193,21 @@ pub fn info_report() -> String {
     let mut s = String::new();
     let adapters = list_adapters();
     if adapters.is_empty() {
-        let _ = writeln!(s, "no adapters found (backends from WGPU_BACKEND: {:?})", backends_from_env());
+        let _ = writeln!(
+            s,
+            "no adapters found (backends from WGPU_BACKEND: {:?})",
+            backends_from_env()
+        );
     }
     for (i, a) in adapters.iter().enumerate() {
         let info = a.get_info();
         let l = a.limits();
         let _ = writeln!(s, "adapter {i}: {}", info.name);
-        let _ = writeln!(s, "  backend: {:?}, type: {:?}", info.backend, info.device_type);
+        let _ = writeln!(
+            s,
+            "  backend: {:?}, type: {:?}",
+            info.backend, info.device_type
+        );
         let _ = writeln!(s, "  driver: {} {}", info.driver, info.driver_info);
         let _ = writeln!(s, "  features: {:?}", a.features());
         let _ = writeln!(

@@ -29,24 +29,27 @@ pub struct BackboneConfig {
 fn get_usize(v: &Value, key: &str, default: usize) -> Result<usize> {
     match v.get(key) {
         None | Some(Value::Null) => Ok(default),
-        Some(x) => x
-            .as_u64()
-            .map(|u| u as usize)
-            .with_context(|| format!("config.json: {key} must be a non-negative integer, found {x}")),
+        Some(x) => x.as_u64().map(|u| u as usize).with_context(|| {
+            format!("config.json: {key} must be a non-negative integer, found {x}")
+        }),
     }
 }
 
 fn get_f64(v: &Value, key: &str, default: f64) -> Result<f64> {
     match v.get(key) {
         None | Some(Value::Null) => Ok(default),
-        Some(x) => x.as_f64().with_context(|| format!("config.json: {key} must be a number, found {x}")),
+        Some(x) => x
+            .as_f64()
+            .with_context(|| format!("config.json: {key} must be a number, found {x}")),
     }
 }
 
 fn get_bool(v: &Value, key: &str, default: bool) -> Result<bool> {
     match v.get(key) {
         None | Some(Value::Null) => Ok(default),
-        Some(x) => x.as_bool().with_context(|| format!("config.json: {key} must be true or false, found {x}")),
+        Some(x) => x
+            .as_bool()
+            .with_context(|| format!("config.json: {key} must be true or false, found {x}")),
     }
 }
 
@@ -54,11 +57,17 @@ fn get_bool(v: &Value, key: &str, default: bool) -> Result<bool> {
 fn get_square(v: &Value, key: &str, default: usize) -> Result<usize> {
     match v.get(key) {
         None | Some(Value::Null) => Ok(default),
-        Some(Value::Array(a)) if a.len() == 2 && a[0] == a[1] => {
-            a[0].as_u64().map(|u| u as usize).with_context(|| format!("config.json: {key} must hold integers"))
+        Some(Value::Array(a)) if a.len() == 2 && a[0] == a[1] => a[0]
+            .as_u64()
+            .map(|u| u as usize)
+            .with_context(|| format!("config.json: {key} must hold integers")),
+        Some(Value::Array(a)) => {
+            bail!("config.json: {key} = {a:?} is not square; travpro supports square patches")
         }
-        Some(Value::Array(a)) => bail!("config.json: {key} = {a:?} is not square; travpro supports square patches"),
-        Some(x) => x.as_u64().map(|u| u as usize).with_context(|| format!("config.json: {key} must be an integer, found {x}")),
+        Some(x) => x
+            .as_u64()
+            .map(|u| u as usize)
+            .with_context(|| format!("config.json: {key} must be an integer, found {x}")),
     }
 }
 
@@ -87,7 +96,11 @@ impl BackboneConfig {
             proj_bias: get_bool(&v, "proj_bias", true)?,
             mlp_bias: get_bool(&v, "mlp_bias", true)?,
             use_gated_mlp: get_bool(&v, "use_gated_mlp", false)?,
-            hidden_act: v.get("hidden_act").and_then(Value::as_str).unwrap_or("gelu").to_string(),
+            hidden_act: v
+                .get("hidden_act")
+                .and_then(Value::as_str)
+                .unwrap_or("gelu")
+                .to_string(),
         };
         c.validate()?;
         Ok(c)
@@ -96,23 +109,31 @@ impl BackboneConfig {
     /// Rejects configurations travpro does not run, with the reason.
     pub fn validate(&self) -> Result<()> {
         if self.hidden_size == 0 || self.num_attention_heads == 0 || self.num_hidden_layers == 0 {
-            bail!("config: hidden_size, num_attention_heads and num_hidden_layers must be positive");
+            bail!(
+                "config: hidden_size, num_attention_heads and num_hidden_layers must be positive"
+            );
         }
-        if self.hidden_size % self.num_attention_heads != 0 {
+        if !self.hidden_size.is_multiple_of(self.num_attention_heads) {
             bail!(
                 "config: hidden_size {} is not divisible by num_attention_heads {}",
                 self.hidden_size,
                 self.num_attention_heads
             );
         }
-        if self.head_dim() % 4 != 0 {
-            bail!("config: head dim {} must be a multiple of 4 for 2-D RoPE", self.head_dim());
+        if !self.head_dim().is_multiple_of(4) {
+            bail!(
+                "config: head dim {} must be a multiple of 4 for 2-D RoPE",
+                self.head_dim()
+            );
         }
         if self.patch_size == 0 || self.num_channels == 0 || self.intermediate_size == 0 {
             bail!("config: patch_size, num_channels and intermediate_size must be positive");
         }
         if self.num_channels != 3 {
-            bail!("config: num_channels {} is not supported (RGB images: 3)", self.num_channels);
+            bail!(
+                "config: num_channels {} is not supported (RGB images: 3)",
+                self.num_channels
+            );
         }
         if !(self.layer_norm_eps > 0.0 && self.rope_theta > 0.0) {
             bail!("config: layer_norm_eps and rope_theta must be positive");
@@ -169,7 +190,10 @@ pub const FORMAT: &str = "travpro-model-1";
 
 impl ModelConfig {
     pub fn patch_grid(&self) -> (usize, usize) {
-        (self.heads.image_h / self.backbone.patch_size, self.heads.image_w / self.backbone.patch_size)
+        (
+            self.heads.image_h / self.backbone.patch_size,
+            self.heads.image_w / self.backbone.patch_size,
+        )
     }
     pub fn prefix_tokens(&self) -> usize {
         1 + self.backbone.num_register_tokens
@@ -187,10 +211,18 @@ impl ModelConfig {
         let h = &self.heads;
         let p = self.backbone.patch_size;
         if h.image_h < p || h.image_w < p {
-            bail!("heads: image {}x{} is smaller than one {p}x{p} patch", h.image_h, h.image_w);
+            bail!(
+                "heads: image {}x{} is smaller than one {p}x{p} patch",
+                h.image_h,
+                h.image_w
+            );
         }
-        if h.image_h % p != 0 || h.image_w % p != 0 {
-            bail!("heads: image_h {} and image_w {} must be multiples of the patch size {p}", h.image_h, h.image_w);
+        if !h.image_h.is_multiple_of(p) || !h.image_w.is_multiple_of(p) {
+            bail!(
+                "heads: image_h {} and image_w {} must be multiples of the patch size {p}",
+                h.image_h,
+                h.image_w
+            );
         }
         if h.grid_h == 0 || h.grid_w == 0 || h.channels == 0 {
             bail!("heads: grid_h, grid_w and C′ must be positive");

@@ -20,12 +20,20 @@ pub struct LoraConfig {
     pub alpha_pattern: Vec<(String, f64)>,
 }
 
-fn pattern_map<T>(v: &Value, key: &str, conv: impl Fn(&Value) -> Option<T>) -> Result<Vec<(String, T)>> {
+fn pattern_map<T>(
+    v: &Value,
+    key: &str,
+    conv: impl Fn(&Value) -> Option<T>,
+) -> Result<Vec<(String, T)>> {
     match v.get(key) {
         None | Some(Value::Null) => Ok(vec![]),
         Some(Value::Object(m)) => m
             .iter()
-            .map(|(k, x)| conv(x).map(|t| (k.clone(), t)).ok_or_else(|| anyhow!("adapter_config.json: {key}[{k:?}] = {x} is not a number")))
+            .map(|(k, x)| {
+                conv(x).map(|t| (k.clone(), t)).ok_or_else(|| {
+                    anyhow!("adapter_config.json: {key}[{k:?}] = {x} is not a number")
+                })
+            })
             .collect(),
         Some(x) => bail!("adapter_config.json: {key} must be an object, found {x}"),
     }
@@ -33,7 +41,8 @@ fn pattern_map<T>(v: &Value, key: &str, conv: impl Fn(&Value) -> Option<T>) -> R
 
 impl LoraConfig {
     pub fn from_json(text: &str) -> Result<LoraConfig> {
-        let v: Value = serde_json::from_str(text).context("adapter_config.json is not valid JSON")?;
+        let v: Value =
+            serde_json::from_str(text).context("adapter_config.json is not valid JSON")?;
         let peft_type = v.get("peft_type").and_then(Value::as_str).unwrap_or("LORA");
         if !peft_type.eq_ignore_ascii_case("lora") {
             bail!("adapter_config.json: peft_type {peft_type:?} is unsupported (only LORA)");
@@ -46,9 +55,14 @@ impl LoraConfig {
             bail!("adapter_config.json: lora_bias = true is unsupported (merge it in PEFT first)");
         }
         if flag("fan_in_fan_out") {
-            bail!("adapter_config.json: fan_in_fan_out = true is unsupported (DINOv3 uses nn.Linear)");
+            bail!(
+                "adapter_config.json: fan_in_fan_out = true is unsupported (DINOv3 uses nn.Linear)"
+            );
         }
-        let r = v.get("r").and_then(Value::as_u64).ok_or_else(|| anyhow!("adapter_config.json: r is missing"))? as usize;
+        let r = v
+            .get("r")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| anyhow!("adapter_config.json: r is missing"))? as usize;
         let lora_alpha = v.get("lora_alpha").and_then(Value::as_f64).unwrap_or(8.0);
         Ok(LoraConfig {
             r,
@@ -61,10 +75,11 @@ impl LoraConfig {
 
     /// PEFT's `get_pattern_key`: the first pattern that matches the end of `module` after an
     /// optional dotted prefix.
-    fn pattern<'a, T: Copy>(patterns: &'a [(String, T)], module: &str) -> Result<Option<T>> {
+    fn pattern<T: Copy>(patterns: &[(String, T)], module: &str) -> Result<Option<T>> {
         for (key, val) in patterns {
-            let re = regex::Regex::new(&format!(r"^(.*\.)?({key})$"))
-                .map_err(|e| anyhow!("adapter_config.json: pattern {key:?} is not a valid regex: {e}"))?;
+            let re = regex::Regex::new(&format!(r"^(.*\.)?({key})$")).map_err(|e| {
+                anyhow!("adapter_config.json: pattern {key:?} is not a valid regex: {e}")
+            })?;
             if re.is_match(module) {
                 return Ok(Some(*val));
             }
@@ -79,7 +94,11 @@ impl LoraConfig {
         if r == 0 {
             bail!("LoRA module {module}: rank 0");
         }
-        let s = if self.use_rslora { alpha / (r as f64).sqrt() } else { alpha / r as f64 };
+        let s = if self.use_rslora {
+            alpha / (r as f64).sqrt()
+        } else {
+            alpha / r as f64
+        };
         Ok((r, s))
     }
 }
@@ -89,9 +108,17 @@ impl LoraConfig {
 fn target_weight(module: &str) -> Option<String> {
     let pos = find_layer(module)?;
     let rest = &module[pos..];
-    let ok = ["attention.q_proj", "attention.k_proj", "attention.v_proj", "attention.o_proj", "mlp.up_proj", "mlp.down_proj", "mlp.gate_proj"]
-        .iter()
-        .any(|t| rest.ends_with(t) && rest.split('.').count() == 4);
+    let ok = [
+        "attention.q_proj",
+        "attention.k_proj",
+        "attention.v_proj",
+        "attention.o_proj",
+        "mlp.up_proj",
+        "mlp.down_proj",
+        "mlp.gate_proj",
+    ]
+    .iter()
+    .any(|t| rest.ends_with(t) && rest.split('.').count() == 4);
     ok.then(|| format!("{rest}.weight"))
 }
 
@@ -101,7 +128,12 @@ fn peft_module_name(module: &str) -> &str {
 }
 
 /// Merges the adapter tensors into `w` in place. Returns what was merged.
-pub fn merge(w: &mut StudentWeights, cfg: &LoraConfig, tensors: &BTreeMap<String, Tensor>, what: &str) -> Result<LoraSummary> {
+pub fn merge(
+    w: &mut StudentWeights,
+    cfg: &LoraConfig,
+    tensors: &BTreeMap<String, Tensor>,
+    what: &str,
+) -> Result<LoraSummary> {
     let mut count = 0;
     for key in tensors.keys() {
         if key.contains("lora_magnitude_vector") {
@@ -110,27 +142,36 @@ pub fn merge(w: &mut StudentWeights, cfg: &LoraConfig, tensors: &BTreeMap<String
         if key.contains("lora_B.bias") || key.contains("lora_A.bias") {
             bail!("{what}: tensor {key}: LoRA biases (lora_bias) are unsupported");
         }
-        if key.contains("lora_embedding") || !(key.ends_with(".lora_A.weight") || key.ends_with(".lora_B.weight")) {
+        if key.contains("lora_embedding")
+            || !(key.ends_with(".lora_A.weight") || key.ends_with(".lora_B.weight"))
+        {
             bail!("{what}: tensor {key} is not a LoRA A/B weight of a linear layer (unsupported)");
         }
     }
-    for (key, a) in tensors.iter().filter(|(k, _)| k.ends_with(".lora_A.weight")) {
+    for (key, a) in tensors
+        .iter()
+        .filter(|(k, _)| k.ends_with(".lora_A.weight"))
+    {
         let module = key.trim_end_matches(".lora_A.weight");
         let bkey = format!("{module}.lora_B.weight");
-        let b = tensors.get(&bkey).ok_or_else(|| anyhow!("{what}: {key} has no matching {bkey}"))?;
+        let b = tensors
+            .get(&bkey)
+            .ok_or_else(|| anyhow!("{what}: {key} has no matching {bkey}"))?;
         let target = target_weight(module)
             .ok_or_else(|| anyhow!("{what}: LoRA on {module} is unsupported (targets: attention q/k/v/o_proj, mlp up/down/gate_proj)"))?;
-        let base = w
-            .tensors
-            .get_mut(&target)
-            .ok_or_else(|| anyhow!("{what}: {module} adapts {target}, which the backbone does not have"))?;
+        let base = w.tensors.get_mut(&target).ok_or_else(|| {
+            anyhow!("{what}: {module} adapts {target}, which the backbone does not have")
+        })?;
         let (out_f, in_f) = (base.shape[0], base.shape[1]);
         let (r, scale) = cfg.scaling(peft_module_name(module))?;
         if a.shape != [r, in_f] {
             bail!("{what}: tensor {key}: shape {:?}, expected [{r}, {in_f}] (r from adapter_config.json, in from {target})", a.shape);
         }
         if b.shape != [out_f, r] {
-            bail!("{what}: tensor {bkey}: shape {:?}, expected [{out_f}, {r}]", b.shape);
+            bail!(
+                "{what}: tensor {bkey}: shape {:?}, expected [{out_f}, {r}]",
+                b.shape
+            );
         }
         // W[o, i] += s · Σ_k B[o, k]·A[k, i]   (f64 accumulation)
         for o in 0..out_f {
@@ -149,13 +190,19 @@ pub fn merge(w: &mut StudentWeights, cfg: &LoraConfig, tensors: &BTreeMap<String
     if count == 0 {
         bail!("{what}: no LoRA A/B weights found");
     }
-    Ok(LoraSummary::new(count, cfg.r, cfg.lora_alpha, cfg.use_rslora))
+    Ok(LoraSummary::new(
+        count,
+        cfg.r,
+        cfg.lora_alpha,
+        cfg.use_rslora,
+    ))
 }
 
 /// Reads a PEFT adapter directory (`adapter_config.json` + `adapter_model.safetensors`) and merges it.
 pub fn merge_dir(w: &mut StudentWeights, dir: &Path) -> Result<LoraSummary> {
     let cfg_path = dir.join("adapter_config.json");
-    let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("reading {}", cfg_path.display()))?;
+    let text = std::fs::read_to_string(&cfg_path)
+        .with_context(|| format!("reading {}", cfg_path.display()))?;
     let cfg = LoraConfig::from_json(&text).with_context(|| cfg_path.display().to_string())?;
     let st = dir.join("adapter_model.safetensors");
     if !st.exists() {

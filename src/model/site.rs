@@ -20,13 +20,22 @@ impl Site {
     pub fn read(path: &Path, channels: usize) -> Result<Site> {
         let what = path.display().to_string();
         let f = TensorFile::read(path)?;
-        let w = f.tensors.get("residual.weight").ok_or_else(|| anyhow!("{what}: tensor residual.weight is missing"))?;
-        let b = f.tensors.get("residual.bias").ok_or_else(|| anyhow!("{what}: tensor residual.bias is missing"))?;
+        let w = f
+            .tensors
+            .get("residual.weight")
+            .ok_or_else(|| anyhow!("{what}: tensor residual.weight is missing"))?;
+        let b = f
+            .tensors
+            .get("residual.bias")
+            .ok_or_else(|| anyhow!("{what}: tensor residual.bias is missing"))?;
         if w.shape != [1, channels] {
             bail!("{what}: tensor residual.weight: shape {:?}, expected [1, {channels}] (the model's C′)", w.shape);
         }
         if b.shape != [1] {
-            bail!("{what}: tensor residual.bias: shape {:?}, expected [1]", b.shape);
+            bail!(
+                "{what}: tensor residual.bias: shape {:?}, expected [1]",
+                b.shape
+            );
         }
         for k in f.tensors.keys() {
             if k != "residual.weight" && k != "residual.bias" {
@@ -36,6 +45,10 @@ impl Site {
         if w.data.iter().chain(&b.data).any(|v| !v.is_finite()) {
             bail!("{what}: residual weights must be finite");
         }
-        Ok(Site { weight: w.data.clone(), bias: b.data[0], metadata: f.metadata })
+        Ok(Site {
+            weight: w.data.clone(),
+            bias: b.data[0],
+            metadata: f.metadata,
+        })
     }
 }

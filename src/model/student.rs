@@ -104,14 +104,22 @@ impl Student {
             embed: embed::Embed::new(&gpu)?,
             rope: rope::Rope::new(&gpu)?,
             attention: attention::Attention::new(&gpu, hd)?,
-            glu: if b.use_gated_mlp { Some(glu::Glu::new(&gpu, act)?) } else { None },
+            glu: if b.use_gated_mlp {
+                Some(glu::Glu::new(&gpu, act)?)
+            } else {
+                None
+            },
             pool: pool::Pool::new(&gpu)?,
             heads: heads::Heads::new(&gpu)?,
         };
         let up = |name: &str| gpu.upload(name, &weights.get(name).data);
-        let up_or_zeros = |name: &str, len: usize| gpu.upload(name, &weights.get_or_zeros(name, len));
+        let up_or_zeros =
+            |name: &str, len: usize| gpu.upload(name, &weights.get_or_zeros(name, len));
         let pair = |prefix: &str, len: usize| -> Result<(wgpu::Buffer, wgpu::Buffer)> {
-            Ok((up(&format!("{prefix}.weight"))?, up_or_zeros(&format!("{prefix}.bias"), len)?))
+            Ok((
+                up(&format!("{prefix}.weight"))?,
+                up_or_zeros(&format!("{prefix}.bias"), len)?,
+            ))
         };
         let mut layers = Vec::with_capacity(b.num_hidden_layers);
         for l in 0..b.num_hidden_layers {
@@ -127,7 +135,10 @@ impl Student {
                 &weights.get_or_zeros(&n("attention.v_proj.bias"), d),
             ]);
             let up_pair = if b.use_gated_mlp {
-                let w = concat(&[&weights.get(&n("mlp.gate_proj.weight")).data, &weights.get(&n("mlp.up_proj.weight")).data]);
+                let w = concat(&[
+                    &weights.get(&n("mlp.gate_proj.weight")).data,
+                    &weights.get(&n("mlp.up_proj.weight")).data,
+                ]);
                 let bb = concat(&[
                     &weights.get_or_zeros(&n("mlp.gate_proj.bias"), inter),
                     &weights.get_or_zeros(&n("mlp.up_proj.bias"), inter),
@@ -155,8 +166,14 @@ impl Student {
         let (cos, sin) = rope::tables(hp, wp, hd, b.rope_theta);
         let cp = c.heads.channels;
         let head_rows = (
-            concat(&[&weights.get("nonground.weight").data, &weights.get("preference.weight").data]),
-            [weights.get("nonground.bias").data[0], weights.get("preference.bias").data[0]],
+            concat(&[
+                &weights.get("nonground.weight").data,
+                &weights.get("preference.weight").data,
+            ]),
+            [
+                weights.get("nonground.bias").data[0],
+                weights.get("preference.bias").data[0],
+            ],
         );
         let w = WeightBuffers {
             prefix: gpu.upload("prefix", &prefix)?,
@@ -169,7 +186,15 @@ impl Student {
             cos: gpu.upload("rope.cos", &cos)?,
             sin: gpu.upload("rope.sin", &sin)?,
         };
-        let mut s = Student { gpu, config: c, fingerprint: weights.fingerprint(), kernels, w, head_rows, plans: HashMap::new() };
+        let mut s = Student {
+            gpu,
+            config: c,
+            fingerprint: weights.fingerprint(),
+            kernels,
+            w,
+            head_rows,
+            plans: HashMap::new(),
+        };
         s.set_site(None)?;
         Ok(s)
     }
@@ -191,15 +216,22 @@ impl Student {
         match site {
             Some(s) => {
                 if s.weight.len() != cp {
-                    bail!("site adapter has C′ = {}, the model has C′ = {cp}", s.weight.len());
+                    bail!(
+                        "site adapter has C′ = {}, the model has C′ = {cp}",
+                        s.weight.len()
+                    );
                 }
                 w.extend_from_slice(&s.weight);
                 b[2] = s.bias;
             }
             None => w.extend(std::iter::repeat_n(0.0, cp)),
         }
-        self.gpu.queue.write_buffer(&self.w.head_w, 0, bytemuck::cast_slice(&w));
-        self.gpu.queue.write_buffer(&self.w.head_b, 0, bytemuck::cast_slice(&b));
+        self.gpu
+            .queue
+            .write_buffer(&self.w.head_w, 0, bytemuck::cast_slice(&w));
+        self.gpu
+            .queue
+            .write_buffer(&self.w.head_b, 0, bytemuck::cast_slice(&b));
         Ok(())
     }
 
@@ -244,7 +276,11 @@ impl Student {
         let qkv = g.storage("qkv", (m * 3 * d) as u64 * f)?;
         let att = g.storage("att", (m * d) as u64 * f)?;
         let hidden = g.storage("mlp", (m * inter) as u64 * f)?;
-        let gated = if b.use_gated_mlp { Some(g.storage("gate_up", (m * 2 * inter) as u64 * f)?) } else { None };
+        let gated = if b.use_gated_mlp {
+            Some(g.storage("gate_up", (m * 2 * inter) as u64 * f)?)
+        } else {
+            None
+        };
         let pooled = g.storage("pooled", (cells * d) as u64 * f)?;
         let phi = g.storage("phi", (cells * cp) as u64 * f)?;
         let pi = g.storage("pi", cells as u64 * f)?;
@@ -265,24 +301,82 @@ impl Student {
             hidden: d,
         };
         ds.push(k.embed.record_patchify(g, &es, &image, &patches));
-        let into_seq = Scatter { rows_per_group: np, group_stride: n, group_offset: r1 };
-        ds.push(k.linear.record(g, Epilogue::Bias, &patches, &w.patch.0, &w.patch.1, &w.patch.1, &x, (batch * np, d, b.num_channels * p * p), into_seq));
+        let into_seq = Scatter {
+            rows_per_group: np,
+            group_stride: n,
+            group_offset: r1,
+        };
+        ds.push(k.linear.record(
+            g,
+            Epilogue::Bias,
+            &patches,
+            &w.patch.0,
+            &w.patch.1,
+            &w.patch.1,
+            &x,
+            (batch * np, d, b.num_channels * p * p),
+            into_seq,
+        ));
         ds.push(k.embed.record_prefix(g, &es, &w.prefix, &x));
 
-        let rs = rope::Shape { batch, tokens: n, prefix: r1, hp, wp, heads, head_dim: b.head_dim() };
+        let rs = rope::Shape {
+            batch,
+            tokens: n,
+            prefix: r1,
+            hp,
+            wp,
+            heads,
+            head_dim: b.head_dim(),
+        };
         let all = Scatter::contiguous(m);
         for l in &w.layers {
             // x += γ₁ ⊙ o_proj(attn(LN₁ x))
-            ds.push(k.layernorm.record(g, &x, &l.norm1.0, &l.norm1.1, &xn, m, d, eps));
-            ds.push(k.linear.record(g, Epilogue::Bias, &xn, &l.qkv.0, &l.qkv.1, &l.qkv.1, &qkv, (m, 3 * d, d), all));
+            ds.push(
+                k.layernorm
+                    .record(g, &x, &l.norm1.0, &l.norm1.1, &xn, m, d, eps),
+            );
+            ds.push(k.linear.record(
+                g,
+                Epilogue::Bias,
+                &xn,
+                &l.qkv.0,
+                &l.qkv.1,
+                &l.qkv.1,
+                &qkv,
+                (m, 3 * d, d),
+                all,
+            ));
             ds.push(k.rope.record(g, &rs, &w.cos, &w.sin, &qkv));
             ds.push(k.attention.record(g, &qkv, &att, batch, n, heads));
-            ds.push(k.linear.record(g, Epilogue::Residual, &att, &l.o.0, &l.o.1, &l.ls1, &x, (m, d, d), all));
+            ds.push(k.linear.record(
+                g,
+                Epilogue::Residual,
+                &att,
+                &l.o.0,
+                &l.o.1,
+                &l.ls1,
+                &x,
+                (m, d, d),
+                all,
+            ));
             // x += γ₂ ⊙ down(act(up(LN₂ x)))   (or down(act(gate)·up) when gated)
-            ds.push(k.layernorm.record(g, &x, &l.norm2.0, &l.norm2.1, &xn, m, d, eps));
+            ds.push(
+                k.layernorm
+                    .record(g, &x, &l.norm2.0, &l.norm2.1, &xn, m, d, eps),
+            );
             match (&k.glu, &gated) {
                 (Some(glu), Some(gu)) => {
-                    ds.push(k.linear.record(g, Epilogue::Bias, &xn, &l.up.0, &l.up.1, &l.up.1, gu, (m, 2 * inter, d), all));
+                    ds.push(k.linear.record(
+                        g,
+                        Epilogue::Bias,
+                        &xn,
+                        &l.up.0,
+                        &l.up.1,
+                        &l.up.1,
+                        gu,
+                        (m, 2 * inter, d),
+                        all,
+                    ));
                     ds.push(glu.record(g, gu, &hidden, m, inter));
                 }
                 _ => {
@@ -290,29 +384,85 @@ impl Student {
                         glu::Act::Gelu => Epilogue::Gelu,
                         glu::Act::Silu => Epilogue::Silu,
                     };
-                    ds.push(k.linear.record(g, epi, &xn, &l.up.0, &l.up.1, &l.up.1, &hidden, (m, inter, d), all));
+                    ds.push(k.linear.record(
+                        g,
+                        epi,
+                        &xn,
+                        &l.up.0,
+                        &l.up.1,
+                        &l.up.1,
+                        &hidden,
+                        (m, inter, d),
+                        all,
+                    ));
                 }
             }
-            ds.push(k.linear.record(g, Epilogue::Residual, &hidden, &l.down.0, &l.down.1, &l.ls2, &x, (m, d, inter), all));
+            ds.push(k.linear.record(
+                g,
+                Epilogue::Residual,
+                &hidden,
+                &l.down.0,
+                &l.down.1,
+                &l.ls2,
+                &x,
+                (m, d, inter),
+                all,
+            ));
         }
         // final LayerNorm, patch tokens pooled to the grid, φ = GELU(proj), heads
-        ds.push(k.layernorm.record(g, &x, &w.norm.0, &w.norm.1, &xn, m, d, eps));
-        let ps = pool::Shape { batch, tokens: n, prefix: r1, hp, wp, gh: c.heads.grid_h, gw: c.heads.grid_w, d };
+        ds.push(
+            k.layernorm
+                .record(g, &x, &w.norm.0, &w.norm.1, &xn, m, d, eps),
+        );
+        let ps = pool::Shape {
+            batch,
+            tokens: n,
+            prefix: r1,
+            hp,
+            wp,
+            gh: c.heads.grid_h,
+            gw: c.heads.grid_w,
+            d,
+        };
         ds.push(k.pool.record(g, &ps, &xn, &pooled));
-        ds.push(k.linear.record(g, Epilogue::Gelu, &pooled, &w.proj.0, &w.proj.1, &w.proj.1, &phi, (cells, cp, d), Scatter::contiguous(cells)));
-        ds.push(k.heads.record(g, &phi, &w.head_w, &w.head_b, &pi, &dd, cells, cp));
+        ds.push(k.linear.record(
+            g,
+            Epilogue::Gelu,
+            &pooled,
+            &w.proj.0,
+            &w.proj.1,
+            &w.proj.1,
+            &phi,
+            (cells, cp, d),
+            Scatter::contiguous(cells),
+        ));
+        ds.push(
+            k.heads
+                .record(g, &phi, &w.head_w, &w.head_b, &pi, &dd, cells, cp),
+        );
 
         let mut keep = vec![patches, x, xn, qkv, att, hidden, pooled];
         keep.extend(gated);
-        Ok(Plan { image, pi, d: dd, phi, readback, dispatches: ds, _keep: keep })
+        Ok(Plan {
+            image,
+            pi,
+            d: dd,
+            phi,
+            readback,
+            dispatches: ds,
+            _keep: keep,
+        })
     }
 
     /// Runs a batch. `images` holds `batch` normalized CHW images at the model's input size
     /// ([`Student::input_len`] floats each). One submit; blocks until the maps are read back.
     pub fn run(&mut self, images: &[f32], want_features: bool) -> Result<Vec<Maps>> {
         let per = self.input_len();
-        if images.is_empty() || images.len() % per != 0 {
-            bail!("input holds {} floats, not a whole number of {per}-float images", images.len());
+        if images.is_empty() || !images.len().is_multiple_of(per) {
+            bail!(
+                "input holds {} floats, not a whole number of {per}-float images",
+                images.len()
+            );
         }
         let batch = images.len() / per;
         if batch > self.max_batch() {
@@ -331,7 +481,8 @@ impl Student {
         let cells = self.config.cells();
         let cp = self.config.heads.channels;
         let total = batch * cells;
-        g.queue.write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
+        g.queue
+            .write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
         let mut enc = g.device.create_command_encoder(&Default::default());
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
@@ -341,9 +492,21 @@ impl Student {
         }
         let fb = 4u64;
         enc.copy_buffer_to_buffer(&plan.pi, 0, &plan.readback, 0, Some(total as u64 * fb));
-        enc.copy_buffer_to_buffer(&plan.d, 0, &plan.readback, total as u64 * fb, Some(total as u64 * fb));
+        enc.copy_buffer_to_buffer(
+            &plan.d,
+            0,
+            &plan.readback,
+            total as u64 * fb,
+            Some(total as u64 * fb),
+        );
         let len = if want_features {
-            enc.copy_buffer_to_buffer(&plan.phi, 0, &plan.readback, 2 * total as u64 * fb, Some((total * cp) as u64 * fb));
+            enc.copy_buffer_to_buffer(
+                &plan.phi,
+                0,
+                &plan.readback,
+                2 * total as u64 * fb,
+                Some((total * cp) as u64 * fb),
+            );
             total * (2 + cp)
         } else {
             2 * total
@@ -357,7 +520,9 @@ impl Student {
                 grid_w: gw,
                 nonground: data[i * cells..(i + 1) * cells].to_vec(),
                 preference: data[total + i * cells..total + (i + 1) * cells].to_vec(),
-                features: want_features.then(|| data[2 * total + i * cells * cp..2 * total + (i + 1) * cells * cp].to_vec()),
+                features: want_features.then(|| {
+                    data[2 * total + i * cells * cp..2 * total + (i + 1) * cells * cp].to_vec()
+                }),
             })
             .collect())
     }

@@ -12,7 +12,11 @@ use std::collections::BTreeMap;
 /// (scale, offset) of the uniform draw for a tensor, by kind (twin of the generator's `seeded_scale`).
 pub fn seeded_scale(name: &str, shape: &[usize]) -> (f32, f32) {
     let parts: Vec<&str> = name.split('.').collect();
-    let parent = if parts.len() >= 2 { parts[parts.len() - 2] } else { "" };
+    let parent = if parts.len() >= 2 {
+        parts[parts.len() - 2]
+    } else {
+        ""
+    };
     if name.ends_with("layer_scale1.lambda1") || name.ends_with("layer_scale2.lambda1") {
         (0.05, 0.1)
     } else if parent.contains("norm") && name.ends_with(".weight") {
@@ -49,7 +53,13 @@ pub fn vitb16_512_config(channels: usize) -> ModelConfig {
             use_gated_mlp: false,
             hidden_act: "gelu".into(),
         },
-        heads: HeadsConfig { grid_h: 15, grid_w: 28, image_h: 512, image_w: 512, channels },
+        heads: HeadsConfig {
+            grid_h: 15,
+            grid_w: 28,
+            image_h: 512,
+            image_w: 512,
+            channels,
+        },
         lora: None,
     }
 }
@@ -64,22 +74,45 @@ pub fn seeded_weights(config: &ModelConfig, lora: Option<(usize, f64)>) -> Resul
         }
         let (scale, offset) = seeded_scale(&name, &shape);
         let len = shape.iter().product();
-        tensors.insert(name.clone(), Tensor::new(shape, seed::tensor(&name, len, scale, offset)));
+        tensors.insert(
+            name.clone(),
+            Tensor::new(shape, seed::tensor(&name, len, scale, offset)),
+        );
     }
-    let mut w = StudentWeights { config: config.clone(), tensors };
+    let mut w = StudentWeights {
+        config: config.clone(),
+        tensors,
+    };
     if let Some((r, alpha)) = lora {
         let d = config.backbone.hidden_size;
         let mut ab = BTreeMap::new();
         for l in 0..config.backbone.num_hidden_layers {
             for p in ["q", "k", "v", "o"] {
                 let module = format!("layer.{l}.attention.{p}_proj");
-                let a = seed::tensor(&format!("{module}.lora_A"), r * d, (3.0 / d as f32).sqrt(), 0.0);
+                let a = seed::tensor(
+                    &format!("{module}.lora_A"),
+                    r * d,
+                    (3.0 / d as f32).sqrt(),
+                    0.0,
+                );
                 let b = seed::tensor(&format!("{module}.lora_B"), d * r, 0.05, 0.0);
-                ab.insert(format!("base_model.model.model.{module}.lora_A.weight"), Tensor::new(vec![r, d], a));
-                ab.insert(format!("base_model.model.model.{module}.lora_B.weight"), Tensor::new(vec![d, r], b));
+                ab.insert(
+                    format!("base_model.model.model.{module}.lora_A.weight"),
+                    Tensor::new(vec![r, d], a),
+                );
+                ab.insert(
+                    format!("base_model.model.model.{module}.lora_B.weight"),
+                    Tensor::new(vec![d, r], b),
+                );
             }
         }
-        let cfg = LoraConfig { r, lora_alpha: alpha, use_rslora: false, rank_pattern: vec![], alpha_pattern: vec![] };
+        let cfg = LoraConfig {
+            r,
+            lora_alpha: alpha,
+            use_rslora: false,
+            rank_pattern: vec![],
+            alpha_pattern: vec![],
+        };
         w.config.lora = Some(merge(&mut w, &cfg, &ab, "seeded LoRA")?);
     }
     w.validate()?;
@@ -88,5 +121,7 @@ pub fn seeded_weights(config: &ModelConfig, lora: Option<(usize, f64)>) -> Resul
 
 /// The seeded 8-bit RGB test image (HWC) of `h`×`w`.
 pub fn seeded_image(h: usize, w: usize) -> Vec<u8> {
-    (0..(h * w * 3) as u64).map(|i| (seed::unit("image", i) * 256.0) as u8).collect()
+    (0..(h * w * 3) as u64)
+        .map(|i| (seed::unit("image", i) * 256.0) as u8)
+        .collect()
 }

@@ -33,9 +33,18 @@ pub struct TensorFile {
 
 fn to_f32(name: &str, dtype: Dtype, bytes: &[u8]) -> Result<Vec<f32>> {
     Ok(match dtype {
-        Dtype::F32 => bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-        Dtype::F16 => bytes.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
-        Dtype::BF16 => bytes.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32()).collect(),
+        Dtype::F32 => bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::F16 => bytes
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        Dtype::BF16 => bytes
+            .chunks_exact(2)
+            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
         other => bail!("tensor {name}: dtype {other:?} is not supported (f32, f16, bf16)"),
     })
 }
@@ -43,22 +52,28 @@ fn to_f32(name: &str, dtype: Dtype, bytes: &[u8]) -> Result<Vec<f32>> {
 impl TensorFile {
     /// Parses a safetensors file held in memory.
     pub fn parse(bytes: &[u8], what: &str) -> Result<TensorFile> {
-        let st = SafeTensors::deserialize(bytes).map_err(|e| anyhow!("{what}: not a valid safetensors file: {e}"))?;
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| anyhow!("{what}: not a valid safetensors file: {e}"))?;
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| anyhow!("{what}: {e}"))?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.iter() {
             let data = to_f32(name, view.dtype(), view.data()).with_context(|| what.to_string())?;
             tensors.insert(name.to_string(), Tensor::new(view.shape().to_vec(), data));
         }
-        Ok(TensorFile { tensors, metadata: meta.metadata().clone().unwrap_or_default() })
+        Ok(TensorFile {
+            tensors,
+            metadata: meta.metadata().clone().unwrap_or_default(),
+        })
     }
 
     /// Reads (memory-maps) and parses a safetensors file.
     pub fn read(path: &Path) -> Result<TensorFile> {
-        let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+        let file =
+            std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
         // SAFETY: the map is read-only and dropped before this function returns; a concurrent
         // truncation of the file is the only hazard, as with any mmap reader.
-        let map = unsafe { memmap2::Mmap::map(&file) }.with_context(|| format!("reading {}", path.display()))?;
+        let map = unsafe { memmap2::Mmap::map(&file) }
+            .with_context(|| format!("reading {}", path.display()))?;
         TensorFile::parse(&map, &path.display().to_string())
     }
 }
@@ -73,12 +88,22 @@ pub struct StudentWeights {
 /// The shape every canonical tensor must have, and whether it must be present.
 pub fn expected_tensors(c: &ModelConfig) -> Vec<(String, Vec<usize>, bool)> {
     let b = &c.backbone;
-    let (d, i, r, p, ch) = (b.hidden_size, b.intermediate_size, b.num_register_tokens, b.patch_size, b.num_channels);
+    let (d, i, r, p, ch) = (
+        b.hidden_size,
+        b.intermediate_size,
+        b.num_register_tokens,
+        b.patch_size,
+        b.num_channels,
+    );
     let cp = c.heads.channels;
     let mut v: Vec<(String, Vec<usize>, bool)> = vec![
         ("embeddings.cls_token".into(), vec![1, 1, d], true),
         ("embeddings.register_tokens".into(), vec![1, r, d], r > 0),
-        ("embeddings.patch_embeddings.weight".into(), vec![d, ch, p, p], true),
+        (
+            "embeddings.patch_embeddings.weight".into(),
+            vec![d, ch, p, p],
+            true,
+        ),
         ("embeddings.patch_embeddings.bias".into(), vec![d], true),
         ("norm.weight".into(), vec![d], true),
         ("norm.bias".into(), vec![d], true),
@@ -95,15 +120,27 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<(String, Vec<usize>, bool)> {
             v.push((n(&format!("{s}.weight")), vec![d], true));
             v.push((n(&format!("{s}.bias")), vec![d], true));
         }
-        for (proj, has_bias) in [("q", b.query_bias), ("k", b.key_bias), ("v", b.value_bias), ("o", b.proj_bias)] {
-            v.push((n(&format!("attention.{proj}_proj.weight")), vec![d, d], true));
+        for (proj, has_bias) in [
+            ("q", b.query_bias),
+            ("k", b.key_bias),
+            ("v", b.value_bias),
+            ("o", b.proj_bias),
+        ] {
+            v.push((
+                n(&format!("attention.{proj}_proj.weight")),
+                vec![d, d],
+                true,
+            ));
             if has_bias {
                 v.push((n(&format!("attention.{proj}_proj.bias")), vec![d], true));
             }
         }
         v.push((n("layer_scale1.lambda1"), vec![d], true));
         v.push((n("layer_scale2.lambda1"), vec![d], true));
-        let mut mlp = vec![("up_proj", vec![i, d], vec![i]), ("down_proj", vec![d, i], vec![d])];
+        let mut mlp = vec![
+            ("up_proj", vec![i, d], vec![i]),
+            ("down_proj", vec![d, i], vec![d]),
+        ];
         if b.use_gated_mlp {
             mlp.push(("gate_proj", vec![i, d], vec![i]));
         }
@@ -130,7 +167,10 @@ impl StudentWeights {
                 }
                 Some(t) => {
                     if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
-                        bail!("tensor {name}: element {i} is {} (weights must be finite)", t.data[i]);
+                        bail!(
+                            "tensor {name}: element {i} is {} (weights must be finite)",
+                            t.data[i]
+                        );
                     }
                 }
                 None if *required => bail!("tensor {name} (shape {shape:?}) is missing"),
@@ -146,25 +186,41 @@ impl StudentWeights {
     }
 
     pub fn get(&self, name: &str) -> &Tensor {
-        self.tensors.get(name).unwrap_or_else(|| panic!("validated weights lack {name}"))
+        self.tensors
+            .get(name)
+            .unwrap_or_else(|| panic!("validated weights lack {name}"))
     }
 
     /// A tensor's data, or zeros of `len` when absent (biases the config declares off).
     pub fn get_or_zeros(&self, name: &str, len: usize) -> Vec<f32> {
-        self.tensors.get(name).map(|t| t.data.clone()).unwrap_or_else(|| vec![0.0; len])
+        self.tensors
+            .get(name)
+            .map(|t| t.data.clone())
+            .unwrap_or_else(|| vec![0.0; len])
     }
 
     /// Assembles a student from a transformers backbone directory (`config.json` and
     /// `*.safetensors`), an optional PEFT LoRA directory (merged here), and a heads file.
-    pub fn from_parts(backbone_dir: &Path, lora_dir: Option<&Path>, heads_file: &Path) -> Result<StudentWeights> {
+    pub fn from_parts(
+        backbone_dir: &Path,
+        lora_dir: Option<&Path>,
+        heads_file: &Path,
+    ) -> Result<StudentWeights> {
         let cfg_path = backbone_dir.join("config.json");
-        let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("reading {}", cfg_path.display()))?;
-        let backbone = BackboneConfig::from_hf_json(&text).with_context(|| cfg_path.display().to_string())?;
+        let text = std::fs::read_to_string(&cfg_path)
+            .with_context(|| format!("reading {}", cfg_path.display()))?;
+        let backbone =
+            BackboneConfig::from_hf_json(&text).with_context(|| cfg_path.display().to_string())?;
         let mut tensors = read_backbone_tensors(backbone_dir)?;
         let (heads_cfg, heads_tensors) = read_heads(heads_file, &backbone)?;
         tensors.extend(heads_tensors);
         let mut w = StudentWeights {
-            config: ModelConfig { format: FORMAT.into(), backbone, heads: heads_cfg, lora: None },
+            config: ModelConfig {
+                format: FORMAT.into(),
+                backbone,
+                heads: heads_cfg,
+                lora: None,
+            },
             tensors,
         };
         // Drop the unused mask token (training only) so packed files stay minimal.
@@ -193,11 +249,18 @@ impl StudentWeights {
         let json = f.metadata.get("travpro").ok_or_else(|| {
             anyhow!("{what}: no `travpro` metadata; this is not a packed travpro model (make one with `travpro convert`)")
         })?;
-        let config: ModelConfig = serde_json::from_str(json).with_context(|| format!("{what}: bad `travpro` metadata"))?;
+        let config: ModelConfig = serde_json::from_str(json)
+            .with_context(|| format!("{what}: bad `travpro` metadata"))?;
         if config.format != FORMAT {
-            bail!("{what}: model format {:?}, this travpro reads {FORMAT:?}", config.format);
+            bail!(
+                "{what}: model format {:?}, this travpro reads {FORMAT:?}",
+                config.format
+            );
         }
-        let w = StudentWeights { config, tensors: f.tensors };
+        let w = StudentWeights {
+            config,
+            tensors: f.tensors,
+        };
         w.validate().with_context(|| what.to_string())?;
         Ok(w)
     }
@@ -212,7 +275,11 @@ impl StudentWeights {
             .iter()
             .map(|(n, t)| {
                 let b = match dtype {
-                    Dtype::F16 => t.data.iter().flat_map(|v| half::f16::from_f32(*v).to_le_bytes()).collect(),
+                    Dtype::F16 => t
+                        .data
+                        .iter()
+                        .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
+                        .collect(),
                     _ => t.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
                 };
                 (n.clone(), b, t.shape.clone())
@@ -220,7 +287,12 @@ impl StudentWeights {
             .collect();
         let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bytes
             .iter()
-            .map(|(n, b, s)| Ok((n.clone(), safetensors::tensor::TensorView::new(dtype, s.clone(), b)?)))
+            .map(|(n, b, s)| {
+                Ok((
+                    n.clone(),
+                    safetensors::tensor::TensorView::new(dtype, s.clone(), b)?,
+                ))
+            })
             .collect::<Result<_, safetensors::SafeTensorError>>()?;
         let out = safetensors::serialize(views, Some(meta))?;
         crate::util::write_atomic(path, &out)
@@ -235,7 +307,9 @@ impl StudentWeights {
                 h = h.wrapping_mul(0x0000_0100_0000_01b3);
             }
         };
-        eat(serde_json::to_string(&self.config.backbone).unwrap_or_default().as_bytes());
+        eat(serde_json::to_string(&self.config.backbone)
+            .unwrap_or_default()
+            .as_bytes());
         for (n, t) in &self.tensors {
             eat(n.as_bytes());
             for v in &t.data {
@@ -249,11 +323,16 @@ impl StudentWeights {
 /// Finds the wrapper prefix of a backbone checkpoint (`""`, `"model."`, `"backbone."`, …) from its
 /// CLS token and returns the tensors renamed to canonical names. transformers 5 nests the layers
 /// as `model.layer.N`; older versions as `encoder.layer.N` or `layer.N`: all map to `layer.N`.
-pub fn canonical_backbone_names(raw: BTreeMap<String, Tensor>, what: &str) -> Result<BTreeMap<String, Tensor>> {
+pub fn canonical_backbone_names(
+    raw: BTreeMap<String, Tensor>,
+    what: &str,
+) -> Result<BTreeMap<String, Tensor>> {
     let cls = raw
         .keys()
         .find(|k| k.ends_with("embeddings.cls_token"))
-        .ok_or_else(|| anyhow!("{what}: no tensor named …embeddings.cls_token; is this a DINOv3 checkpoint?"))?
+        .ok_or_else(|| {
+            anyhow!("{what}: no tensor named …embeddings.cls_token; is this a DINOv3 checkpoint?")
+        })?
         .clone();
     let prefix = cls.trim_end_matches("embeddings.cls_token").to_string();
     let mut out = BTreeMap::new();
@@ -261,7 +340,11 @@ pub fn canonical_backbone_names(raw: BTreeMap<String, Tensor>, what: &str) -> Re
         let Some(rest) = k.strip_prefix(&prefix) else {
             bail!("{what}: tensor {k} does not start with the checkpoint prefix {prefix:?}");
         };
-        let name = if let Some(pos) = find_layer(rest) { rest[pos..].to_string() } else { rest.to_string() };
+        let name = if let Some(pos) = find_layer(rest) {
+            rest[pos..].to_string()
+        } else {
+            rest.to_string()
+        };
         if out.insert(name.clone(), t).is_some() {
             bail!("{what}: two tensors map to {name}");
         }
@@ -276,7 +359,10 @@ pub(crate) fn find_layer(name: &str) -> Option<usize> {
         let pos = start + i;
         let after = &name[pos + 6..];
         let digits = after.bytes().take_while(|b| b.is_ascii_digit()).count();
-        if (pos == 0 || name.as_bytes()[pos - 1] == b'.') && digits > 0 && after.as_bytes().get(digits) == Some(&b'.') {
+        if (pos == 0 || name.as_bytes()[pos - 1] == b'.')
+            && digits > 0
+            && after.as_bytes().get(digits) == Some(&b'.')
+        {
             return Some(pos);
         }
         start = pos + 6;
@@ -292,7 +378,10 @@ fn read_backbone_tensors(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
         .collect();
     files.sort();
     if files.is_empty() {
-        bail!("{}: no .safetensors weights in the backbone directory", dir.display());
+        bail!(
+            "{}: no .safetensors weights in the backbone directory",
+            dir.display()
+        );
     }
     let mut raw = BTreeMap::new();
     for f in &files {
@@ -306,17 +395,31 @@ fn read_backbone_tensors(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
 }
 
 fn meta_usize(meta: &HashMap<String, String>, key: &str, what: &str) -> Result<usize> {
-    let v = meta.get(key).ok_or_else(|| anyhow!("{what}: metadata {key} is missing"))?;
-    v.trim().parse().map_err(|_| anyhow!("{what}: metadata {key} = {v:?} is not a positive integer"))
+    let v = meta
+        .get(key)
+        .ok_or_else(|| anyhow!("{what}: metadata {key} is missing"))?;
+    v.trim()
+        .parse()
+        .map_err(|_| anyhow!("{what}: metadata {key} = {v:?} is not a positive integer"))
 }
 
 /// Reads `heads.safetensors`: tensors and the grid/image metadata.
-pub fn read_heads(path: &Path, backbone: &BackboneConfig) -> Result<(HeadsConfig, BTreeMap<String, Tensor>)> {
+pub fn read_heads(
+    path: &Path,
+    backbone: &BackboneConfig,
+) -> Result<(HeadsConfig, BTreeMap<String, Tensor>)> {
     let what = path.display().to_string();
     let f = TensorFile::read(path)?;
-    let proj = f.tensors.get("proj.weight").ok_or_else(|| anyhow!("{what}: tensor proj.weight is missing"))?;
+    let proj = f
+        .tensors
+        .get("proj.weight")
+        .ok_or_else(|| anyhow!("{what}: tensor proj.weight is missing"))?;
     if proj.shape.len() != 2 || proj.shape[1] != backbone.hidden_size {
-        bail!("{what}: tensor proj.weight: shape {:?}, expected [C′, {}]", proj.shape, backbone.hidden_size);
+        bail!(
+            "{what}: tensor proj.weight: shape {:?}, expected [C′, {}]",
+            proj.shape,
+            backbone.hidden_size
+        );
     }
     let cfg = HeadsConfig {
         grid_h: meta_usize(&f.metadata, "grid_h", &what)?,
@@ -325,10 +428,20 @@ pub fn read_heads(path: &Path, backbone: &BackboneConfig) -> Result<(HeadsConfig
         image_w: meta_usize(&f.metadata, "image_w", &what)?,
         channels: proj.shape[0],
     };
-    let known = ["proj.weight", "proj.bias", "nonground.weight", "nonground.bias", "preference.weight", "preference.bias"];
+    let known = [
+        "proj.weight",
+        "proj.bias",
+        "nonground.weight",
+        "nonground.bias",
+        "preference.weight",
+        "preference.bias",
+    ];
     for k in f.tensors.keys() {
         if !known.contains(&k.as_str()) {
-            bail!("{what}: unexpected tensor {k} (a heads file holds {})", known.join(", "));
+            bail!(
+                "{what}: unexpected tensor {k} (a heads file holds {})",
+                known.join(", ")
+            );
         }
     }
     Ok((cfg, f.tensors))
@@ -336,6 +449,11 @@ pub fn read_heads(path: &Path, backbone: &BackboneConfig) -> Result<(HeadsConfig
 
 impl LoraSummary {
     pub(crate) fn new(modules: usize, r: usize, lora_alpha: f64, use_rslora: bool) -> LoraSummary {
-        LoraSummary { modules, r, lora_alpha, use_rslora }
+        LoraSummary {
+            modules,
+            r,
+            lora_alpha,
+            use_rslora,
+        }
     }
 }

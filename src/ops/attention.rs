@@ -36,14 +36,31 @@ impl Attention {
         while tk > 1 && 2 * tk * head_dim * 4 > budget {
             tk /= 2;
         }
-        let src = SRC.replace("{{HD}}", &head_dim.to_string()).replace("{{TK}}", &tk.to_string());
+        let src = SRC
+            .replace("{{HD}}", &head_dim.to_string())
+            .replace("{{TK}}", &tk.to_string());
         let access = [Access::Read, Access::ReadWrite];
-        let kernel = Kernel::new(gpu, &format!("attention_hd{head_dim}"), &src, "main", &[], &access)?;
+        let kernel = Kernel::new(
+            gpu,
+            &format!("attention_hd{head_dim}"),
+            &src,
+            "main",
+            &[],
+            &access,
+        )?;
         Ok(Attention { kernel, head_dim })
     }
 
     /// `qkv` [B·N, 3·D] → `out` [B·N, D].
-    pub fn record(&self, gpu: &Gpu, qkv: &wgpu::Buffer, out: &wgpu::Buffer, batch: usize, tokens: usize, heads: usize) -> Dispatch {
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        qkv: &wgpu::Buffer,
+        out: &wgpu::Buffer,
+        batch: usize,
+        tokens: usize,
+        heads: usize,
+    ) -> Dispatch {
         let params = Params {
             b: batch as u32,
             n: tokens as u32,
@@ -52,7 +69,11 @@ impl Attention {
             scale: (self.head_dim as f32).powf(-0.5),
             _pad: [0; 3],
         };
-        let grid = [tokens.div_ceil(QUERIES_PER_GROUP) as u32, heads as u32, batch as u32];
+        let grid = [
+            tokens.div_ceil(QUERIES_PER_GROUP) as u32,
+            heads as u32,
+            batch as u32,
+        ];
         self.kernel.dispatch(gpu, &params, &[qkv, out], grid)
     }
 }
@@ -70,7 +91,12 @@ pub fn cpu(qkv: &[f32], batch: usize, tokens: usize, heads: usize, head_dim: usi
                 let mut mx = f64::MIN;
                 for (j, sj) in s.iter_mut().enumerate() {
                     let k = &qkv[(b * tokens + j) * 3 * d + d + h * head_dim..][..head_dim];
-                    *sj = q.iter().zip(k).map(|(&a, &c)| a as f64 * c as f64).sum::<f64>() * scale;
+                    *sj = q
+                        .iter()
+                        .zip(k)
+                        .map(|(&a, &c)| a as f64 * c as f64)
+                        .sum::<f64>()
+                        * scale;
                     mx = mx.max(*sj);
                 }
                 let mut l = 0f64;

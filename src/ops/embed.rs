@@ -78,15 +78,29 @@ impl Embed {
     }
 
     /// `image` [B, C, H, W] → `patches` [B·Hp·Wp, C·P·P].
-    pub fn record_patchify(&self, gpu: &Gpu, s: &Shape, image: &wgpu::Buffer, patches: &wgpu::Buffer) -> Dispatch {
+    pub fn record_patchify(
+        &self,
+        gpu: &Gpu,
+        s: &Shape,
+        image: &wgpu::Buffer,
+        patches: &wgpu::Buffer,
+    ) -> Dispatch {
         let n = s.batch * s.hp() * s.wp() * s.channels * s.patch * s.patch;
-        self.patchify.dispatch(gpu, &s.params(), &[image, patches], grid_1d(n, 256))
+        self.patchify
+            .dispatch(gpu, &s.params(), &[image, patches], grid_1d(n, 256))
     }
 
     /// `prefix_tokens` [1 + R, D] → the first 1 + R rows of every sequence in `x` [B, N, D].
-    pub fn record_prefix(&self, gpu: &Gpu, s: &Shape, prefix_tokens: &wgpu::Buffer, x: &wgpu::Buffer) -> Dispatch {
+    pub fn record_prefix(
+        &self,
+        gpu: &Gpu,
+        s: &Shape,
+        prefix_tokens: &wgpu::Buffer,
+        x: &wgpu::Buffer,
+    ) -> Dispatch {
         let n = s.batch * s.prefix * s.hidden;
-        self.prefix.dispatch(gpu, &s.params(), &[prefix_tokens, x], grid_1d(n, 256))
+        self.prefix
+            .dispatch(gpu, &s.params(), &[prefix_tokens, x], grid_1d(n, 256))
     }
 }
 
@@ -102,7 +116,8 @@ pub fn cpu_patchify(s: &Shape, image: &[f32]) -> Vec<f32> {
                 for ch in 0..c {
                     for ky in 0..p {
                         for kx in 0..p {
-                            let src = ((b * c + ch) * s.height + pr * p + ky) * s.width + pc * p + kx;
+                            let src =
+                                ((b * c + ch) * s.height + pr * p + ky) * s.width + pc * p + kx;
                             out[row * cols + (ch * p + ky) * p + kx] = image[src];
                         }
                     }

@@ -33,13 +33,27 @@ impl Glu {
             Act::Silu => 1.0,
         };
         let access = [Access::Read, Access::ReadWrite];
-        Ok(Glu { kernel: Kernel::new(gpu, "glu", SRC, "main", &[("ACT", code)], &access)? })
+        Ok(Glu {
+            kernel: Kernel::new(gpu, "glu", SRC, "main", &[("ACT", code)], &access)?,
+        })
     }
 
     /// `g` [rows, 2·I] (gate | up) → `y` [rows, I].
-    pub fn record(&self, gpu: &Gpu, g: &wgpu::Buffer, y: &wgpu::Buffer, rows: usize, inter: usize) -> Dispatch {
-        let params = Params { rows: rows as u32, i: inter as u32, _pad: [0; 2] };
-        self.kernel.dispatch(gpu, &params, &[g, y], grid_1d(rows * inter, 256))
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        g: &wgpu::Buffer,
+        y: &wgpu::Buffer,
+        rows: usize,
+        inter: usize,
+    ) -> Dispatch {
+        let params = Params {
+            rows: rows as u32,
+            i: inter as u32,
+            _pad: [0; 2],
+        };
+        self.kernel
+            .dispatch(gpu, &params, &[g, y], grid_1d(rows * inter, 256))
     }
 }
 

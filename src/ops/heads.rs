@@ -21,8 +21,16 @@ pub struct Heads {
 
 impl Heads {
     pub fn new(gpu: &Gpu) -> Result<Heads> {
-        let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite, Access::ReadWrite];
-        Ok(Heads { kernel: Kernel::new(gpu, "heads", SRC, "main", &[], &access)? })
+        let access = [
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+            Access::ReadWrite,
+        ];
+        Ok(Heads {
+            kernel: Kernel::new(gpu, "heads", SRC, "main", &[], &access)?,
+        })
     }
 
     /// `phi` [cells, C′], `w` [3, C′] (nonground, preference, residual), `b` [4] → `pi`, `d` [cells].
@@ -38,8 +46,13 @@ impl Heads {
         cells: usize,
         c: usize,
     ) -> Dispatch {
-        let params = Params { cells: cells as u32, c: c as u32, _pad: [0; 2] };
-        self.kernel.dispatch(gpu, &params, &[phi, w, b, pi, d], grid_1d(cells, 64))
+        let params = Params {
+            cells: cells as u32,
+            c: c as u32,
+            _pad: [0; 2],
+        };
+        self.kernel
+            .dispatch(gpu, &params, &[phi, w, b, pi, d], grid_1d(cells, 64))
     }
 }
 
@@ -49,7 +62,12 @@ pub fn cpu(phi: &[f32], w: &[f32], b: &[f32], cells: usize, c: usize) -> (Vec<f3
     let mut d = vec![0f32; cells];
     for i in 0..cells {
         let f = &phi[i * c..(i + 1) * c];
-        let dot = |row: usize| f.iter().zip(&w[row * c..(row + 1) * c]).map(|(&a, &x)| a as f64 * x as f64).sum::<f64>();
+        let dot = |row: usize| {
+            f.iter()
+                .zip(&w[row * c..(row + 1) * c])
+                .map(|(&a, &x)| a as f64 * x as f64)
+                .sum::<f64>()
+        };
         let n = dot(0) + b[0] as f64;
         pi[i] = (1.0 / (1.0 + (-n).exp())) as f32;
         d[i] = ((dot(1) + b[1] as f64) + (dot(2) + b[2] as f64)) as f32;

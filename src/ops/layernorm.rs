@@ -22,7 +22,9 @@ pub struct LayerNorm {
 impl LayerNorm {
     pub fn new(gpu: &Gpu) -> Result<LayerNorm> {
         let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite];
-        Ok(LayerNorm { kernel: Kernel::new(gpu, "layernorm", SRC, "main", &[], &access)? })
+        Ok(LayerNorm {
+            kernel: Kernel::new(gpu, "layernorm", SRC, "main", &[], &access)?,
+        })
     }
 
     /// Records `y = layernorm(x)` for `rows` rows of width `d`.
@@ -38,8 +40,14 @@ impl LayerNorm {
         d: usize,
         eps: f32,
     ) -> Dispatch {
-        let params = Params { rows: rows as u32, d: d as u32, eps, _pad: 0 };
-        self.kernel.dispatch(gpu, &params, &[x, weight, bias, y], grid_rows(rows))
+        let params = Params {
+            rows: rows as u32,
+            d: d as u32,
+            eps,
+            _pad: 0,
+        };
+        self.kernel
+            .dispatch(gpu, &params, &[x, weight, bias, y], grid_rows(rows))
     }
 }
 
@@ -52,7 +60,8 @@ pub fn cpu(x: &[f32], weight: &[f32], bias: &[f32], rows: usize, d: usize, eps: 
         let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / d as f64;
         let inv = 1.0 / (var + eps as f64).sqrt();
         for i in 0..d {
-            y[r * d + i] = ((row[i] as f64 - mean) * inv * weight[i] as f64 + bias[i] as f64) as f32;
+            y[r * d + i] =
+                ((row[i] as f64 - mean) * inv * weight[i] as f64 + bias[i] as f64) as f32;
         }
     }
     y

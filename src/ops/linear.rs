@@ -54,7 +54,11 @@ pub struct Scatter {
 
 impl Scatter {
     pub fn contiguous(m: usize) -> Scatter {
-        Scatter { rows_per_group: m.max(1), group_stride: 0, group_offset: 0 }
+        Scatter {
+            rows_per_group: m.max(1),
+            group_stride: 0,
+            group_offset: 0,
+        }
     }
     pub fn row(&self, r: usize) -> usize {
         (r / self.rows_per_group) * self.group_stride + self.group_offset + r % self.rows_per_group
@@ -68,11 +72,29 @@ pub struct Linear {
 
 impl Linear {
     pub fn new(gpu: &Gpu) -> Result<Linear> {
-        let access = [Access::Read, Access::Read, Access::Read, Access::Read, Access::ReadWrite];
+        let access = [
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+        ];
         let mut kernels = Vec::new();
-        for e in [Epilogue::Bias, Epilogue::Gelu, Epilogue::Residual, Epilogue::Silu] {
+        for e in [
+            Epilogue::Bias,
+            Epilogue::Gelu,
+            Epilogue::Residual,
+            Epilogue::Silu,
+        ] {
             let name = format!("linear_{e:?}").to_lowercase();
-            let k = Kernel::new(gpu, &name, SRC, "main", &[("EPI", e.code() as f64)], &access)?;
+            let k = Kernel::new(
+                gpu,
+                &name,
+                SRC,
+                "main",
+                &[("EPI", e.code() as f64)],
+                &access,
+            )?;
             kernels.push((e, k));
         }
         Ok(Linear { kernels })
@@ -93,7 +115,12 @@ impl Linear {
         (m, n, k): (usize, usize, usize),
         scatter: Scatter,
     ) -> Dispatch {
-        let kernel = &self.kernels.iter().find(|(e, _)| *e == epi).expect("every epilogue is built").1;
+        let kernel = &self
+            .kernels
+            .iter()
+            .find(|(e, _)| *e == epi)
+            .expect("every epilogue is built")
+            .1;
         let params = Params {
             m: m as u32,
             n: n as u32,

@@ -68,7 +68,9 @@ impl Kernel {
                 binding: i as u32 + 1,
                 visibility: wgpu::ShaderStages::COMPUTE,
                 ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage { read_only: *a == Access::Read },
+                    ty: wgpu::BufferBindingType::Storage {
+                        read_only: *a == Access::Read,
+                    },
                     has_dynamic_offset: false,
                     min_binding_size: None,
                 },
@@ -98,7 +100,12 @@ impl Kernel {
         if let Some(err) = pollster::block_on(scope.pop()) {
             anyhow::bail!("compiling kernel {name}: {err}");
         }
-        Ok(Kernel { name: name.to_string(), pipeline, layout, storage: storage.to_vec() })
+        Ok(Kernel {
+            name: name.to_string(),
+            pipeline,
+            layout,
+            storage: storage.to_vec(),
+        })
     }
 
     /// Records one launch: a uniform buffer holding `params`, a bind group over `buffers`
@@ -110,24 +117,41 @@ impl Kernel {
         buffers: &[&wgpu::Buffer],
         grid: [u32; 3],
     ) -> Dispatch {
-        assert_eq!(buffers.len(), self.storage.len(), "kernel {} binding count", self.name);
+        assert_eq!(
+            buffers.len(),
+            self.storage.len(),
+            "kernel {} binding count",
+            self.name
+        );
         let uniform = gpu.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(&self.name),
             size: std::mem::size_of::<P>().max(16) as u64,
             usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         });
-        gpu.queue.write_buffer(&uniform, 0, bytemuck::bytes_of(params));
-        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: uniform.as_entire_binding() }];
+        gpu.queue
+            .write_buffer(&uniform, 0, bytemuck::bytes_of(params));
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: uniform.as_entire_binding(),
+        }];
         for (i, b) in buffers.iter().enumerate() {
-            entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: b.as_entire_binding() });
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: b.as_entire_binding(),
+            });
         }
         let bind_group = gpu.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(&self.name),
             layout: &self.layout,
             entries: &entries,
         });
-        Dispatch { pipeline: self.pipeline.clone(), bind_group, grid, _uniform: uniform }
+        Dispatch {
+            pipeline: self.pipeline.clone(),
+            bind_group,
+            grid,
+            _uniform: uniform,
+        }
     }
 }
 

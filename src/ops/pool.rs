@@ -46,7 +46,9 @@ pub struct Pool {
 impl Pool {
     pub fn new(gpu: &Gpu) -> Result<Pool> {
         let access = [Access::Read, Access::ReadWrite];
-        Ok(Pool { kernel: Kernel::new(gpu, "pool", SRC, "main", &[], &access)? })
+        Ok(Pool {
+            kernel: Kernel::new(gpu, "pool", SRC, "main", &[], &access)?,
+        })
     }
 
     /// `src` [B·N, D] → `dst` [B·gh·gw, D].
@@ -61,7 +63,12 @@ impl Pool {
             gw: s.gw as u32,
             d: s.d as u32,
         };
-        self.kernel.dispatch(gpu, &params, &[src, dst], grid_1d(s.batch * s.gh * s.gw * s.d, 256))
+        self.kernel.dispatch(
+            gpu,
+            &params,
+            &[src, dst],
+            grid_1d(s.batch * s.gh * s.gw * s.d, 256),
+        )
     }
 }
 

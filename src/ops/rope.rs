@@ -69,9 +69,9 @@ pub fn tables(hp: usize, wp: usize, head_dim: usize, theta: f64) -> (Vec<f32>, V
             let y = ((r as f32 + 0.5) / hp as f32) * 2.0 - 1.0;
             let x = ((c as f32 + 0.5) / wp as f32) * 2.0 - 1.0;
             let t = (r * wp + c) * head_dim;
-            for j in 0..q {
+            for (j, &f) in inv.iter().enumerate() {
                 for (k, coord) in [(j, y), (q + j, x)] {
-                    let a = two_pi * coord * inv[j];
+                    let a = two_pi * coord * f;
                     for rep in [0, head_dim / 2] {
                         cos[t + rep + k] = a.cos();
                         sin[t + rep + k] = a.sin();
@@ -90,12 +90,22 @@ pub struct Rope {
 impl Rope {
     pub fn new(gpu: &Gpu) -> Result<Rope> {
         let access = [Access::Read, Access::Read, Access::ReadWrite];
-        Ok(Rope { kernel: Kernel::new(gpu, "rope", SRC, "main", &[], &access)? })
+        Ok(Rope {
+            kernel: Kernel::new(gpu, "rope", SRC, "main", &[], &access)?,
+        })
     }
 
-    pub fn record(&self, gpu: &Gpu, s: &Shape, cos: &wgpu::Buffer, sin: &wgpu::Buffer, qkv: &wgpu::Buffer) -> Dispatch {
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        s: &Shape,
+        cos: &wgpu::Buffer,
+        sin: &wgpu::Buffer,
+        qkv: &wgpu::Buffer,
+    ) -> Dispatch {
         let n = s.batch * s.hp * s.wp * s.heads * s.head_dim;
-        self.kernel.dispatch(gpu, &s.params(), &[cos, sin, qkv], grid_1d(n, 256))
+        self.kernel
+            .dispatch(gpu, &s.params(), &[cos, sin, qkv], grid_1d(n, 256))
     }
 }
 

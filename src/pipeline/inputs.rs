@@ -31,21 +31,37 @@ pub fn collect(inputs: &[PathBuf], out: &Path) -> Result<(Vec<Job>, Vec<String>)
     for input in inputs {
         if input.is_dir() {
             let mut found: Vec<PathBuf> = Vec::new();
-            for entry in walkdir::WalkDir::new(input).follow_links(true).sort_by_file_name() {
+            for entry in walkdir::WalkDir::new(input)
+                .follow_links(true)
+                .sort_by_file_name()
+            {
                 match entry {
-                    Ok(e) if e.file_type().is_file() && is_image(e.path()) => found.push(e.into_path()),
+                    Ok(e) if e.file_type().is_file() && is_image(e.path()) => {
+                        found.push(e.into_path())
+                    }
                     Ok(_) => {}
-                    Err(e) => problems.push(format!("{}: {e}", e.path().unwrap_or(input).display())),
+                    Err(e) => {
+                        problems.push(format!("{}: {e}", e.path().unwrap_or(input).display()))
+                    }
                 }
             }
             for f in found {
                 let rel = f.strip_prefix(input).unwrap_or(&f);
                 let stem = rel.with_extension("");
-                jobs.push(Job { output_stem: out.join(stem), input: f });
+                jobs.push(Job {
+                    output_stem: out.join(stem),
+                    input: f,
+                });
             }
         } else if input.exists() {
-            let stem = input.file_stem().map(PathBuf::from).unwrap_or_else(|| PathBuf::from("image"));
-            jobs.push(Job { output_stem: out.join(stem), input: input.clone() });
+            let stem = input
+                .file_stem()
+                .map(PathBuf::from)
+                .unwrap_or_else(|| PathBuf::from("image"));
+            jobs.push(Job {
+                output_stem: out.join(stem),
+                input: input.clone(),
+            });
         } else {
             bail!("{}: no such file or directory", input.display());
         }

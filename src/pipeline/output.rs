@@ -25,7 +25,9 @@ impl SaveSet {
                 "nonground" => s.nonground = true,
                 "png" => s.png = true,
                 "features" => s.features = true,
-                other => bail!("--save: unknown output {other:?} (preference, nonground, png, features)"),
+                other => {
+                    bail!("--save: unknown output {other:?} (preference, nonground, png, features)")
+                }
             }
         }
         if s == SaveSet::default() {
@@ -48,7 +50,11 @@ pub fn npy_bytes(shape: &[usize], data: &[f32]) -> Result<Vec<u8>> {
     let mut buf = Vec::new();
     {
         let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
-        let mut w = npyz::WriteOptions::new().default_dtype().shape(&shape).writer(&mut buf).begin_nd()?;
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&shape)
+            .writer(&mut buf)
+            .begin_nd()?;
         w.extend(data.iter().copied())?;
         w.finish()?;
     }
@@ -88,7 +94,11 @@ pub fn overlay(img: &RgbImage, maps: &Maps) -> RgbImage {
     let (gh, gw) = (maps.grid_h, maps.grid_w);
     let d = upsample(&maps.preference, gh, gw, h, w);
     let pi = upsample(&maps.nonground, gh, gw, h, w);
-    let (lo, hi) = d.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let (lo, hi) = d
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
     let span = if hi > lo { hi - lo } else { 1.0 };
     let mut out = RgbImage::new(w as u32, h as u32);
     for (i, (px, o)) in img.pixels().zip(out.pixels_mut()).enumerate() {
@@ -98,7 +108,11 @@ pub fn overlay(img: &RgbImage, maps: &Maps) -> RgbImage {
             rgb = [230.0, 30.0, 30.0];
         }
         let a = 0.6;
-        *o = Rgb([0, 1, 2].map(|k| (a * rgb[k] + (1.0 - a) * px[k] as f32).round().clamp(0.0, 255.0) as u8));
+        *o = Rgb([0, 1, 2].map(|k| {
+            (a * rgb[k] + (1.0 - a) * px[k] as f32)
+                .round()
+                .clamp(0.0, 255.0) as u8
+        }));
     }
     out
 }
@@ -110,9 +124,16 @@ pub fn write_png(path: &Path, img: &RgbImage) -> Result<()> {
 }
 
 /// Writes the requested outputs for one image next to `stem` (`stem.preference.npy`, …).
-pub fn write_all(stem: &Path, save: SaveSet, original: &RgbImage, maps: &Maps, channels: usize) -> Result<()> {
+pub fn write_all(
+    stem: &Path,
+    save: SaveSet,
+    original: &RgbImage,
+    maps: &Maps,
+    channels: usize,
+) -> Result<()> {
     if let Some(parent) = stem.parent() {
-        std::fs::create_dir_all(parent).map_err(|e| anyhow::anyhow!("{}: cannot create directory: {e}", parent.display()))?;
+        std::fs::create_dir_all(parent)
+            .map_err(|e| anyhow::anyhow!("{}: cannot create directory: {e}", parent.display()))?;
     }
     let name = |kind: &str| {
         let mut s = stem.as_os_str().to_owned();
@@ -128,7 +149,11 @@ pub fn write_all(stem: &Path, save: SaveSet, original: &RgbImage, maps: &Maps, c
     }
     if save.features {
         let f = maps.features.as_deref().unwrap_or(&[]);
-        write_npy(&name(".features.npy"), &[maps.grid_h, maps.grid_w, channels], f)?;
+        write_npy(
+            &name(".features.npy"),
+            &[maps.grid_h, maps.grid_w, channels],
+            f,
+        )?;
     }
     if save.png {
         write_png(&name(".png"), &overlay(original, maps))?;

@@ -20,7 +20,9 @@ pub fn decode(path: &Path) -> Result<RgbImage> {
     if reader.format().is_none() {
         return Err(anyhow!("{}: not a PNG or JPEG image", path.display()));
     }
-    let img = reader.decode().map_err(|e| anyhow!("{}: cannot decode: {e}", path.display()))?;
+    let img = reader
+        .decode()
+        .map_err(|e| anyhow!("{}: cannot decode: {e}", path.display()))?;
     Ok(img.to_rgb8())
 }
 

@@ -46,8 +46,16 @@ struct Decoded {
 }
 
 fn decode_batch(jobs: &[Job], w: u32, h: u32) -> Decoded {
-    let results: Vec<_> = jobs.par_iter().map(|j| (j.clone(), preprocess::load(&j.input, w, h))).collect();
-    let mut d = Decoded { jobs: vec![], originals: vec![], input: vec![], failed: vec![] };
+    let results: Vec<_> = jobs
+        .par_iter()
+        .map(|j| (j.clone(), preprocess::load(&j.input, w, h)))
+        .collect();
+    let mut d = Decoded {
+        jobs: vec![],
+        originals: vec![],
+        input: vec![],
+        failed: vec![],
+    };
     for (job, r) in results {
         match r {
             Ok((orig, x)) => {
@@ -65,7 +73,10 @@ fn decode_batch(jobs: &[Job], w: u32, h: u32) -> Decoded {
 /// are collected with their path and the rest are scored. A GPU error fails the remaining images.
 pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summary {
     let start = Instant::now();
-    let (w, h) = (student.config.heads.image_w as u32, student.config.heads.image_h as u32);
+    let (w, h) = (
+        student.config.heads.image_w as u32,
+        student.config.heads.image_h as u32,
+    );
     let channels = student.config.heads.channels;
     let batch = opts.batch.clamp(1, student.max_batch());
     let pb = if opts.progress && std::io::stderr().is_terminal() {
@@ -78,7 +89,9 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let mut summary = Summary::default();
-    let report = |pb: &ProgressBar, path: &PathBuf, msg: &str| pb.suspend(|| eprintln!("travpro: skipped {}: {msg}", path.display()));
+    let report = |pb: &ProgressBar, path: &PathBuf, msg: &str| {
+        pb.suspend(|| eprintln!("travpro: skipped {}: {msg}", path.display()))
+    };
 
     std::thread::scope(|scope| {
         // one decoded batch in flight ahead of the GPU
@@ -108,7 +121,9 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                         .par_iter()
                         .zip(&d.originals)
                         .zip(&maps)
-                        .map(|((j, orig), m)| (j, write_all(&j.output_stem, opts.save, orig, m, channels)))
+                        .map(|((j, orig), m)| {
+                            (j, write_all(&j.output_stem, opts.save, orig, m, channels))
+                        })
                         .collect();
                     for (j, r) in written {
                         match r {

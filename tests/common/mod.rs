@@ -9,16 +9,23 @@ use travpro::model::weights::{Tensor, TensorFile};
 /// The adapter the environment selects (lavapipe in CI). A missing adapter fails the test.
 pub fn gpu() -> Arc<Gpu> {
     static G: OnceLock<Arc<Gpu>> = OnceLock::new();
-    G.get_or_init(|| Gpu::new().expect("a GPU adapter is required for the tests (install mesa-vulkan-drivers)"))
-        .clone()
+    G.get_or_init(|| {
+        Gpu::new().expect("a GPU adapter is required for the tests (install mesa-vulkan-drivers)")
+    })
+    .clone()
 }
 
 pub fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests").join("fixtures").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests")
+        .join("fixtures")
+        .join(name)
 }
 
 pub fn read_tensors(path: &Path) -> std::collections::BTreeMap<String, Tensor> {
-    TensorFile::read(path).unwrap_or_else(|e| panic!("{}: {e:#}", path.display())).tensors
+    TensorFile::read(path)
+        .unwrap_or_else(|e| panic!("{}: {e:#}", path.display()))
+        .tensors
 }
 
 /// max |got − want| / std(want): the error on the reference's own scale.
@@ -28,7 +35,11 @@ pub fn rel_err(got: &[f32], want: &[f32]) -> f64 {
     let n = want.len() as f64;
     let mean = want.iter().map(|&v| v as f64).sum::<f64>() / n;
     let std = (want.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let max = got.iter().zip(want).map(|(&a, &b)| (a as f64 - b as f64).abs()).fold(0.0, f64::max);
+    let max = got
+        .iter()
+        .zip(want)
+        .map(|(&a, &b)| (a as f64 - b as f64).abs())
+        .fold(0.0, f64::max);
     max / std.max(1e-12)
 }
 
