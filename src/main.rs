@@ -154,8 +154,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 Some(p) => {
                     let s = Site::read(p, weights.config.heads.channels)?;
                     if let Some(fp) = s.metadata.get("model") {
-                        if *fp != weights.fingerprint() {
-                            eprintln!("travpro: warning: {} was fit on another model ({fp}); this one is {}", p.display(), weights.fingerprint());
+                        let ours = weights.fingerprint();
+                        if *fp != ours {
+                            eprintln!("travpro: warning: {} was fit on another model ({fp}); this one is {ours}", p.display());
                         }
                     }
                     Some(s)

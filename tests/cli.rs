@@ -314,3 +314,25 @@ fn info_lists_the_adapter() {
         "{t}"
     );
 }
+
+#[test]
+fn an_unmatched_adapter_name_is_an_error_not_a_panic() {
+    let tmp = tempfile::tempdir().unwrap();
+    let img = fixture("a_hd48_reg4").join("img0.png");
+    let o = Command::new(env!("CARGO_BIN_EXE_travpro"))
+        .env("WGPU_ADAPTER_NAME", "no-such-gpu-xyz")
+        .args([
+            "score",
+            "-o",
+            tmp.path().join("out").to_str().unwrap(),
+            img.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("no-such-gpu-xyz") && text(&o).contains("available:"),
+        "{}",
+        text(&o)
+    );
+}

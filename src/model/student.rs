@@ -79,7 +79,6 @@ struct Plan {
 pub struct Student {
     gpu: Arc<Gpu>,
     pub config: ModelConfig,
-    fingerprint: String,
     kernels: Kernels,
     w: WeightBuffers,
     head_rows: (Vec<f32>, [f32; 2]),
@@ -189,7 +188,6 @@ impl Student {
         let mut s = Student {
             gpu,
             config: c,
-            fingerprint: weights.fingerprint(),
             kernels,
             w,
             head_rows,
@@ -201,11 +199,6 @@ impl Student {
 
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
-    }
-
-    /// A stable hash of the weights this student runs (site files record it).
-    pub fn fingerprint(&self) -> &str {
-        &self.fingerprint
     }
 
     /// Activates a site adapter (`Some`) or none: d′ = d + residual(φ). No reload, no rebuild.
@@ -481,6 +474,8 @@ impl Student {
         let cells = self.config.cells();
         let cp = self.config.heads.channels;
         let total = batch * cells;
+        let oom = g.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let invalid = g.device.push_error_scope(wgpu::ErrorFilter::Validation);
         g.queue
             .write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
         let mut enc = g.device.create_command_encoder(&Default::default());
@@ -512,6 +507,12 @@ impl Student {
             2 * total
         };
         g.queue.submit([enc.finish()]);
+        if let Some(e) = pollster::block_on(invalid.pop()) {
+            bail!("GPU validation error while scoring a batch of {batch}: {e}");
+        }
+        if let Some(e) = pollster::block_on(oom.pop()) {
+            bail!("GPU out of memory scoring a batch of {batch}: {e}; try a smaller --batch");
+        }
         let data = g.read_mapped(&plan.readback, len)?;
         let (gh, gw) = (self.config.heads.grid_h, self.config.heads.grid_w);
         Ok((0..batch)
