@@ -4,6 +4,7 @@
 //! [`gpu`] → [`ops`] → [`model`] → [`pipeline`] → the `travpro` binary.
 
 pub mod gpu;
+pub mod metrics;
 pub mod model;
 pub mod ops;
 pub mod pipeline;

@@ -6,6 +6,9 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use travpro::gpu::{self, Gpu};
 use travpro::model::{Site, Student, StudentWeights};
+use travpro::model::adapt::{self, AdaptOptions};
+use travpro::pipeline::evaluate::{self, Request};
+use travpro::pipeline::pairs;
 use travpro::pipeline::{inputs, output::SaveSet, score};
 
 #[derive(Parser)]
@@ -71,6 +74,66 @@ enum Command {
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
     },
+    /// Pairwise ranking accuracy on ordered region pairs, and the pixel AUROC of π.
+    Eval {
+        /// packed model; default: the embedded demo model
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// site adapter whose d′ is evaluated
+        #[arg(long)]
+        adapter: Option<PathBuf>,
+        /// pair file (JSONL: {"pos": REGION, "neg": REGION, "relation": "..."})
+        #[arg(long, required_unless_present = "nonground")]
+        pairs: Option<PathBuf>,
+        /// non-ground file (JSONL: {"image": PATH, "mask": PNG}, non-zero = non-ground)
+        #[arg(long)]
+        nonground: Option<PathBuf>,
+        /// print one JSON object instead of the table
+        #[arg(long)]
+        json: bool,
+        /// images per GPU batch
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+    },
+    /// Fit a site adapter d′ = d + wᵀφ + b from a few target pairs (the student stays frozen).
+    Adapt {
+        /// packed model; default: the embedded demo model
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// TRAIN pairs (JSONL), the only ones with a gradient
+        #[arg(long)]
+        pairs: PathBuf,
+        /// VAL pairs (JSONL): pick the step to keep
+        #[arg(long)]
+        val: PathBuf,
+        /// output site file
+        #[arg(short, long)]
+        output: PathBuf,
+        /// weight β of the penalty ⟨(wᵀφ + b)²⟩ over the target frames' cells
+        #[arg(long, default_value_t = 0.1)]
+        beta: f64,
+        /// AdamW learning rate
+        #[arg(long, default_value_t = 0.01)]
+        lr: f64,
+        /// AdamW steps
+        #[arg(long, default_value_t = 300)]
+        steps: usize,
+        /// AdamW decoupled weight decay
+        #[arg(long, default_value_t = 0.0)]
+        weight_decay: f64,
+        /// TRAIN pairs per step, sampled with --seed (default: all pairs every step)
+        #[arg(long)]
+        batch_pairs: Option<usize>,
+        /// seed of the pair sampling
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// print the result and the VAL curve as JSON
+        #[arg(long)]
+        json: bool,
+        /// images per GPU batch
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+    },
 }
 
 /// Usage or model error: exit 2. Some inputs failed: exit 1.
@@ -92,6 +155,24 @@ fn load_model(path: Option<&PathBuf>) -> Result<StudentWeights> {
             eprintln!("travpro: no --model given: using the embedded demo model (untrained: its maps mean nothing)");
             StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model")
         }
+    }
+}
+
+/// Reads a site file for `weights`, warning when it was fit on another model.
+fn load_site(path: &std::path::Path, weights: &StudentWeights) -> Result<Site> {
+    let s = Site::read(path, weights.config.heads.channels)?;
+    if let Some(fp) = s.metadata.get("model") {
+        let ours = weights.fingerprint();
+        if *fp != ours {
+            eprintln!("travpro: warning: {} was fit on another model ({fp}); this one is {ours}", path.display());
+        }
+    }
+    Ok(s)
+}
+
+fn print_errors(errors: &[pairs::LineError]) {
+    for e in errors {
+        eprintln!("travpro: skipped {e}");
     }
 }
 
@@ -150,19 +231,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
             }
             let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
             let weights = load_model(model.as_ref())?;
-            let site = match &adapter {
-                Some(p) => {
-                    let s = Site::read(p, weights.config.heads.channels)?;
-                    if let Some(fp) = s.metadata.get("model") {
-                        let ours = weights.fingerprint();
-                        if *fp != ours {
-                            eprintln!("travpro: warning: {} was fit on another model ({fp}); this one is {ours}", p.display());
-                        }
-                    }
-                    Some(s)
-                }
-                None => None,
-            };
+            let site = adapter.as_deref().map(|p| load_site(p, &weights)).transpose()?;
             let gpu = Gpu::new()?;
             let mut student =
                 Student::new(gpu.clone(), &weights).context("loading the model onto the GPU")?;
@@ -199,6 +268,161 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 Err(Failure::Inputs)
             } else {
                 Ok(())
+            }
+        }
+        Command::Eval { model, adapter, pairs: pairs_file, nonground, json, batch } => {
+            let weights = load_model(model.as_ref())?;
+            let site = adapter.as_deref().map(|p| load_site(p, &weights)).transpose()?;
+            let (pair_list, mut errors) = match &pairs_file {
+                Some(p) => pairs::read_pairs(p)?,
+                None => (vec![], vec![]),
+            };
+            let unparsed = errors.len();
+            let (ng, ng_errors) = match &nonground {
+                Some(p) => pairs::read_nonground(p)?,
+                None => (vec![], vec![]),
+            };
+            errors.extend(ng_errors);
+            let mut student = Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;
+            student.set_site(site.as_ref())?;
+            let req = Request { sets: vec![&pair_list], nonground: &ng, want_phi: false, moments_of: None, batch };
+            let ev = evaluate::evaluate(&mut student, &req);
+            let pairs_path = pairs_file.clone().unwrap_or_default();
+            let rep = evaluate::report(&pairs_path, &pair_list, &ev.summaries[0]);
+            errors.extend(rep.errors.iter().cloned());
+            errors.extend(evaluate::with_file(ev.nonground_errors, nonground.as_deref().unwrap_or(std::path::Path::new(""))));
+            print_errors(&errors);
+            let auroc = match &ev.auroc {
+                Some(Ok(a)) => Some(*a),
+                Some(Err(e)) => {
+                    eprintln!("travpro: non-ground AUROC: {e}");
+                    errors.push(pairs::LineError { file: nonground.clone().unwrap_or_default(), line: 0, message: e.clone() });
+                    None
+                }
+                None => None,
+            };
+            let skipped = rep.skipped + unparsed;
+            if json {
+                let relations: serde_json::Map<String, serde_json::Value> = rep
+                    .relations
+                    .iter()
+                    .map(|(k, &(n, c))| (k.clone(), serde_json::json!({"pairs": n, "accuracy": c as f64 / n as f64})))
+                    .collect();
+                let out = serde_json::json!({
+                    "pairs": rep.pairs,
+                    "accuracy": rep.accuracy(),
+                    "skipped": skipped,
+                    "relations": relations,
+                    "nonground_auroc": auroc.map(|a| a.auroc),
+                });
+                println!("{out}");
+            } else {
+                if pairs_file.is_some() {
+                    println!("pairs: {} scored, {skipped} skipped, {} images", rep.pairs, ev.frames);
+                    println!("accuracy: {:.4} ({}/{})", rep.accuracy(), rep.correct, rep.pairs);
+                    let width = rep.relations.keys().map(|k| k.len()).max().unwrap_or(0);
+                    for (k, &(n, c)) in &rep.relations {
+                        println!("  {k:width$}  {n:6} pairs  {:.4}", c as f64 / n as f64);
+                    }
+                }
+                if let Some(a) = auroc {
+                    println!(
+                        "non-ground AUROC: {:.4} over {} pixels ({:.1}% non-ground)",
+                        a.auroc,
+                        a.positives + a.negatives,
+                        100.0 * a.positives as f64 / (a.positives + a.negatives) as f64
+                    );
+                }
+            }
+            if errors.is_empty() {
+                Ok(())
+            } else {
+                Err(Failure::Inputs)
+            }
+        }
+        Command::Adapt { model, pairs: train_file, val, output, beta, lr, steps, weight_decay, batch_pairs, seed, json, batch } => {
+            let weights = load_model(model.as_ref())?;
+            let (train, mut errors) = pairs::read_pairs(&train_file)?;
+            let (valp, val_errors) = pairs::read_pairs(&val)?;
+            errors.extend(val_errors);
+            let mut student = Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;
+            let req = Request { sets: vec![&train, &valp], nonground: &[], want_phi: true, moments_of: Some(0), batch };
+            let ev = evaluate::evaluate(&mut student, &req);
+            for (file, set, sums) in [(&train_file, &train, &ev.summaries[0]), (&val, &valp, &ev.summaries[1])] {
+                errors.extend(evaluate::report(file, set, sums).errors);
+            }
+            print_errors(&errors);
+            let train_d = evaluate::pair_diffs(&ev.summaries[0]);
+            let val_d = evaluate::pair_diffs(&ev.summaries[1]);
+            if train_d.is_empty() || val_d.is_empty() {
+                return Err(anyhow::anyhow!(
+                    "adapt needs usable TRAIN and VAL pairs: {} TRAIN, {} VAL",
+                    train_d.len(),
+                    val_d.len()
+                )
+                .into());
+            }
+            let moments = ev.moments.expect("moments were requested");
+            let opts = AdaptOptions { beta, lr, steps, weight_decay, batch_pairs, seed };
+            let fit = adapt::fit(&train_d, &val_d, &moments, &opts);
+            let mut meta = std::collections::HashMap::new();
+            for (k, v) in [
+                ("model", weights.fingerprint()),
+                ("train_pairs", train_d.len().to_string()),
+                ("val_pairs", val_d.len().to_string()),
+                ("val_accuracy_step0", format!("{}", fit.val_accuracy_step0)),
+                ("val_accuracy", format!("{}", fit.val_accuracy)),
+                ("step", fit.step.to_string()),
+                ("fell_back", fit.fell_back.to_string()),
+                ("beta", beta.to_string()),
+                ("lr", lr.to_string()),
+                ("steps", steps.to_string()),
+                ("weight_decay", weight_decay.to_string()),
+                ("seed", seed.to_string()),
+            ] {
+                meta.insert(k.to_string(), v);
+            }
+            let site = Site { weight: fit.weight.iter().map(|&v| v as f32).collect(), bias: fit.bias as f32, metadata: meta };
+            site.write(&output)?;
+            if json {
+                let curve: Vec<_> = fit
+                    .curve
+                    .iter()
+                    .map(|c| serde_json::json!({"step": c.step, "loss": c.loss, "val_accuracy": c.val_accuracy}))
+                    .collect();
+                println!(
+                    "{}",
+                    serde_json::json!({
+                        "train_pairs": train_d.len(), "val_pairs": val_d.len(),
+                        "val_accuracy_step0": fit.val_accuracy_step0, "val_accuracy": fit.val_accuracy,
+                        "step": fit.step, "fell_back": fit.fell_back, "output": output.display().to_string(),
+                        "curve": curve,
+                    })
+                );
+            } else {
+                println!("{} TRAIN pairs, {} VAL pairs, {} frames", train_d.len(), val_d.len(), ev.frames);
+                let every = (steps / 10).max(1);
+                println!("  step      loss   VAL acc");
+                for c in fit.curve.iter().filter(|c| c.step % every == 0 || c.step == fit.step) {
+                    let mark = if c.step == fit.step { "  <- kept" } else { "" };
+                    println!("  {:4}  {:8.4}   {:.4}{mark}", c.step, c.loss, c.val_accuracy);
+                }
+                if fit.fell_back {
+                    println!("no step beat step 0 on VAL ({:.4}): wrote w = 0, b = 0 to {}", fit.val_accuracy_step0, output.display());
+                } else {
+                    println!(
+                        "kept step {}: VAL accuracy {:.4} -> {:.4}; wrote {}",
+                        fit.step,
+                        fit.val_accuracy_step0,
+                        fit.val_accuracy,
+                        output.display()
+                    );
+                }
+            }
+            if errors.is_empty() {
+                Ok(())
+            } else {
+                Err(Failure::Inputs)
             }
         }
     }

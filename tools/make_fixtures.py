@@ -338,9 +338,171 @@ def main():
     make_resize()
     make_demo()
     make_seed_check()
+    make_eval()
     if not args.skip_vitb:
         make_vitb()
 
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# ---------------------------------------------------------------- eval fixtures (issue: eval/adapt)
+
+
+def region_mask_np(region, base, size):
+    """The region's pixel mask at the image size (h, w), as travpro defines it."""
+    h, w = size
+    if "point" in region:
+        x, y = int(math.floor(region["point"][0])), int(math.floor(region["point"][1]))
+        m = np.zeros((h, w), bool)
+        m[y, x] = True
+        return m
+    if "mask" in region:
+        im = Image.open(os.path.join(base, region["mask"]))
+        a = np.asarray(im)
+        if a.ndim == 3:
+            a = a.max(axis=2)
+        if a.shape != (h, w):
+            raise ValueError("mask size")
+        return a == region["label"] if "label" in region else a != 0
+    return np.ones((h, w), bool)
+
+
+def coverage_np(mask, grid):
+    """adaptive_avg_pool2d of the pixel mask to the grid (PyTorch's windows)."""
+    t = torch.from_numpy(mask.astype(np.float64))[None, None]
+    return F.adaptive_avg_pool2d(t, grid)[0, 0].numpy()
+
+
+def make_eval():
+    out = os.path.join(FIX, "eval")
+    shutil.rmtree(out, ignore_errors=True)
+    os.makedirs(out)
+    src = load_file_np(os.path.join(FIX, "a_hd48_reg4", "expected.safetensors"))
+    d = src["preference"].astype(np.float64)   # [2, 3, 4]
+    pi = src["nonground"].astype(np.float64)
+    h, w, grid = 64, 96, (3, 4)
+    imgs = ["../a_hd48_reg4/img0.png", "../a_hd48_reg4/img1.png"]
+    rng = np.random.default_rng(5)
+    yy, xx = np.mgrid[0:h, 0:w]
+    # masks: 8-bit labels (4 blobs), 16-bit labels, palette labels, binary 0/255, RGB binary,
+    # an empty one and one of the wrong size
+    lab = ((yy // 32) * 2 + (xx // 48)).astype(np.uint8)                  # quadrants 0..3
+    Image.fromarray(lab).save(os.path.join(out, "labels8.png"))
+    lab16 = np.where(xx < 30, 0, np.where(yy < 20, 1000, 60000)).astype(np.uint16)
+    Image.fromarray(lab16).save(os.path.join(out, "labels16.png"))
+    pal = Image.fromarray(((xx // 24) % 4).astype(np.uint8), mode="P")
+    pal.putpalette([0, 0, 0, 200, 0, 0, 0, 200, 0, 0, 0, 200] + [0] * (256 * 3 - 12))
+    pal.save(os.path.join(out, "palette.png"))
+    circ = (((yy - 40) ** 2 + (xx - 60) ** 2) < 15 ** 2).astype(np.uint8) * 255
+    Image.fromarray(circ).save(os.path.join(out, "binary.png"))
+    rgbm = np.zeros((h, w, 3), np.uint8)
+    rgbm[5:25, 10:40, 1] = 9
+    Image.fromarray(rgbm).save(os.path.join(out, "rgb_binary.png"))
+    Image.fromarray(np.zeros((h, w), np.uint8)).save(os.path.join(out, "empty.png"))
+    Image.fromarray(np.ones((50, 50), np.uint8)).save(os.path.join(out, "wrong_size.png"))
+
+    regions = []
+    for im in imgs:
+        regions.append({"image": im})
+        for l in range(4):
+            regions.append({"image": im, "mask": "labels8.png", "label": l})
+        for l in (0, 1000, 60000):
+            regions.append({"image": im, "mask": "labels16.png", "label": l})
+        for l in range(4):
+            regions.append({"image": im, "mask": "palette.png", "label": l})
+        regions.append({"image": im, "mask": "binary.png"})
+        regions.append({"image": im, "mask": "rgb_binary.png"})
+        for _ in range(4):
+            regions.append({"image": im, "point": [float(rng.integers(0, w)) + 0.5, int(rng.integers(0, h))]})
+
+    def score(r):
+        i = imgs.index(r["image"])
+        c = coverage_np(region_mask_np(r, out, (h, w)), grid)
+        return float((c * d[i]).sum() / c.sum())
+
+    rels = ["soil>puddle", "grass>rock", None]
+    lines, n, correct, relations = [], 0, 0, {}
+    while n < 40:
+        a, b = rng.choice(len(regions), 2, replace=False)
+        sa, sb = score(regions[a]), score(regions[b])
+        if abs(sa - sb) < 1e-3:      # keep clear margins: f32 vs f64 cannot flip them
+            continue
+        rel = rels[n % 3]
+        line = {"pos": regions[a], "neg": regions[b]}
+        if rel:
+            line["relation"] = rel
+        lines.append(json.dumps(line))
+        ok = sa > sb
+        n += 1
+        correct += ok
+        if rel:
+            e = relations.setdefault(rel, [0, 0])
+            e[0] += 1
+            e[1] += ok
+    # a tie (the same region on both sides) is scored and wrong
+    tie = {"image": imgs[0], "mask": "labels8.png", "label": 2}
+    lines.append(json.dumps({"pos": tie, "neg": tie, "relation": "soil>puddle"}))
+    n += 1
+    relations["soil>puddle"][0] += 1
+    # bad lines: each is reported and skipped, the rest are evaluated
+    bad = [
+        json.dumps({"pos": {"image": imgs[0], "mask": "empty.png"}, "neg": {"image": imgs[1]}}),        # empty region
+        json.dumps({"pos": {"image": imgs[0], "mask": "wrong_size.png"}, "neg": {"image": imgs[1]}}),   # wrong size
+        '{"pos": {"image": "' + imgs[0] + '"}, "neg": ',                                                  # bad JSON
+        json.dumps({"pos": {"image": imgs[0]}}),                                                          # missing key
+        json.dumps({"pos": {"image": imgs[0], "mask": "nope.png"}, "neg": {"image": imgs[1]}}),         # missing file
+        json.dumps({"pos": {"image": "missing.png"}, "neg": {"image": imgs[1]}}),                         # missing image
+        json.dumps({"pos": {"image": imgs[0], "point": [96, 3]}, "neg": {"image": imgs[1]}}),            # outside
+        json.dumps({"pos": {"image": imgs[0], "point": "x"}, "neg": {"image": imgs[1]}}),               # wrong type
+    ]
+    bad_lines = []
+    for i, b in enumerate(bad):
+        pos = 3 + 5 * i
+        lines.insert(pos, b)
+    for i, l in enumerate(lines):
+        if l in bad:
+            bad_lines.append(i + 1)
+    with open(os.path.join(out, "pairs.jsonl"), "w") as f:
+        f.write("\n".join(lines) + "\n")
+
+    # non-ground: two full-size masks and one at half resolution (π is upsampled to the mask)
+    ng_masks = {
+        "ng0.png": (((yy - 20) ** 2 + (xx - 30) ** 2) < 18 ** 2).astype(np.uint8),
+        "ng1.png": (xx > 50).astype(np.uint8) * 255,
+        "ng_half.png": ((yy[::2, ::2] + xx[::2, ::2]) % 7 < 3).astype(np.uint8),
+    }
+    for k, v in ng_masks.items():
+        Image.fromarray(v).save(os.path.join(out, k))
+    ng_lines = [("ng0.png", 0), ("ng1.png", 1), ("ng_half.png", 1)]
+    with open(os.path.join(out, "nonground.jsonl"), "w") as f:
+        for m, i in ng_lines:
+            f.write(json.dumps({"image": imgs[i], "mask": m}) + "\n")
+    from sklearn.metrics import roc_auc_score
+    scores, labels = [], []
+    for m, i in ng_lines:
+        mask = ng_masks[m] != 0
+        up = F.interpolate(torch.from_numpy(pi[i])[None, None], size=mask.shape, mode="bilinear", align_corners=False)
+        scores.append(up[0, 0].numpy().ravel())
+        labels.append(mask.ravel())
+    auroc = roc_auc_score(np.concatenate(labels), np.concatenate(scores))
+
+    expected = {"pairs": n, "correct": int(correct), "accuracy": correct / n, "skipped": len(bad),
+                "relations": {k: {"pairs": v[0], "correct": int(v[1])} for k, v in relations.items()},
+                "bad_lines": bad_lines, "nonground_auroc": auroc}
+    with open(os.path.join(out, "expected.json"), "w") as f:
+        json.dump(expected, f, indent=1)
+
+    # the AUROC itself on heavily tied scores, against scikit-learn
+    r = np.random.default_rng(9)
+    s = np.round(r.random(5000), 1).astype(np.float32)
+    y = (r.random(5000) < 0.3 + 0.4 * s).astype(np.float32)
+    save_file({"scores": torch.from_numpy(s), "labels": torch.from_numpy(y)}, os.path.join(out, "auroc_ties.safetensors"),
+              metadata={"auroc": repr(float(roc_auc_score(y, s)))})
+    print("eval: done", expected["pairs"], "pairs, auroc", auroc)
+
+
+def load_file_np(path):
+    from safetensors.numpy import load_file
+    return load_file(path)

@@ -1,6 +1,7 @@
 //! Layer 3: the model graph. Host weights and configuration ([`config`], [`weights`], [`lora`]),
 //! the site adapter ([`site`]) and the GPU student ([`student`]), written as the paper's equations.
 
+pub mod adapt;
 pub mod config;
 pub mod lora;
 pub mod site;

@@ -4,5 +4,7 @@
 
 pub mod inputs;
 pub mod output;
+pub mod pairs;
+pub mod evaluate;
 pub mod preprocess;
 pub mod score;

@@ -1,0 +1,228 @@
+//! The evaluation driver behind `travpro eval` and `travpro adapt`: every distinct image runs
+//! through the student once (in batches), however many pairs and sets use it; each frame is
+//! reduced on the spot to what the pairs need (region scores, region-mean φ, the non-ground
+//! AUROC's pixels, φ moments), then dropped, so memory does not grow with the maps.
+
+use super::pairs::{region_mask, LineError, NonGround, Pair, Region};
+use super::preprocess;
+use crate::metrics::{self, Auroc, AurocResult};
+use crate::model::adapt::{Moments, PairDiff};
+use crate::model::{Maps, Student};
+use anyhow::Result;
+use rayon::prelude::*;
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+
+/// A region reduced: its coverage-weighted mean d, and mean φ when asked for.
+#[derive(Clone, Debug)]
+pub struct Summary {
+    pub score: f64,
+    pub phi: Option<Vec<f64>>,
+}
+
+/// What one pass over the frames produced.
+pub struct Evaluation {
+    /// per set, per pair: [pos, neg]
+    pub summaries: Vec<Vec<[Result<Summary, String>; 2]>>,
+    pub auroc: Option<Result<AurocResult, String>>,
+    pub nonground_errors: Vec<LineError>,
+    /// φ moments over every cell of the frames of set `moments_of`
+    pub moments: Option<Moments>,
+    pub frames: usize,
+}
+
+/// What the evaluation needs from one set of pairs, the non-ground lines and the options.
+pub struct Request<'a> {
+    pub sets: Vec<&'a [Pair]>,
+    pub nonground: &'a [NonGround],
+    pub want_phi: bool,
+    /// accumulate φ moments over the frames of this set (adapt's penalty)
+    pub moments_of: Option<usize>,
+    pub batch: usize,
+}
+
+fn summarize(region: &Region, frame: &Maps, width: usize, height: usize, want_phi: bool) -> Result<Summary, String> {
+    let mask = region_mask(region, width, height).map_err(|e| format!("{e:#}"))?;
+    let c = metrics::coverage(&mask, height, width, frame.grid_h, frame.grid_w);
+    let score = metrics::region_score(&c, &frame.preference).ok_or_else(|| {
+        format!("empty region in {} (no pixel selected)", region.image.display())
+    })?;
+    let phi = if want_phi {
+        let f = frame.features.as_ref().expect("features were requested");
+        let ch = f.len() / c.len();
+        let total: f64 = c.iter().sum();
+        let mut m = vec![0f64; ch];
+        for (cell, &ci) in c.iter().enumerate() {
+            if ci > 0.0 {
+                for (k, mk) in m.iter_mut().enumerate() {
+                    *mk += ci * f[cell * ch + k] as f64;
+                }
+            }
+        }
+        m.iter_mut().for_each(|v| *v /= total);
+        Some(m)
+    } else {
+        None
+    };
+    Ok(Summary { score, phi })
+}
+
+/// Runs the student over every image the request names and reduces each frame.
+pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
+    // image → the regions (set, pair, side) and non-ground lines that use it
+    let mut users: BTreeMap<PathBuf, (Vec<(usize, usize, usize)>, Vec<usize>)> = BTreeMap::new();
+    for (s, set) in req.sets.iter().enumerate() {
+        for (i, p) in set.iter().enumerate() {
+            users.entry(p.pos.image.clone()).or_default().0.push((s, i, 0));
+            users.entry(p.neg.image.clone()).or_default().0.push((s, i, 1));
+        }
+    }
+    for (i, n) in req.nonground.iter().enumerate() {
+        users.entry(n.image.clone()).or_default().1.push(i);
+    }
+    let pending = || Err::<Summary, String>("not evaluated".into());
+    let mut summaries: Vec<Vec<[Result<Summary, String>; 2]>> =
+        req.sets.iter().map(|s| (0..s.len()).map(|_| [pending(), pending()]).collect()).collect();
+    let mut auroc = (!req.nonground.is_empty()).then(Auroc::new);
+    let mut nonground_errors = Vec::new();
+    let mut moments = req.moments_of.map(|_| Moments::new(student.config.heads.channels));
+    let moment_frames: HashSet<&Path> = match req.moments_of {
+        Some(s) => req.sets[s].iter().flat_map(|p| [p.pos.image.as_path(), p.neg.image.as_path()]).collect(),
+        None => Default::default(),
+    };
+    let (w, h) = (student.config.heads.image_w as u32, student.config.heads.image_h as u32);
+    let images: Vec<&PathBuf> = users.keys().collect();
+    let mut frames = 0;
+    let want_features = req.want_phi || req.moments_of.is_some();
+    for chunk in images.chunks(req.batch.max(1)) {
+        let decoded: Vec<_> = chunk.par_iter().map(|p| (*p, preprocess::load(p, w, h))).collect();
+        let mut ok: Vec<(&PathBuf, usize, usize)> = Vec::new();
+        let mut input = Vec::new();
+        let fail = |p: &PathBuf, msg: String, summaries: &mut Vec<Vec<[Result<Summary, String>; 2]>>, nonground_errors: &mut Vec<LineError>| {
+            let (regions, lines) = &users[p];
+            for &(s, i, side) in regions {
+                summaries[s][i][side] = Err(msg.clone());
+            }
+            for &l in lines {
+                let n = &req.nonground[l];
+                nonground_errors.push(LineError { file: PathBuf::new(), line: n.line, message: msg.clone() });
+            }
+        };
+        for (p, r) in decoded {
+            match r {
+                Ok((orig, x)) => {
+                    ok.push((p, orig.width() as usize, orig.height() as usize));
+                    input.extend(x);
+                }
+                Err(e) => fail(p, format!("{e:#}"), &mut summaries, &mut nonground_errors),
+            }
+        }
+        if ok.is_empty() {
+            continue;
+        }
+        let maps = match student.run(&input, want_features) {
+            Ok(m) => m,
+            Err(e) => {
+                for (p, _, _) in &ok {
+                    fail(p, format!("GPU error: {e:#}"), &mut summaries, &mut nonground_errors);
+                }
+                continue;
+            }
+        };
+        frames += maps.len();
+        for ((p, iw, ih), m) in ok.iter().zip(&maps) {
+            let (regions, lines) = &users[*p];
+            for &(s, i, side) in regions {
+                let set = req.sets[s];
+                let region = if side == 0 { &set[i].pos } else { &set[i].neg };
+                summaries[s][i][side] = summarize(region, m, *iw, *ih, req.want_phi);
+            }
+            if let (Some(mo), true) = (moments.as_mut(), moment_frames.contains(p.as_path())) {
+                mo.add(m.features.as_ref().expect("features were requested"));
+            }
+            for &l in lines {
+                let n = &req.nonground[l];
+                let r = (|| -> Result<()> {
+                    let mask = super::pairs::read_mask(&n.mask)?;
+                    let labels = mask.select(None, &n.mask)?;
+                    let pi = super::output::upsample(&m.nonground, m.grid_h, m.grid_w, mask.height, mask.width);
+                    if let Some(a) = auroc.as_mut() {
+                        a.add(&pi, &labels)?;
+                    }
+                    Ok(())
+                })();
+                if let Err(e) = r {
+                    nonground_errors.push(LineError { file: PathBuf::new(), line: n.line, message: format!("{e:#}") });
+                }
+            }
+        }
+    }
+    let auroc = auroc.map(|a| a.finish().map_err(|e| format!("{e:#}")));
+    Evaluation { summaries, auroc, nonground_errors, moments: moments.map(Moments::finish), frames }
+}
+
+/// Pairwise accuracy of one set, overall and per relation.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PairReport {
+    pub pairs: usize,
+    pub correct: usize,
+    pub skipped: usize,
+    /// relation → (pairs, correct)
+    pub relations: BTreeMap<String, (usize, usize)>,
+    pub errors: Vec<LineError>,
+}
+
+impl PairReport {
+    pub fn accuracy(&self) -> f64 {
+        if self.pairs == 0 {
+            0.0
+        } else {
+            self.correct as f64 / self.pairs as f64
+        }
+    }
+}
+
+/// Scores one set of pairs from its summaries: correct when score(pos) > score(neg) (ties are
+/// wrong); a pair with a failed or empty region is skipped and reported by line.
+pub fn report(file: &Path, pairs: &[Pair], summaries: &[[Result<Summary, String>; 2]]) -> PairReport {
+    let mut r = PairReport::default();
+    for (p, [pos, neg]) in pairs.iter().zip(summaries) {
+        match (pos, neg) {
+            (Ok(a), Ok(b)) => {
+                let ok = metrics::pair_correct(a.score, b.score);
+                r.pairs += 1;
+                r.correct += ok as usize;
+                if let Some(rel) = &p.relation {
+                    let e = r.relations.entry(rel.clone()).or_default();
+                    e.0 += 1;
+                    e.1 += ok as usize;
+                }
+            }
+            (Err(e), _) | (_, Err(e)) => {
+                r.skipped += 1;
+                let side = if pos.is_err() { "pos" } else { "neg" };
+                r.errors.push(LineError { file: file.to_path_buf(), line: p.line, message: format!("{side}: {e}") });
+            }
+        }
+    }
+    r
+}
+
+/// The fit's view of a set: (Δs, Δφ) per usable pair.
+pub fn pair_diffs(summaries: &[[Result<Summary, String>; 2]]) -> Vec<PairDiff> {
+    summaries
+        .iter()
+        .filter_map(|s| match s {
+            [Ok(a), Ok(b)] => {
+                let (pa, pb) = (a.phi.as_ref()?, b.phi.as_ref()?);
+                Some(PairDiff { ds: a.score - b.score, dphi: pa.iter().zip(pb).map(|(x, y)| x - y).collect() })
+            }
+            _ => None,
+        })
+        .collect()
+}
+
+/// Line errors of the non-ground file carry its path.
+pub fn with_file(errors: Vec<LineError>, file: &Path) -> Vec<LineError> {
+    errors.into_iter().map(|e| LineError { file: file.to_path_buf(), ..e }).collect()
+}
