@@ -5,8 +5,8 @@ use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use travpro::gpu::{self, Gpu};
-use travpro::model::{Site, Student, StudentWeights};
 use travpro::model::adapt::{self, AdaptOptions};
+use travpro::model::{Site, Student, StudentWeights};
 use travpro::pipeline::evaluate::{self, Request};
 use travpro::pipeline::pairs;
 use travpro::pipeline::{inputs, output::SaveSet, score};
@@ -113,7 +113,7 @@ enum Command {
         #[arg(long, default_value_t = 0.1)]
         beta: f64,
         /// AdamW learning rate
-        #[arg(long, default_value_t = 0.01)]
+        #[arg(long, default_value_t = 0.05)]
         lr: f64,
         /// AdamW steps
         #[arg(long, default_value_t = 300)]
@@ -164,14 +164,19 @@ fn load_site(path: &std::path::Path, weights: &StudentWeights) -> Result<Site> {
     if let Some(fp) = s.metadata.get("model") {
         let ours = weights.fingerprint();
         if *fp != ours {
-            eprintln!("travpro: warning: {} was fit on another model ({fp}); this one is {ours}", path.display());
+            eprintln!(
+                "travpro: warning: {} was fit on another model ({fp}); this one is {ours}",
+                path.display()
+            );
         }
     }
     Ok(s)
 }
 
 fn print_errors(errors: &[pairs::LineError]) {
-    for e in errors {
+    let mut sorted: Vec<&pairs::LineError> = errors.iter().collect();
+    sorted.sort_by(|a, b| (&a.file, a.line).cmp(&(&b.file, b.line)));
+    for e in sorted {
         eprintln!("travpro: skipped {e}");
     }
 }
@@ -231,7 +236,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
             }
             let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
             let weights = load_model(model.as_ref())?;
-            let site = adapter.as_deref().map(|p| load_site(p, &weights)).transpose()?;
+            let site = adapter
+                .as_deref()
+                .map(|p| load_site(p, &weights))
+                .transpose()?;
             let gpu = Gpu::new()?;
             let mut student =
                 Student::new(gpu.clone(), &weights).context("loading the model onto the GPU")?;
@@ -270,9 +278,19 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 Ok(())
             }
         }
-        Command::Eval { model, adapter, pairs: pairs_file, nonground, json, batch } => {
+        Command::Eval {
+            model,
+            adapter,
+            pairs: pairs_file,
+            nonground,
+            json,
+            batch,
+        } => {
             let weights = load_model(model.as_ref())?;
-            let site = adapter.as_deref().map(|p| load_site(p, &weights)).transpose()?;
+            let site = adapter
+                .as_deref()
+                .map(|p| load_site(p, &weights))
+                .transpose()?;
             let (pair_list, mut errors) = match &pairs_file {
                 Some(p) => pairs::read_pairs(p)?,
                 None => (vec![], vec![]),
@@ -283,20 +301,34 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 None => (vec![], vec![]),
             };
             errors.extend(ng_errors);
-            let mut student = Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;
+            let mut student =
+                Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;
             student.set_site(site.as_ref())?;
-            let req = Request { sets: vec![&pair_list], nonground: &ng, want_phi: false, moments_of: None, batch };
+            let req = Request {
+                sets: vec![&pair_list],
+                nonground: &ng,
+                want_phi: false,
+                moments_of: None,
+                batch,
+            };
             let ev = evaluate::evaluate(&mut student, &req);
             let pairs_path = pairs_file.clone().unwrap_or_default();
             let rep = evaluate::report(&pairs_path, &pair_list, &ev.summaries[0]);
             errors.extend(rep.errors.iter().cloned());
-            errors.extend(evaluate::with_file(ev.nonground_errors, nonground.as_deref().unwrap_or(std::path::Path::new(""))));
+            errors.extend(evaluate::with_file(
+                ev.nonground_errors,
+                nonground.as_deref().unwrap_or(std::path::Path::new("")),
+            ));
             print_errors(&errors);
             let auroc = match &ev.auroc {
                 Some(Ok(a)) => Some(*a),
                 Some(Err(e)) => {
                     eprintln!("travpro: non-ground AUROC: {e}");
-                    errors.push(pairs::LineError { file: nonground.clone().unwrap_or_default(), line: 0, message: e.clone() });
+                    errors.push(pairs::LineError {
+                        file: nonground.clone().unwrap_or_default(),
+                        line: 0,
+                        message: e.clone(),
+                    });
                     None
                 }
                 None => None,
@@ -306,7 +338,12 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 let relations: serde_json::Map<String, serde_json::Value> = rep
                     .relations
                     .iter()
-                    .map(|(k, &(n, c))| (k.clone(), serde_json::json!({"pairs": n, "accuracy": c as f64 / n as f64})))
+                    .map(|(k, &(n, c))| {
+                        (
+                            k.clone(),
+                            serde_json::json!({"pairs": n, "accuracy": c as f64 / n as f64}),
+                        )
+                    })
                     .collect();
                 let out = serde_json::json!({
                     "pairs": rep.pairs,
@@ -318,8 +355,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 println!("{out}");
             } else {
                 if pairs_file.is_some() {
-                    println!("pairs: {} scored, {skipped} skipped, {} images", rep.pairs, ev.frames);
-                    println!("accuracy: {:.4} ({}/{})", rep.accuracy(), rep.correct, rep.pairs);
+                    println!(
+                        "pairs: {} scored, {skipped} skipped, {} images",
+                        rep.pairs, ev.frames
+                    );
+                    println!(
+                        "accuracy: {:.4} ({}/{})",
+                        rep.accuracy(),
+                        rep.correct,
+                        rep.pairs
+                    );
                     let width = rep.relations.keys().map(|k| k.len()).max().unwrap_or(0);
                     for (k, &(n, c)) in &rep.relations {
                         println!("  {k:width$}  {n:6} pairs  {:.4}", c as f64 / n as f64);
@@ -340,15 +385,38 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 Err(Failure::Inputs)
             }
         }
-        Command::Adapt { model, pairs: train_file, val, output, beta, lr, steps, weight_decay, batch_pairs, seed, json, batch } => {
+        Command::Adapt {
+            model,
+            pairs: train_file,
+            val,
+            output,
+            beta,
+            lr,
+            steps,
+            weight_decay,
+            batch_pairs,
+            seed,
+            json,
+            batch,
+        } => {
             let weights = load_model(model.as_ref())?;
             let (train, mut errors) = pairs::read_pairs(&train_file)?;
             let (valp, val_errors) = pairs::read_pairs(&val)?;
             errors.extend(val_errors);
-            let mut student = Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;
-            let req = Request { sets: vec![&train, &valp], nonground: &[], want_phi: true, moments_of: Some(0), batch };
+            let mut student =
+                Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;
+            let req = Request {
+                sets: vec![&train, &valp],
+                nonground: &[],
+                want_phi: true,
+                moments_of: Some(0),
+                batch,
+            };
             let ev = evaluate::evaluate(&mut student, &req);
-            for (file, set, sums) in [(&train_file, &train, &ev.summaries[0]), (&val, &valp, &ev.summaries[1])] {
+            for (file, set, sums) in [
+                (&train_file, &train, &ev.summaries[0]),
+                (&val, &valp, &ev.summaries[1]),
+            ] {
                 errors.extend(evaluate::report(file, set, sums).errors);
             }
             print_errors(&errors);
@@ -363,7 +431,14 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 .into());
             }
             let moments = ev.moments.expect("moments were requested");
-            let opts = AdaptOptions { beta, lr, steps, weight_decay, batch_pairs, seed };
+            let opts = AdaptOptions {
+                beta,
+                lr,
+                steps,
+                weight_decay,
+                batch_pairs,
+                seed,
+            };
             let fit = adapt::fit(&train_d, &val_d, &moments, &opts);
             let mut meta = std::collections::HashMap::new();
             for (k, v) in [
@@ -382,7 +457,11 @@ fn run(cli: Cli) -> Result<(), Failure> {
             ] {
                 meta.insert(k.to_string(), v);
             }
-            let site = Site { weight: fit.weight.iter().map(|&v| v as f32).collect(), bias: fit.bias as f32, metadata: meta };
+            let site = Site {
+                weight: fit.weight.iter().map(|&v| v as f32).collect(),
+                bias: fit.bias as f32,
+                metadata: meta,
+            };
             site.write(&output)?;
             if json {
                 let curve: Vec<_> = fit
@@ -400,15 +479,31 @@ fn run(cli: Cli) -> Result<(), Failure> {
                     })
                 );
             } else {
-                println!("{} TRAIN pairs, {} VAL pairs, {} frames", train_d.len(), val_d.len(), ev.frames);
+                println!(
+                    "{} TRAIN pairs, {} VAL pairs, {} frames",
+                    train_d.len(),
+                    val_d.len(),
+                    ev.frames
+                );
                 let every = (steps / 10).max(1);
                 println!("  step      loss   VAL acc");
-                for c in fit.curve.iter().filter(|c| c.step % every == 0 || c.step == fit.step) {
+                for c in fit
+                    .curve
+                    .iter()
+                    .filter(|c| c.step % every == 0 || c.step == fit.step)
+                {
                     let mark = if c.step == fit.step { "  <- kept" } else { "" };
-                    println!("  {:4}  {:8.4}   {:.4}{mark}", c.step, c.loss, c.val_accuracy);
+                    println!(
+                        "  {:4}  {:8.4}   {:.4}{mark}",
+                        c.step, c.loss, c.val_accuracy
+                    );
                 }
                 if fit.fell_back {
-                    println!("no step beat step 0 on VAL ({:.4}): wrote w = 0, b = 0 to {}", fit.val_accuracy_step0, output.display());
+                    println!(
+                        "no step beat step 0 on VAL ({:.4}): wrote w = 0, b = 0 to {}",
+                        fit.val_accuracy_step0,
+                        output.display()
+                    );
                 } else {
                     println!(
                         "kept step {}: VAL accuracy {:.4} -> {:.4}; wrote {}",

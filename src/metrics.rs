@@ -33,7 +33,13 @@ pub fn region_score(c: &[f64], d: &[f32]) -> Option<f64> {
     if total <= 0.0 {
         return None;
     }
-    Some(c.iter().zip(d).map(|(&ci, &di)| ci * di as f64).sum::<f64>() / total)
+    Some(
+        c.iter()
+            .zip(d)
+            .map(|(&ci, &di)| ci * di as f64)
+            .sum::<f64>()
+            / total,
+    )
 }
 
 /// A pair is correct when the preferred region scores strictly higher (ties are wrong).
@@ -105,8 +111,14 @@ impl RunReader {
 }
 
 /// Merges runs in key order, summing counts of equal keys, into `sink`.
-fn merge(runs: &[tempfile::NamedTempFile], mut sink: impl FnMut(Entry) -> Result<()>) -> Result<()> {
-    let mut readers: Vec<RunReader> = runs.iter().map(|r| Ok(RunReader(BufReader::new(r.reopen()?)))).collect::<Result<_>>()?;
+fn merge(
+    runs: &[tempfile::NamedTempFile],
+    mut sink: impl FnMut(Entry) -> Result<()>,
+) -> Result<()> {
+    let mut readers: Vec<RunReader> = runs
+        .iter()
+        .map(|r| Ok(RunReader(BufReader::new(r.reopen()?))))
+        .collect::<Result<_>>()?;
     let mut heap = BinaryHeap::new();
     let mut heads: Vec<Option<Entry>> = Vec::with_capacity(readers.len());
     for (i, r) in readers.iter_mut().enumerate() {
@@ -146,18 +158,30 @@ impl Default for Auroc {
 
 impl Auroc {
     pub fn new() -> Auroc {
-        Auroc { runs: Vec::new(), positives: 0, negatives: 0 }
+        Auroc {
+            runs: Vec::new(),
+            positives: 0,
+            negatives: 0,
+        }
     }
 
     /// Adds one image's pixels: `scores[i]` with label `positive[i]`.
     pub fn add(&mut self, scores: &[f32], positive: &[bool]) -> Result<()> {
         if scores.len() != positive.len() {
-            bail!("AUROC: {} scores but {} labels", scores.len(), positive.len());
+            bail!(
+                "AUROC: {} scores but {} labels",
+                scores.len(),
+                positive.len()
+            );
         }
         if let Some(v) = scores.iter().find(|v| v.is_nan()) {
             bail!("AUROC: score {v} is not a number");
         }
-        let mut keyed: Vec<(u32, bool)> = scores.iter().zip(positive).map(|(&s, &p)| (order_key(s), p)).collect();
+        let mut keyed: Vec<(u32, bool)> = scores
+            .iter()
+            .zip(positive)
+            .map(|(&s, &p)| (order_key(s), p))
+            .collect();
         keyed.sort_unstable_by_key(|e| e.0);
         let mut entries: Vec<Entry> = Vec::new();
         for (k, p) in keyed {

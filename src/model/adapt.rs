@@ -37,7 +37,11 @@ pub struct Moments {
 
 impl Moments {
     pub fn new(channels: usize) -> Moments {
-        Moments { count: 0, mean: vec![0.0; channels], second: vec![0.0; channels * channels] }
+        Moments {
+            count: 0,
+            mean: vec![0.0; channels],
+            second: vec![0.0; channels * channels],
+        }
     }
 
     /// Adds the cells of one frame (`phi` [cells, C′]).
@@ -78,7 +82,14 @@ pub struct AdaptOptions {
 
 impl Default for AdaptOptions {
     fn default() -> Self {
-        AdaptOptions { beta: 0.1, lr: 0.01, steps: 300, weight_decay: 0.0, batch_pairs: None, seed: 0 }
+        AdaptOptions {
+            beta: 0.1,
+            lr: 0.05,
+            steps: 300,
+            weight_decay: 0.0,
+            batch_pairs: None,
+            seed: 0,
+        }
     }
 }
 
@@ -139,7 +150,12 @@ fn penalty(m: &Moments, w: &[f64], b: f64) -> f64 {
     let c = w.len();
     let mut q = 0.0;
     for i in 0..c {
-        q += w[i] * m.second[i * c..(i + 1) * c].iter().zip(w).map(|(s, x)| s * x).sum::<f64>();
+        q += w[i]
+            * m.second[i * c..(i + 1) * c]
+                .iter()
+                .zip(w)
+                .map(|(s, x)| s * x)
+                .sum::<f64>();
     }
     let wm: f64 = w.iter().zip(&m.mean).map(|(a, b)| a * b).sum();
     q + 2.0 * b * wm + b * b
@@ -147,7 +163,13 @@ fn penalty(m: &Moments, w: &[f64], b: f64) -> f64 {
 
 /// Fits (w, b) on `train`, keeping the step with the highest accuracy on `val` (the earliest on
 /// ties); falls back to w = 0, b = 0 when no step beats step 0.
-pub fn fit(train: &[PairDiff], val: &[PairDiff], moments: &Moments, opts: &AdaptOptions) -> AdaptResult {
+#[allow(clippy::needless_range_loop)] // the AdamW update reads like its equations
+pub fn fit(
+    train: &[PairDiff],
+    val: &[PairDiff],
+    moments: &Moments,
+    opts: &AdaptOptions,
+) -> AdaptResult {
     let c = moments.mean.len();
     let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
     let mut w = vec![0f64; c];
@@ -156,12 +178,18 @@ pub fn fit(train: &[PairDiff], val: &[PairDiff], moments: &Moments, opts: &Adapt
     let (mut mb, mut vb) = (0f64, 0f64);
     let mut rng = Rng::new(opts.seed);
     let acc0 = accuracy(val, &w);
-    let mut curve = vec![CurvePoint { step: 0, loss: objective(train, moments, opts.beta, &w, b), val_accuracy: acc0 }];
+    let mut curve = vec![CurvePoint {
+        step: 0,
+        loss: objective(train, moments, opts.beta, &w, b),
+        val_accuracy: acc0,
+    }];
     let (mut best_acc, mut best_step, mut best_w, mut best_b) = (acc0, 0usize, w.clone(), b);
     let mut batch: Vec<usize> = (0..train.len()).collect();
     for step in 1..=opts.steps {
         if let Some(k) = opts.batch_pairs.filter(|&k| k < train.len()) {
-            batch = (0..k).map(|_| (rng.next_u64() % train.len() as u64) as usize).collect();
+            batch = (0..k)
+                .map(|_| (rng.next_u64() % train.len() as u64) as usize)
+                .collect();
         }
         // gradient of L (pair term over the batch, rescaled to the full sum)
         let scale = train.len() as f64 / batch.len().max(1) as f64;
@@ -176,7 +204,11 @@ pub fn fit(train: &[PairDiff], val: &[PairDiff], moments: &Moments, opts: &Adapt
         }
         let wm: f64 = w.iter().zip(&moments.mean).map(|(a, m)| a * m).sum();
         for i in 0..c {
-            let sw: f64 = moments.second[i * c..(i + 1) * c].iter().zip(&w).map(|(s, x)| s * x).sum();
+            let sw: f64 = moments.second[i * c..(i + 1) * c]
+                .iter()
+                .zip(&w)
+                .map(|(s, x)| s * x)
+                .sum();
             gw[i] += opts.beta * (2.0 * sw + 2.0 * b * moments.mean[i]);
         }
         gb += opts.beta * (2.0 * wm + 2.0 * b);
@@ -195,7 +227,11 @@ pub fn fit(train: &[PairDiff], val: &[PairDiff], moments: &Moments, opts: &Adapt
         b -= opts.lr * (mb / c1) / ((vb / c2).sqrt() + eps);
 
         let acc = accuracy(val, &w);
-        curve.push(CurvePoint { step, loss: objective(train, moments, opts.beta, &w, b), val_accuracy: acc });
+        curve.push(CurvePoint {
+            step,
+            loss: objective(train, moments, opts.beta, &w, b),
+            val_accuracy: acc,
+        });
         if acc > best_acc {
             (best_acc, best_step, best_w, best_b) = (acc, step, w.clone(), b);
         }

@@ -59,8 +59,18 @@ impl Site {
         let w: Vec<u8> = self.weight.iter().flat_map(|v| v.to_le_bytes()).collect();
         let b: Vec<u8> = self.bias.to_le_bytes().to_vec();
         let views = vec![
-            ("residual.bias".to_string(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1], &b)?),
-            ("residual.weight".to_string(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1, self.weight.len()], &w)?),
+            (
+                "residual.bias".to_string(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![1], &b)?,
+            ),
+            (
+                "residual.weight".to_string(),
+                safetensors::tensor::TensorView::new(
+                    safetensors::Dtype::F32,
+                    vec![1, self.weight.len()],
+                    &w,
+                )?,
+            ),
         ];
         let bytes = safetensors::serialize(views, Some(self.metadata.clone()))?;
         crate::util::write_atomic(path, &bytes)

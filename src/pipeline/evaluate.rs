@@ -41,11 +41,20 @@ pub struct Request<'a> {
     pub batch: usize,
 }
 
-fn summarize(region: &Region, frame: &Maps, width: usize, height: usize, want_phi: bool) -> Result<Summary, String> {
+fn summarize(
+    region: &Region,
+    frame: &Maps,
+    width: usize,
+    height: usize,
+    want_phi: bool,
+) -> Result<Summary, String> {
     let mask = region_mask(region, width, height).map_err(|e| format!("{e:#}"))?;
     let c = metrics::coverage(&mask, height, width, frame.grid_h, frame.grid_w);
     let score = metrics::region_score(&c, &frame.preference).ok_or_else(|| {
-        format!("empty region in {} (no pixel selected)", region.image.display())
+        format!(
+            "empty region in {} (no pixel selected)",
+            region.image.display()
+        )
     })?;
     let phi = if want_phi {
         let f = frame.features.as_ref().expect("features were requested");
@@ -67,45 +76,77 @@ fn summarize(region: &Region, frame: &Maps, width: usize, height: usize, want_ph
     Ok(Summary { score, phi })
 }
 
+/// Who uses an image: regions as (set, pair, side) and non-ground lines.
+type Users = (Vec<(usize, usize, usize)>, Vec<usize>);
+
 /// Runs the student over every image the request names and reduces each frame.
 pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
     // image → the regions (set, pair, side) and non-ground lines that use it
-    let mut users: BTreeMap<PathBuf, (Vec<(usize, usize, usize)>, Vec<usize>)> = BTreeMap::new();
+    let mut users: BTreeMap<PathBuf, Users> = BTreeMap::new();
     for (s, set) in req.sets.iter().enumerate() {
         for (i, p) in set.iter().enumerate() {
-            users.entry(p.pos.image.clone()).or_default().0.push((s, i, 0));
-            users.entry(p.neg.image.clone()).or_default().0.push((s, i, 1));
+            users
+                .entry(p.pos.image.clone())
+                .or_default()
+                .0
+                .push((s, i, 0));
+            users
+                .entry(p.neg.image.clone())
+                .or_default()
+                .0
+                .push((s, i, 1));
         }
     }
     for (i, n) in req.nonground.iter().enumerate() {
         users.entry(n.image.clone()).or_default().1.push(i);
     }
     let pending = || Err::<Summary, String>("not evaluated".into());
-    let mut summaries: Vec<Vec<[Result<Summary, String>; 2]>> =
-        req.sets.iter().map(|s| (0..s.len()).map(|_| [pending(), pending()]).collect()).collect();
+    let mut summaries: Vec<Vec<[Result<Summary, String>; 2]>> = req
+        .sets
+        .iter()
+        .map(|s| (0..s.len()).map(|_| [pending(), pending()]).collect())
+        .collect();
     let mut auroc = (!req.nonground.is_empty()).then(Auroc::new);
     let mut nonground_errors = Vec::new();
-    let mut moments = req.moments_of.map(|_| Moments::new(student.config.heads.channels));
+    let mut moments = req
+        .moments_of
+        .map(|_| Moments::new(student.config.heads.channels));
     let moment_frames: HashSet<&Path> = match req.moments_of {
-        Some(s) => req.sets[s].iter().flat_map(|p| [p.pos.image.as_path(), p.neg.image.as_path()]).collect(),
+        Some(s) => req.sets[s]
+            .iter()
+            .flat_map(|p| [p.pos.image.as_path(), p.neg.image.as_path()])
+            .collect(),
         None => Default::default(),
     };
-    let (w, h) = (student.config.heads.image_w as u32, student.config.heads.image_h as u32);
+    let (w, h) = (
+        student.config.heads.image_w as u32,
+        student.config.heads.image_h as u32,
+    );
     let images: Vec<&PathBuf> = users.keys().collect();
     let mut frames = 0;
     let want_features = req.want_phi || req.moments_of.is_some();
     for chunk in images.chunks(req.batch.max(1)) {
-        let decoded: Vec<_> = chunk.par_iter().map(|p| (*p, preprocess::load(p, w, h))).collect();
+        let decoded: Vec<_> = chunk
+            .par_iter()
+            .map(|p| (*p, preprocess::load(p, w, h)))
+            .collect();
         let mut ok: Vec<(&PathBuf, usize, usize)> = Vec::new();
         let mut input = Vec::new();
-        let fail = |p: &PathBuf, msg: String, summaries: &mut Vec<Vec<[Result<Summary, String>; 2]>>, nonground_errors: &mut Vec<LineError>| {
+        let fail = |p: &PathBuf,
+                    msg: String,
+                    summaries: &mut Vec<Vec<[Result<Summary, String>; 2]>>,
+                    nonground_errors: &mut Vec<LineError>| {
             let (regions, lines) = &users[p];
             for &(s, i, side) in regions {
                 summaries[s][i][side] = Err(msg.clone());
             }
             for &l in lines {
                 let n = &req.nonground[l];
-                nonground_errors.push(LineError { file: PathBuf::new(), line: n.line, message: msg.clone() });
+                nonground_errors.push(LineError {
+                    file: PathBuf::new(),
+                    line: n.line,
+                    message: msg.clone(),
+                });
             }
         };
         for (p, r) in decoded {
@@ -124,7 +165,12 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
             Ok(m) => m,
             Err(e) => {
                 for (p, _, _) in &ok {
-                    fail(p, format!("GPU error: {e:#}"), &mut summaries, &mut nonground_errors);
+                    fail(
+                        p,
+                        format!("GPU error: {e:#}"),
+                        &mut summaries,
+                        &mut nonground_errors,
+                    );
                 }
                 continue;
             }
@@ -145,20 +191,36 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
                 let r = (|| -> Result<()> {
                     let mask = super::pairs::read_mask(&n.mask)?;
                     let labels = mask.select(None, &n.mask)?;
-                    let pi = super::output::upsample(&m.nonground, m.grid_h, m.grid_w, mask.height, mask.width);
+                    let pi = super::output::upsample(
+                        &m.nonground,
+                        m.grid_h,
+                        m.grid_w,
+                        mask.height,
+                        mask.width,
+                    );
                     if let Some(a) = auroc.as_mut() {
                         a.add(&pi, &labels)?;
                     }
                     Ok(())
                 })();
                 if let Err(e) = r {
-                    nonground_errors.push(LineError { file: PathBuf::new(), line: n.line, message: format!("{e:#}") });
+                    nonground_errors.push(LineError {
+                        file: PathBuf::new(),
+                        line: n.line,
+                        message: format!("{e:#}"),
+                    });
                 }
             }
         }
     }
     let auroc = auroc.map(|a| a.finish().map_err(|e| format!("{e:#}")));
-    Evaluation { summaries, auroc, nonground_errors, moments: moments.map(Moments::finish), frames }
+    Evaluation {
+        summaries,
+        auroc,
+        nonground_errors,
+        moments: moments.map(Moments::finish),
+        frames,
+    }
 }
 
 /// Pairwise accuracy of one set, overall and per relation.
@@ -184,7 +246,11 @@ impl PairReport {
 
 /// Scores one set of pairs from its summaries: correct when score(pos) > score(neg) (ties are
 /// wrong); a pair with a failed or empty region is skipped and reported by line.
-pub fn report(file: &Path, pairs: &[Pair], summaries: &[[Result<Summary, String>; 2]]) -> PairReport {
+pub fn report(
+    file: &Path,
+    pairs: &[Pair],
+    summaries: &[[Result<Summary, String>; 2]],
+) -> PairReport {
     let mut r = PairReport::default();
     for (p, [pos, neg]) in pairs.iter().zip(summaries) {
         match (pos, neg) {
@@ -201,7 +267,11 @@ pub fn report(file: &Path, pairs: &[Pair], summaries: &[[Result<Summary, String>
             (Err(e), _) | (_, Err(e)) => {
                 r.skipped += 1;
                 let side = if pos.is_err() { "pos" } else { "neg" };
-                r.errors.push(LineError { file: file.to_path_buf(), line: p.line, message: format!("{side}: {e}") });
+                r.errors.push(LineError {
+                    file: file.to_path_buf(),
+                    line: p.line,
+                    message: format!("{side}: {e}"),
+                });
             }
         }
     }
@@ -215,7 +285,10 @@ pub fn pair_diffs(summaries: &[[Result<Summary, String>; 2]]) -> Vec<PairDiff> {
         .filter_map(|s| match s {
             [Ok(a), Ok(b)] => {
                 let (pa, pb) = (a.phi.as_ref()?, b.phi.as_ref()?);
-                Some(PairDiff { ds: a.score - b.score, dphi: pa.iter().zip(pb).map(|(x, y)| x - y).collect() })
+                Some(PairDiff {
+                    ds: a.score - b.score,
+                    dphi: pa.iter().zip(pb).map(|(x, y)| x - y).collect(),
+                })
             }
             _ => None,
         })
@@ -224,5 +297,11 @@ pub fn pair_diffs(summaries: &[[Result<Summary, String>; 2]]) -> Vec<PairDiff> {
 
 /// Line errors of the non-ground file carry its path.
 pub fn with_file(errors: Vec<LineError>, file: &Path) -> Vec<LineError> {
-    errors.into_iter().map(|e| LineError { file: file.to_path_buf(), ..e }).collect()
+    errors
+        .into_iter()
+        .map(|e| LineError {
+            file: file.to_path_buf(),
+            ..e
+        })
+        .collect()
 }

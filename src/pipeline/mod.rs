@@ -2,9 +2,9 @@
 //! inputs and naming outputs ([`inputs`]), writing maps ([`output`]), and the batch driver
 //! ([`score`]) behind `travpro score`.
 
+pub mod evaluate;
 pub mod inputs;
 pub mod output;
 pub mod pairs;
-pub mod evaluate;
 pub mod preprocess;
 pub mod score;

@@ -14,8 +14,14 @@ use std::path::{Path, PathBuf};
 pub enum RegionKind {
     Whole,
     /// `label: None` = non-zero pixels of a binary mask.
-    Mask { path: PathBuf, label: Option<u64> },
-    Point { x: u64, y: u64 },
+    Mask {
+        path: PathBuf,
+        label: Option<u64>,
+    },
+    Point {
+        x: u64,
+        y: u64,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -74,21 +80,31 @@ pub fn parse_region(v: &Value, base: &Path) -> Result<Region> {
     let kind = match (has("mask"), has("point")) {
         (true, true) => bail!("a region has either \"mask\" or \"point\", not both"),
         (false, true) => {
-            let pt = v["point"].as_array().filter(|a| a.len() == 2).ok_or_else(|| anyhow!("\"point\" must be [x, y]"))?;
+            let pt = v["point"]
+                .as_array()
+                .filter(|a| a.len() == 2)
+                .ok_or_else(|| anyhow!("\"point\" must be [x, y]"))?;
             let coord = |c: &Value, name: &str| -> Result<u64> {
-                let f = c.as_f64().ok_or_else(|| anyhow!("\"point\" {name} must be a number, found {c}"))?;
+                let f = c
+                    .as_f64()
+                    .ok_or_else(|| anyhow!("\"point\" {name} must be a number, found {c}"))?;
                 if !(f >= 0.0 && f.is_finite()) {
                     bail!("\"point\" {name} = {f} is outside the image");
                 }
                 Ok(f.floor() as u64)
             };
-            RegionKind::Point { x: coord(&pt[0], "x")?, y: coord(&pt[1], "y")? }
+            RegionKind::Point {
+                x: coord(&pt[0], "x")?,
+                y: coord(&pt[1], "y")?,
+            }
         }
         (true, false) => {
             let path = resolve(base, string_field(v, "mask")?);
             let label = match v.get("label") {
                 None | Some(Value::Null) => None,
-                Some(l) => Some(l.as_u64().ok_or_else(|| anyhow!("\"label\" must be a non-negative integer, found {l}"))?),
+                Some(l) => Some(l.as_u64().ok_or_else(|| {
+                    anyhow!("\"label\" must be a non-negative integer, found {l}")
+                })?),
             };
             RegionKind::Mask { path, label }
         }
@@ -103,7 +119,8 @@ pub fn parse_region(v: &Value, base: &Path) -> Result<Region> {
 }
 
 fn read_lines(path: &Path) -> Result<Vec<(usize, String)>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     Ok(text
         .lines()
         .enumerate()
@@ -125,18 +142,35 @@ pub fn read_pairs(path: &Path) -> Result<(Vec<Pair>, Vec<LineError>)> {
     for (line, text) in read_lines(path)? {
         let parsed = (|| -> Result<Pair> {
             let v: Value = serde_json::from_str(&text).map_err(|e| anyhow!("bad JSON: {e}"))?;
-            let pos = parse_region(v.get("pos").ok_or_else(|| anyhow!("missing \"pos\""))?, &base).context("\"pos\"")?;
-            let neg = parse_region(v.get("neg").ok_or_else(|| anyhow!("missing \"neg\""))?, &base).context("\"neg\"")?;
+            let pos = parse_region(
+                v.get("pos").ok_or_else(|| anyhow!("missing \"pos\""))?,
+                &base,
+            )
+            .context("\"pos\"")?;
+            let neg = parse_region(
+                v.get("neg").ok_or_else(|| anyhow!("missing \"neg\""))?,
+                &base,
+            )
+            .context("\"neg\"")?;
             let relation = match v.get("relation") {
                 None | Some(Value::Null) => None,
                 Some(Value::String(s)) => Some(s.clone()),
                 Some(other) => bail!("\"relation\" must be a string, found {other}"),
             };
-            Ok(Pair { line, pos, neg, relation })
+            Ok(Pair {
+                line,
+                pos,
+                neg,
+                relation,
+            })
         })();
         match parsed {
             Ok(p) => pairs.push(p),
-            Err(e) => errors.push(LineError { file: path.to_path_buf(), line, message: format!("{e:#}") }),
+            Err(e) => errors.push(LineError {
+                file: path.to_path_buf(),
+                line,
+                message: format!("{e:#}"),
+            }),
         }
     }
     Ok((pairs, errors))
@@ -157,11 +191,19 @@ pub fn read_nonground(path: &Path) -> Result<(Vec<NonGround>, Vec<LineError>)> {
     for (line, text) in read_lines(path)? {
         let parsed = (|| -> Result<NonGround> {
             let v: Value = serde_json::from_str(&text).map_err(|e| anyhow!("bad JSON: {e}"))?;
-            Ok(NonGround { line, image: resolve(&base, string_field(&v, "image")?), mask: resolve(&base, string_field(&v, "mask")?) })
+            Ok(NonGround {
+                line,
+                image: resolve(&base, string_field(&v, "image")?),
+                mask: resolve(&base, string_field(&v, "mask")?),
+            })
         })();
         match parsed {
             Ok(n) => out.push(n),
-            Err(e) => errors.push(LineError { file: path.to_path_buf(), line, message: format!("{e:#}") }),
+            Err(e) => errors.push(LineError {
+                file: path.to_path_buf(),
+                line,
+                message: format!("{e:#}"),
+            }),
         }
     }
     Ok((out, errors))
@@ -178,21 +220,28 @@ pub struct MaskImage {
 }
 
 pub fn read_mask(path: &Path) -> Result<MaskImage> {
-    let file = std::fs::File::open(path).with_context(|| format!("mask {}: cannot open", path.display()))?;
+    let file = std::fs::File::open(path)
+        .with_context(|| format!("mask {}: cannot open", path.display()))?;
     let mut dec = png::Decoder::new(std::io::BufReader::new(file));
     dec.set_transformations(png::Transformations::IDENTITY);
-    let mut reader = dec.read_info().map_err(|e| anyhow!("mask {}: not a readable PNG: {e}", path.display()))?;
+    let mut reader = dec
+        .read_info()
+        .map_err(|e| anyhow!("mask {}: not a readable PNG: {e}", path.display()))?;
     let info = reader.info();
     let (width, height) = (info.width as usize, info.height as usize);
     let (color, depth) = reader.output_color_type();
     let channels = color.samples();
     let bits = depth as u8 as usize;
-    let size = reader.output_buffer_size().ok_or_else(|| anyhow!("mask {}: image too large", path.display()))?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| anyhow!("mask {}: image too large", path.display()))?;
     if size > 1 << 30 {
         bail!("mask {}: {}x{} is too large", path.display(), width, height);
     }
     let mut buf = vec![0u8; size];
-    let frame = reader.next_frame(&mut buf).map_err(|e| anyhow!("mask {}: cannot decode: {e}", path.display()))?;
+    let frame = reader
+        .next_frame(&mut buf)
+        .map_err(|e| anyhow!("mask {}: cannot decode: {e}", path.display()))?;
     let line = frame.line_size;
     let mut values = vec![0u16; width * height];
     let sample = |row: &[u8], i: usize| -> u16 {
@@ -223,7 +272,12 @@ pub fn read_mask(path: &Path) -> Result<MaskImage> {
             values[y * width + x] = v;
         }
     }
-    Ok(MaskImage { width, height, values, single_channel: color_channels == 1 })
+    Ok(MaskImage {
+        width,
+        height,
+        values,
+        single_channel: color_channels == 1,
+    })
 }
 
 impl MaskImage {
@@ -232,7 +286,10 @@ impl MaskImage {
         match label {
             Some(l) => {
                 if !self.single_channel {
-                    bail!("mask {}: a label map must be a gray or palette PNG", path.display());
+                    bail!(
+                        "mask {}: a label map must be a gray or palette PNG",
+                        path.display()
+                    );
                 }
                 Ok(self.values.iter().map(|&v| v as u64 == l).collect())
             }
@@ -248,7 +305,10 @@ pub fn region_mask(region: &Region, width: usize, height: usize) -> Result<Vec<b
         RegionKind::Point { x, y } => {
             let (x, y) = (*x as usize, *y as usize);
             if x >= width || y >= height {
-                bail!("point [{x}, {y}] is outside the {width}x{height} image {}", region.image.display());
+                bail!(
+                    "point [{x}, {y}] is outside the {width}x{height} image {}",
+                    region.image.display()
+                );
             }
             let mut m = vec![false; width * height];
             m[y * width + x] = true;
