@@ -336,3 +336,35 @@ fn an_unmatched_adapter_name_is_an_error_not_a_panic() {
         text(&o)
     );
 }
+
+#[test]
+fn a_site_fit_on_another_model_warns() {
+    let tmp = tempfile::tempdir().unwrap();
+    let model = tmp.path().join("a.safetensors");
+    convert("a_hd48_reg4", true, &model, "f32");
+    let mut site =
+        travpro::model::Site::read(&fixture("a_hd48_reg4").join("site.safetensors"), 24).unwrap();
+    site.metadata
+        .insert("model".into(), "0123456789abcdef".into());
+    let path = tmp.path().join("other.safetensors");
+    site.write(&path).unwrap();
+    let img = fixture("a_hd48_reg4").join("img0.png");
+    let out = tmp.path().join("out");
+    let o = travpro(&[
+        "score",
+        "-q",
+        "--model",
+        model.to_str().unwrap(),
+        "--adapter",
+        path.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        img.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("was fit on another model (0123456789abcdef)"),
+        "{}",
+        text(&o)
+    );
+}
