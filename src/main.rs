@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use travpro::gpu::{self, Gpu};
 use travpro::model::adapt::{self, AdaptOptions};
+use travpro::model::weights::Load;
 use travpro::model::{Site, Student, StudentWeights};
 use travpro::pipeline::evaluate::{self, Request};
 use travpro::pipeline::pairs;
@@ -20,6 +21,30 @@ use travpro::pipeline::{inputs, output::SaveSet, score};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+}
+
+/// Where the model comes from, and how it is checked.
+#[derive(clap::Args)]
+struct ModelArg {
+    /// packed model (from `travpro convert`); default: the embedded untrained demo model
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// skip the NaN/Inf scan of the weights at load (shapes and bounds are always checked)
+    #[arg(long)]
+    no_check_finite: bool,
+}
+
+impl ModelArg {
+    fn load(&self) -> Result<StudentWeights> {
+        let opts = Load { check_finite: !self.no_check_finite };
+        match &self.model {
+            Some(p) => StudentWeights::read_packed_with(p, &opts),
+            None => {
+                eprintln!("travpro: no --model given: using the embedded demo model (untrained: its maps mean nothing)");
+                StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model")
+            }
+        }
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -46,15 +71,17 @@ enum Command {
         /// storage type of the packed weights
         #[arg(long, value_enum, default_value = "f32")]
         dtype: DType,
+        /// skip the NaN/Inf scan of the weights
+        #[arg(long)]
+        no_check_finite: bool,
         /// output model file
         #[arg(short, long)]
         output: PathBuf,
     },
     /// Score images: writes the preference map d, the non-ground map π and an overlay per image.
     Score {
-        /// packed model (from `travpro convert`); default: the embedded untrained demo model
-        #[arg(long)]
-        model: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArg,
         /// site adapter (residual.weight, residual.bias): d′ = d + residual(φ)
         #[arg(long)]
         adapter: Option<PathBuf>,
@@ -70,15 +97,23 @@ enum Command {
         /// no progress bar
         #[arg(long, short)]
         quiet: bool,
+        /// skip images whose requested outputs all exist (resume a killed job)
+        #[arg(long)]
+        skip_existing: bool,
+        /// score only shard K of N (0 <= K < N): a stable split by output path, for array jobs
+        #[arg(long, value_name = "K/N")]
+        shard: Option<inputs::Shard>,
+        /// stop at the first image that fails
+        #[arg(long)]
+        fail_fast: bool,
         /// image files or directories (walked recursively for .png, .jpg, .jpeg)
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
     },
     /// Pairwise ranking accuracy on ordered region pairs, and the pixel AUROC of π.
     Eval {
-        /// packed model; default: the embedded demo model
-        #[arg(long)]
-        model: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArg,
         /// site adapter whose d′ is evaluated
         #[arg(long)]
         adapter: Option<PathBuf>,
@@ -94,12 +129,14 @@ enum Command {
         /// images per GPU batch
         #[arg(long, default_value_t = 4)]
         batch: usize,
+        /// refuse image and mask paths outside this directory
+        #[arg(long)]
+        root: Option<PathBuf>,
     },
     /// Fit a site adapter d′ = d + wᵀφ + b from a few target pairs (the student stays frozen).
     Adapt {
-        /// packed model; default: the embedded demo model
-        #[arg(long)]
-        model: Option<PathBuf>,
+        #[command(flatten)]
+        model: ModelArg,
         /// TRAIN pairs (JSONL), the only ones with a gradient
         #[arg(long)]
         pairs: PathBuf,
@@ -133,6 +170,9 @@ enum Command {
         /// images per GPU batch
         #[arg(long, default_value_t = 4)]
         batch: usize,
+        /// refuse image and mask paths outside this directory
+        #[arg(long)]
+        root: Option<PathBuf>,
     },
 }
 
@@ -145,16 +185,6 @@ enum Failure {
 impl From<anyhow::Error> for Failure {
     fn from(e: anyhow::Error) -> Failure {
         Failure::Fatal(e)
-    }
-}
-
-fn load_model(path: Option<&PathBuf>) -> Result<StudentWeights> {
-    match path {
-        Some(p) => StudentWeights::read_packed(p),
-        None => {
-            eprintln!("travpro: no --model given: using the embedded demo model (untrained: its maps mean nothing)");
-            StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model")
-        }
     }
 }
 
@@ -192,9 +222,11 @@ fn run(cli: Cli) -> Result<(), Failure> {
             lora,
             heads,
             dtype,
+            no_check_finite,
             output,
         } => {
-            let w = StudentWeights::from_parts(&backbone, lora.as_deref(), &heads)?;
+            let load = Load { check_finite: !no_check_finite };
+            let w = StudentWeights::from_parts_with(&backbone, lora.as_deref(), &heads, &load)?;
             let dt = match dtype {
                 DType::F32 => safetensors::Dtype::F32,
                 DType::F16 => safetensors::Dtype::F16,
@@ -229,13 +261,29 @@ fn run(cli: Cli) -> Result<(), Failure> {
             save,
             batch,
             quiet,
+            skip_existing,
+            shard,
+            fail_fast,
             inputs,
         } => {
             if batch == 0 {
                 return Err(anyhow::anyhow!("--batch must be at least 1").into());
             }
-            let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
-            let weights = load_model(model.as_ref())?;
+            let (mut jobs, walk_problems) = inputs::collect(&inputs, &output)?;
+            let found = jobs.len();
+            if let Some(sh) = shard {
+                jobs.retain(|j| sh.keeps(j, &output));
+                eprintln!("travpro: shard {}/{}: {} of {found} images", sh.index, sh.count, jobs.len());
+            }
+            if skip_existing {
+                let kinds = save.kinds();
+                let before = jobs.len();
+                jobs.retain(|j| !kinds.iter().all(|k| j.output(k).is_file()));
+                if before > jobs.len() {
+                    eprintln!("travpro: --skip-existing: {} of {before} images already done", before - jobs.len());
+                }
+            }
+            let weights = model.load()?;
             let site = adapter
                 .as_deref()
                 .map(|p| load_site(p, &weights))
@@ -257,6 +305,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 save,
                 batch,
                 progress: !quiet,
+                fail_fast,
             };
             let summary = score::score(&mut student, &jobs, &opts);
             let failed = summary.failed.len() + walk_problems.len();
@@ -273,6 +322,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 }
             );
             if failed > 0 {
+                eprintln!("travpro: {failed} failed:");
+                for p in &walk_problems {
+                    eprintln!("  {p}");
+                }
+                for (p, e) in &summary.failed {
+                    eprintln!("  {}: {e}", p.display());
+                }
+                if fail_fast {
+                    eprintln!("travpro: stopped at the first failure (--fail-fast)");
+                }
                 Err(Failure::Inputs)
             } else {
                 Ok(())
@@ -285,19 +344,20 @@ fn run(cli: Cli) -> Result<(), Failure> {
             nonground,
             json,
             batch,
+            root,
         } => {
-            let weights = load_model(model.as_ref())?;
+            let weights = model.load()?;
             let site = adapter
                 .as_deref()
                 .map(|p| load_site(p, &weights))
                 .transpose()?;
             let (pair_list, mut errors) = match &pairs_file {
-                Some(p) => pairs::read_pairs(p)?,
+                Some(p) => pairs::read_pairs_in(p, root.as_deref())?,
                 None => (vec![], vec![]),
             };
             let unparsed = errors.len();
             let (ng, ng_errors) = match &nonground {
-                Some(p) => pairs::read_nonground(p)?,
+                Some(p) => pairs::read_nonground_in(p, root.as_deref())?,
                 None => (vec![], vec![]),
             };
             errors.extend(ng_errors);
@@ -398,10 +458,11 @@ fn run(cli: Cli) -> Result<(), Failure> {
             seed,
             json,
             batch,
+            root,
         } => {
-            let weights = load_model(model.as_ref())?;
-            let (train, mut errors) = pairs::read_pairs(&train_file)?;
-            let (valp, val_errors) = pairs::read_pairs(&val)?;
+            let weights = model.load()?;
+            let (train, mut errors) = pairs::read_pairs_in(&train_file, root.as_deref())?;
+            let (valp, val_errors) = pairs::read_pairs_in(&val, root.as_deref())?;
             errors.extend(val_errors);
             let mut student =
                 Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;

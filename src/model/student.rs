@@ -92,7 +92,7 @@ fn concat(parts: &[&[f32]]) -> Vec<f32> {
 impl Student {
     /// Uploads the weights and compiles the kernels.
     pub fn new(gpu: Arc<Gpu>, weights: &StudentWeights) -> Result<Student> {
-        weights.validate()?;
+        weights.validate_shapes()?;
         let c = weights.config.clone();
         let b = &c.backbone;
         let (d, inter, hd) = (b.hidden_size, b.intermediate_size, b.head_dim());

@@ -78,6 +78,19 @@ impl TensorFile {
     }
 }
 
+/// How weights are loaded.
+#[derive(Clone, Debug)]
+pub struct Load {
+    /// scan every value for NaN/Inf before anything reaches the GPU (default on)
+    pub check_finite: bool,
+}
+
+impl Default for Load {
+    fn default() -> Self {
+        Load { check_finite: true }
+    }
+}
+
 /// All tensors of a student (merged backbone and heads) under canonical names, with its config.
 #[derive(Clone, Debug)]
 pub struct StudentWeights {
@@ -155,9 +168,26 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<(String, Vec<usize>, bool)> {
 }
 
 impl StudentWeights {
-    /// Checks names, shapes and finiteness: every required tensor present with its shape, no
-    /// tensor the config does not explain.
+    /// Checks names, shapes and finiteness ([`Self::validate_shapes`] and
+    /// [`Self::check_finite`]).
     pub fn validate(&self) -> Result<()> {
+        self.validate_shapes()?;
+        self.check_finite()
+    }
+
+    /// Every value finite (the NaN/Inf scan; `--no-check-finite` skips it).
+    pub fn check_finite(&self) -> Result<()> {
+        for (name, t) in &self.tensors {
+            if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+                bail!("tensor {name}: element {i} is {} (weights must be finite)", t.data[i]);
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks names and shapes: every required tensor present with its shape, no tensor the
+    /// config does not explain.
+    pub fn validate_shapes(&self) -> Result<()> {
         self.config.validate()?;
         let expected = expected_tensors(&self.config);
         for (name, shape, required) in &expected {
@@ -165,14 +195,7 @@ impl StudentWeights {
                 Some(t) if t.shape != *shape => {
                     bail!("tensor {name}: shape {:?}, expected {:?}", t.shape, shape)
                 }
-                Some(t) => {
-                    if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
-                        bail!(
-                            "tensor {name}: element {i} is {} (weights must be finite)",
-                            t.data[i]
-                        );
-                    }
-                }
+                Some(_) => {}
                 None if *required => bail!("tensor {name} (shape {shape:?}) is missing"),
                 None => {}
             }
@@ -206,6 +229,16 @@ impl StudentWeights {
         lora_dir: Option<&Path>,
         heads_file: &Path,
     ) -> Result<StudentWeights> {
+        Self::from_parts_with(backbone_dir, lora_dir, heads_file, &Load::default())
+    }
+
+    /// [`Self::from_parts`] with load options.
+    pub fn from_parts_with(
+        backbone_dir: &Path,
+        lora_dir: Option<&Path>,
+        heads_file: &Path,
+        load: &Load,
+    ) -> Result<StudentWeights> {
         let cfg_path = backbone_dir.join("config.json");
         let text = std::fs::read_to_string(&cfg_path)
             .with_context(|| format!("reading {}", cfg_path.display()))?;
@@ -225,27 +258,35 @@ impl StudentWeights {
         };
         // Drop the unused mask token (training only) so packed files stay minimal.
         w.tensors.remove("embeddings.mask_token");
-        w.validate()?;
+        w.validate_shapes()?;
         if let Some(dir) = lora_dir {
             let summary = super::lora::merge_dir(&mut w, dir)?;
             w.config.lora = Some(summary);
-            w.validate().context("after merging LoRA")?;
+            w.validate_shapes().context("after merging LoRA")?;
+        }
+        if load.check_finite {
+            w.check_finite()?;
         }
         Ok(w)
     }
 
     /// Reads a packed model file written by [`StudentWeights::write_packed`].
     pub fn read_packed(path: &Path) -> Result<StudentWeights> {
+        Self::read_packed_with(path, &Load::default())
+    }
+
+    /// [`Self::read_packed`] with load options.
+    pub fn read_packed_with(path: &Path, load: &Load) -> Result<StudentWeights> {
         let f = TensorFile::read(path)?;
-        Self::from_packed_file(f, &path.display().to_string())
+        Self::from_packed_file(f, &path.display().to_string(), load)
     }
 
     /// Parses a packed model held in memory (the embedded demo model).
     pub fn parse_packed(bytes: &[u8], what: &str) -> Result<StudentWeights> {
-        Self::from_packed_file(TensorFile::parse(bytes, what)?, what)
+        Self::from_packed_file(TensorFile::parse(bytes, what)?, what, &Load::default())
     }
 
-    fn from_packed_file(f: TensorFile, what: &str) -> Result<StudentWeights> {
+    fn from_packed_file(f: TensorFile, what: &str, load: &Load) -> Result<StudentWeights> {
         let json = f.metadata.get("travpro").ok_or_else(|| {
             anyhow!("{what}: no `travpro` metadata; this is not a packed travpro model (make one with `travpro convert`)")
         })?;
@@ -261,7 +302,10 @@ impl StudentWeights {
             config,
             tensors: f.tensors,
         };
-        w.validate().with_context(|| what.to_string())?;
+        w.validate_shapes().with_context(|| what.to_string())?;
+        if load.check_finite {
+            w.check_finite().with_context(|| what.to_string())?;
+        }
         Ok(w)
     }
 

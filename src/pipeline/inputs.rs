@@ -79,3 +79,43 @@ pub fn collect(inputs: &[PathBuf], out: &Path) -> Result<(Vec<Job>, Vec<String>)
     }
     Ok((jobs, problems))
 }
+
+/// `--shard K/N`: job `j` belongs to shard `fnv1a64(path of j below OUT) mod N`, a split that is
+/// stable over runs and machines and needs no coordinator.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub index: u64,
+    pub count: u64,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Shard> {
+        let (k, n) = s.split_once('/').ok_or_else(|| anyhow::anyhow!("--shard {s:?}: expected K/N, e.g. 0/4"))?;
+        let (index, count): (u64, u64) = (
+            k.trim().parse().map_err(|_| anyhow::anyhow!("--shard {s:?}: K is not a number"))?,
+            n.trim().parse().map_err(|_| anyhow::anyhow!("--shard {s:?}: N is not a number"))?,
+        );
+        if count == 0 || index >= count {
+            bail!("--shard {s:?}: need 0 <= K < N (shards are numbered from 0)");
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl Shard {
+    pub fn keeps(&self, job: &Job, out: &Path) -> bool {
+        let rel = job.output_stem.strip_prefix(out).unwrap_or(&job.output_stem);
+        let key = rel.to_string_lossy().replace('\\', "/");
+        crate::seed::fnv1a64(&key) % self.count == self.index
+    }
+}
+
+impl Job {
+    /// `stem` + `kind`, e.g. `OUT/a/b` + `.preference.npy`.
+    pub fn output(&self, kind: &str) -> PathBuf {
+        let mut s = self.output_stem.as_os_str().to_owned();
+        s.push(kind);
+        PathBuf::from(s)
+    }
+}

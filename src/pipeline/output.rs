@@ -123,6 +123,26 @@ pub fn write_png(path: &Path, img: &RgbImage) -> Result<()> {
     write_atomic(path, &buf)
 }
 
+impl SaveSet {
+    /// The file suffixes this set writes.
+    pub fn kinds(&self) -> Vec<&'static str> {
+        let mut k = Vec::new();
+        if self.preference {
+            k.push(".preference.npy");
+        }
+        if self.nonground {
+            k.push(".nonground.npy");
+        }
+        if self.features {
+            k.push(".features.npy");
+        }
+        if self.png {
+            k.push(".png");
+        }
+        k
+    }
+}
+
 /// Writes the requested outputs for one image next to `stem` (`stem.preference.npy`, …).
 pub fn write_all(
     stem: &Path,

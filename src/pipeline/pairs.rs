@@ -53,12 +53,53 @@ impl std::fmt::Display for LineError {
     }
 }
 
-fn resolve(base: &Path, p: &str) -> PathBuf {
-    let p = Path::new(p);
-    if p.is_absolute() {
-        p.to_path_buf()
-    } else {
-        base.join(p)
+/// Where paths resolve: relative to the JSONL file, and (with `--root`) only inside `root`.
+#[derive(Clone, Debug)]
+pub struct Resolver {
+    base: PathBuf,
+    root: Option<PathBuf>,
+}
+
+/// `a/./b/../c` → `a/c`, without touching the file system.
+fn lexical(p: &Path) -> PathBuf {
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            std::path::Component::CurDir => {}
+            std::path::Component::ParentDir => {
+                if !out.pop() {
+                    out.push("..");
+                }
+            }
+            other => out.push(other),
+        }
+    }
+    out
+}
+
+impl Resolver {
+    pub fn new(jsonl: &Path, root: Option<&Path>) -> Result<Resolver> {
+        let root = match root {
+            Some(r) => Some(r.canonicalize().with_context(|| format!("--root {}", r.display()))?),
+            None => None,
+        };
+        Ok(Resolver { base: jsonl.parent().map(Path::to_path_buf).unwrap_or_default(), root })
+    }
+
+    fn resolve(&self, p: &str) -> Result<PathBuf> {
+        let q = Path::new(p);
+        let full = if q.is_absolute() { q.to_path_buf() } else { self.base.join(q) };
+        if let Some(root) = &self.root {
+            // symlinks are followed when the file exists; `..` is resolved either way
+            let real = full.canonicalize().unwrap_or_else(|_| {
+                let abs = std::env::current_dir().map(|d| d.join(&full)).unwrap_or_else(|_| full.clone());
+                lexical(&abs)
+            });
+            if !real.starts_with(root) {
+                bail!("{p:?} is outside the allowed root {}", root.display());
+            }
+        }
+        Ok(full)
     }
 }
 
@@ -70,12 +111,12 @@ fn string_field<'a>(v: &'a Value, key: &str) -> Result<&'a str> {
     }
 }
 
-/// Parses one REGION object; paths are resolved against `base`.
-pub fn parse_region(v: &Value, base: &Path) -> Result<Region> {
+/// Parses one REGION object.
+pub fn parse_region(v: &Value, paths: &Resolver) -> Result<Region> {
     if !v.is_object() {
         bail!("a region must be an object, found {v}");
     }
-    let image = resolve(base, string_field(v, "image")?);
+    let image = paths.resolve(string_field(v, "image")?)?;
     let has = |k: &str| v.get(k).is_some();
     let kind = match (has("mask"), has("point")) {
         (true, true) => bail!("a region has either \"mask\" or \"point\", not both"),
@@ -99,7 +140,7 @@ pub fn parse_region(v: &Value, base: &Path) -> Result<Region> {
             }
         }
         (true, false) => {
-            let path = resolve(base, string_field(v, "mask")?);
+            let path = paths.resolve(string_field(v, "mask")?)?;
             let label = match v.get("label") {
                 None | Some(Value::Null) => None,
                 Some(l) => Some(l.as_u64().ok_or_else(|| {
@@ -129,14 +170,15 @@ fn read_lines(path: &Path) -> Result<Vec<(usize, String)>> {
         .collect())
 }
 
-fn base_dir(path: &Path) -> PathBuf {
-    path.parent().map(Path::to_path_buf).unwrap_or_default()
-}
-
 /// Reads a pair file. Only an unreadable file is an error; bad lines come back in the second
 /// value with their numbers, and the good lines are still used.
 pub fn read_pairs(path: &Path) -> Result<(Vec<Pair>, Vec<LineError>)> {
-    let base = base_dir(path);
+    read_pairs_in(path, None)
+}
+
+/// [`read_pairs`], refusing paths outside `root` (`--root`).
+pub fn read_pairs_in(path: &Path, root: Option<&Path>) -> Result<(Vec<Pair>, Vec<LineError>)> {
+    let base = Resolver::new(path, root)?;
     let mut pairs = Vec::new();
     let mut errors = Vec::new();
     for (line, text) in read_lines(path)? {
@@ -185,7 +227,12 @@ pub struct NonGround {
 }
 
 pub fn read_nonground(path: &Path) -> Result<(Vec<NonGround>, Vec<LineError>)> {
-    let base = base_dir(path);
+    read_nonground_in(path, None)
+}
+
+/// [`read_nonground`], refusing paths outside `root`.
+pub fn read_nonground_in(path: &Path, root: Option<&Path>) -> Result<(Vec<NonGround>, Vec<LineError>)> {
+    let base = Resolver::new(path, root)?;
     let mut out = Vec::new();
     let mut errors = Vec::new();
     for (line, text) in read_lines(path)? {
@@ -193,8 +240,8 @@ pub fn read_nonground(path: &Path) -> Result<(Vec<NonGround>, Vec<LineError>)> {
             let v: Value = serde_json::from_str(&text).map_err(|e| anyhow!("bad JSON: {e}"))?;
             Ok(NonGround {
                 line,
-                image: resolve(&base, string_field(&v, "image")?),
-                mask: resolve(&base, string_field(&v, "mask")?),
+                image: base.resolve(string_field(&v, "image")?)?,
+                mask: base.resolve(string_field(&v, "mask")?)?,
             })
         })();
         match parsed {

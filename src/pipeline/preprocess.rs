@@ -11,18 +11,33 @@ use std::path::Path;
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// The largest image side `decode` accepts, and the most memory one decode may allocate: a
+/// 20 000 × 20 000 file is refused before it is decoded, whatever its compressed size.
+pub const MAX_SIDE: u32 = 16384;
+pub const MAX_DECODE_BYTES: u64 = 1 << 30;
+
 /// Decodes an image file to 8-bit RGB (format from the content, not the extension).
 pub fn decode(path: &Path) -> Result<RgbImage> {
-    let reader = image::ImageReader::open(path)
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_SIDE);
+    limits.max_image_height = Some(MAX_SIDE);
+    limits.max_alloc = Some(MAX_DECODE_BYTES);
+    let mut reader = image::ImageReader::open(path)
         .with_context(|| format!("{}: cannot open", path.display()))?
         .with_guessed_format()
         .with_context(|| format!("{}: cannot read", path.display()))?;
     if reader.format().is_none() {
         return Err(anyhow!("{}: not a PNG or JPEG image", path.display()));
     }
-    let img = reader
-        .decode()
-        .map_err(|e| anyhow!("{}: cannot decode: {e}", path.display()))?;
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| match e {
+        image::ImageError::Limits(l) => anyhow!(
+            "{}: too large to decode ({l}; at most {MAX_SIDE} pixels a side and {} MiB)",
+            path.display(),
+            MAX_DECODE_BYTES >> 20
+        ),
+        e => anyhow!("{}: cannot decode: {e}", path.display()),
+    })?;
     Ok(img.to_rgb8())
 }
 

@@ -18,6 +18,8 @@ pub struct ScoreOptions {
     pub batch: usize,
     /// Draw a progress bar (only on a terminal).
     pub progress: bool,
+    /// Stop at the first failed image.
+    pub fail_fast: bool,
 }
 
 /// What a run did.
@@ -105,12 +107,15 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
             }
         });
         for d in rx {
+            if opts.fail_fast && !summary.failed.is_empty() {
+                break; // dropping the receiver stops the decoder
+            }
             for (p, e) in &d.failed {
                 report(&pb, p, e);
             }
             pb.inc(d.failed.len() as u64);
             summary.failed.extend(d.failed);
-            if d.jobs.is_empty() {
+            if d.jobs.is_empty() || (opts.fail_fast && !summary.failed.is_empty()) {
                 continue;
             }
             let want_features = opts.save.features;
