@@ -36,7 +36,9 @@ struct ModelArg {
 
 impl ModelArg {
     fn load(&self) -> Result<StudentWeights> {
-        let opts = Load { check_finite: !self.no_check_finite };
+        let opts = Load {
+            check_finite: !self.no_check_finite,
+        };
         match &self.model {
             Some(p) => StudentWeights::read_packed_with(p, &opts),
             None => {
@@ -225,7 +227,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             no_check_finite,
             output,
         } => {
-            let load = Load { check_finite: !no_check_finite };
+            let load = Load {
+                check_finite: !no_check_finite,
+            };
             let w = StudentWeights::from_parts_with(&backbone, lora.as_deref(), &heads, &load)?;
             let dt = match dtype {
                 DType::F32 => safetensors::Dtype::F32,
@@ -273,14 +277,22 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let found = jobs.len();
             if let Some(sh) = shard {
                 jobs.retain(|j| sh.keeps(j, &output));
-                eprintln!("travpro: shard {}/{}: {} of {found} images", sh.index, sh.count, jobs.len());
+                eprintln!(
+                    "travpro: shard {}/{}: {} of {found} images",
+                    sh.index,
+                    sh.count,
+                    jobs.len()
+                );
             }
             if skip_existing {
                 let kinds = save.kinds();
                 let before = jobs.len();
                 jobs.retain(|j| !kinds.iter().all(|k| j.output(k).is_file()));
                 if before > jobs.len() {
-                    eprintln!("travpro: --skip-existing: {} of {before} images already done", before - jobs.len());
+                    eprintln!(
+                        "travpro: --skip-existing: {} of {before} images already done",
+                        before - jobs.len()
+                    );
                 }
             }
             let weights = model.load()?;

@@ -179,7 +179,10 @@ impl StudentWeights {
     pub fn check_finite(&self) -> Result<()> {
         for (name, t) in &self.tensors {
             if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
-                bail!("tensor {name}: element {i} is {} (weights must be finite)", t.data[i]);
+                bail!(
+                    "tensor {name}: element {i} is {} (weights must be finite)",
+                    t.data[i]
+                );
             }
         }
         Ok(())

@@ -91,10 +91,16 @@ pub struct Shard {
 impl std::str::FromStr for Shard {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> Result<Shard> {
-        let (k, n) = s.split_once('/').ok_or_else(|| anyhow::anyhow!("--shard {s:?}: expected K/N, e.g. 0/4"))?;
+        let (k, n) = s
+            .split_once('/')
+            .ok_or_else(|| anyhow::anyhow!("--shard {s:?}: expected K/N, e.g. 0/4"))?;
         let (index, count): (u64, u64) = (
-            k.trim().parse().map_err(|_| anyhow::anyhow!("--shard {s:?}: K is not a number"))?,
-            n.trim().parse().map_err(|_| anyhow::anyhow!("--shard {s:?}: N is not a number"))?,
+            k.trim()
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--shard {s:?}: K is not a number"))?,
+            n.trim()
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--shard {s:?}: N is not a number"))?,
         );
         if count == 0 || index >= count {
             bail!("--shard {s:?}: need 0 <= K < N (shards are numbered from 0)");
@@ -105,7 +111,10 @@ impl std::str::FromStr for Shard {
 
 impl Shard {
     pub fn keeps(&self, job: &Job, out: &Path) -> bool {
-        let rel = job.output_stem.strip_prefix(out).unwrap_or(&job.output_stem);
+        let rel = job
+            .output_stem
+            .strip_prefix(out)
+            .unwrap_or(&job.output_stem);
         let key = rel.to_string_lossy().replace('\\', "/");
         crate::seed::fnv1a64(&key) % self.count == self.index
     }

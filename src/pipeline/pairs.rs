@@ -80,19 +80,31 @@ fn lexical(p: &Path) -> PathBuf {
 impl Resolver {
     pub fn new(jsonl: &Path, root: Option<&Path>) -> Result<Resolver> {
         let root = match root {
-            Some(r) => Some(r.canonicalize().with_context(|| format!("--root {}", r.display()))?),
+            Some(r) => Some(
+                r.canonicalize()
+                    .with_context(|| format!("--root {}", r.display()))?,
+            ),
             None => None,
         };
-        Ok(Resolver { base: jsonl.parent().map(Path::to_path_buf).unwrap_or_default(), root })
+        Ok(Resolver {
+            base: jsonl.parent().map(Path::to_path_buf).unwrap_or_default(),
+            root,
+        })
     }
 
     fn resolve(&self, p: &str) -> Result<PathBuf> {
         let q = Path::new(p);
-        let full = if q.is_absolute() { q.to_path_buf() } else { self.base.join(q) };
+        let full = if q.is_absolute() {
+            q.to_path_buf()
+        } else {
+            self.base.join(q)
+        };
         if let Some(root) = &self.root {
             // symlinks are followed when the file exists; `..` is resolved either way
             let real = full.canonicalize().unwrap_or_else(|_| {
-                let abs = std::env::current_dir().map(|d| d.join(&full)).unwrap_or_else(|_| full.clone());
+                let abs = std::env::current_dir()
+                    .map(|d| d.join(&full))
+                    .unwrap_or_else(|_| full.clone());
                 lexical(&abs)
             });
             if !real.starts_with(root) {
@@ -231,7 +243,10 @@ pub fn read_nonground(path: &Path) -> Result<(Vec<NonGround>, Vec<LineError>)> {
 }
 
 /// [`read_nonground`], refusing paths outside `root`.
-pub fn read_nonground_in(path: &Path, root: Option<&Path>) -> Result<(Vec<NonGround>, Vec<LineError>)> {
+pub fn read_nonground_in(
+    path: &Path,
+    root: Option<&Path>,
+) -> Result<(Vec<NonGround>, Vec<LineError>)> {
     let base = Resolver::new(path, root)?;
     let mut out = Vec::new();
     let mut errors = Vec::new();

@@ -16,27 +16,42 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 pub const MAX_SIDE: u32 = 16384;
 pub const MAX_DECODE_BYTES: u64 = 1 << 30;
 
-/// Decodes an image file to 8-bit RGB (format from the content, not the extension).
+/// Decodes an image file to 8-bit RGB. The format comes from the content (its signature), not
+/// the extension; only PNG and JPEG are accepted.
 pub fn decode(path: &Path) -> Result<RgbImage> {
+    use std::io::Read;
+    let name = path.display();
+    let mut file = std::fs::File::open(path).with_context(|| format!("{name}: cannot open"))?;
+    let mut head = [0u8; 16];
+    let n = file
+        .read(&mut head)
+        .with_context(|| format!("{name}: cannot read"))?;
+    if n == 0 {
+        return Err(anyhow!("{name}: empty file (0 bytes)"));
+    }
+    let format = match image::guess_format(&head[..n]) {
+        Ok(f @ (image::ImageFormat::Png | image::ImageFormat::Jpeg)) => f,
+        Ok(f) => return Err(anyhow!("{name}: a {f:?} image; travpro reads PNG and JPEG")),
+        Err(_) => {
+            return Err(anyhow!(
+                "{name}: not a PNG or JPEG image (no PNG/JPEG signature)"
+            ))
+        }
+    };
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_SIDE);
     limits.max_image_height = Some(MAX_SIDE);
     limits.max_alloc = Some(MAX_DECODE_BYTES);
-    let mut reader = image::ImageReader::open(path)
-        .with_context(|| format!("{}: cannot open", path.display()))?
-        .with_guessed_format()
-        .with_context(|| format!("{}: cannot read", path.display()))?;
-    if reader.format().is_none() {
-        return Err(anyhow!("{}: not a PNG or JPEG image", path.display()));
-    }
+    let mut reader =
+        image::ImageReader::open(path).with_context(|| format!("{name}: cannot open"))?;
+    reader.set_format(format);
     reader.limits(limits);
     let img = reader.decode().map_err(|e| match e {
         image::ImageError::Limits(l) => anyhow!(
-            "{}: too large to decode ({l}; at most {MAX_SIDE} pixels a side and {} MiB)",
-            path.display(),
+            "{name}: too large to decode ({l}; at most {MAX_SIDE} pixels a side and {} MiB)",
             MAX_DECODE_BYTES >> 20
         ),
-        e => anyhow!("{}: cannot decode: {e}", path.display()),
+        e => anyhow!("{name}: cannot decode: {e}"),
     })?;
     Ok(img.to_rgb8())
 }
