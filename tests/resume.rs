@@ -10,7 +10,11 @@ use std::time::{Duration, Instant};
 fn inputs(dir: &Path, n: usize) {
     std::fs::create_dir_all(dir).unwrap();
     for i in 0..n {
-        std::fs::copy(fixture("a_hd48_reg4").join(if i % 2 == 0 { "img0.png" } else { "img1.png" }), dir.join(format!("f{i:03}.png"))).unwrap();
+        std::fs::copy(
+            fixture("a_hd48_reg4").join(if i % 2 == 0 { "img0.png" } else { "img1.png" }),
+            dir.join(format!("f{i:03}.png")),
+        )
+        .unwrap();
     }
 }
 
@@ -18,7 +22,9 @@ fn parses(p: &Path) -> bool {
     let name = p.to_string_lossy();
     if name.ends_with(".npy") {
         let b = std::fs::read(p).unwrap();
-        npyz::NpyFile::new(&b[..]).map(|f| f.into_vec::<f32>().map(|v| v.len() == 91).unwrap_or(false)).unwrap_or(false)
+        npyz::NpyFile::new(&b[..])
+            .map(|f| f.into_vec::<f32>().map(|v| v.len() == 91).unwrap_or(false))
+            .unwrap_or(false)
     } else {
         image::open(p).is_ok()
     }
@@ -31,7 +37,15 @@ fn kill_then_skip_existing_finishes_the_job() {
     inputs(&input, 60);
     let out = tmp.path().join("out");
     let mut child = Command::new(env!("CARGO_BIN_EXE_travpro"))
-        .args(["score", "-q", "--batch", "1", "-o", out.to_str().unwrap(), input.to_str().unwrap()])
+        .args([
+            "score",
+            "-q",
+            "--batch",
+            "1",
+            "-o",
+            out.to_str().unwrap(),
+            input.to_str().unwrap(),
+        ])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -39,12 +53,24 @@ fn kill_then_skip_existing_finishes_the_job() {
     // wait for the first finished images, then kill it mid-job
     let start = Instant::now();
     loop {
-        let done = std::fs::read_dir(&out).map(|d| d.filter_map(|e| e.ok()).filter(|e| e.path().extension().is_some_and(|x| x == "png")).count()).unwrap_or(0);
+        let done = std::fs::read_dir(&out)
+            .map(|d| {
+                d.filter_map(|e| e.ok())
+                    .filter(|e| e.path().extension().is_some_and(|x| x == "png"))
+                    .count()
+            })
+            .unwrap_or(0);
         if done >= 3 {
             break;
         }
-        assert!(start.elapsed() < Duration::from_secs(120), "no output after 2 minutes");
-        assert!(child.try_wait().unwrap().is_none(), "the job ended before it could be killed");
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no output after 2 minutes"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the job ended before it could be killed"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     child.kill().unwrap();
@@ -59,20 +85,41 @@ fn kill_then_skip_existing_finishes_the_job() {
         assert!(parses(&p), "{name} is truncated");
         complete += 1;
     }
-    assert!(complete >= 3 && complete < 180, "killed mid-job: {complete} files");
+    assert!(
+        complete >= 3 && complete < 180,
+        "killed mid-job: {complete} files"
+    );
 
     let o = Command::new(env!("CARGO_BIN_EXE_travpro"))
-        .args(["score", "-q", "--skip-existing", "-o", out.to_str().unwrap(), input.to_str().unwrap()])
+        .args([
+            "score",
+            "-q",
+            "--skip-existing",
+            "-o",
+            out.to_str().unwrap(),
+            input.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     let t = String::from_utf8_lossy(&o.stderr).into_owned() + &String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("already done"), "{t}");
-    let scored: usize = t.split("scored ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+    let scored: usize = t
+        .split("scored ")
+        .nth(1)
+        .unwrap()
+        .split(' ')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
     assert!(scored < 60, "finished images are not redone: {t}");
     for i in 0..60 {
         for kind in ["preference.npy", "nonground.npy", "png"] {
-            assert!(parses(&out.join(format!("f{i:03}.{kind}"))), "f{i:03}.{kind}");
+            assert!(
+                parses(&out.join(format!("f{i:03}.{kind}"))),
+                "f{i:03}.{kind}"
+            );
         }
     }
 }
@@ -86,25 +133,55 @@ fn shards_partition_the_inputs() {
     let mut total = 0;
     for k in 0..3 {
         let o = Command::new(env!("CARGO_BIN_EXE_travpro"))
-            .args(["score", "-q", "--save", "preference", "--shard", &format!("{k}/3"), "-o", out.to_str().unwrap(), input.to_str().unwrap()])
+            .args([
+                "score",
+                "-q",
+                "--save",
+                "preference",
+                "--shard",
+                &format!("{k}/3"),
+                "-o",
+                out.to_str().unwrap(),
+                input.to_str().unwrap(),
+            ])
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let t = String::from_utf8_lossy(&o.stdout);
-        let n: usize = t.split("scored ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+        let n: usize = t
+            .split("scored ")
+            .nth(1)
+            .unwrap()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .unwrap();
         assert!(n > 0 && n < 25, "shard {k}: {n}");
         total += n;
     }
     assert_eq!(total, 25, "the shards are disjoint and cover every input");
     assert_eq!(std::fs::read_dir(out.join("sub")).unwrap().count(), 25);
     // stable: the split depends only on the output path below OUT
-    let job = travpro::pipeline::inputs::Job { input: "x".into(), output_stem: Path::new("/a/out/sub/f003").into() };
-    let other = travpro::pipeline::inputs::Job { input: "y".into(), output_stem: Path::new("/elsewhere/sub/f003").into() };
+    let job = travpro::pipeline::inputs::Job {
+        input: "x".into(),
+        output_stem: Path::new("/a/out/sub/f003").into(),
+    };
+    let other = travpro::pipeline::inputs::Job {
+        input: "y".into(),
+        output_stem: Path::new("/elsewhere/sub/f003").into(),
+    };
     for k in 0..3 {
         let s: travpro::pipeline::inputs::Shard = format!("{k}/3").parse().unwrap();
-        assert_eq!(s.keeps(&job, Path::new("/a/out")), s.keeps(&other, Path::new("/elsewhere")));
+        assert_eq!(
+            s.keeps(&job, Path::new("/a/out")),
+            s.keeps(&other, Path::new("/elsewhere"))
+        );
     }
     for bad in ["3/3", "1", "a/b", "0/0"] {
-        assert!(bad.parse::<travpro::pipeline::inputs::Shard>().is_err(), "{bad}");
+        assert!(
+            bad.parse::<travpro::pipeline::inputs::Shard>().is_err(),
+            "{bad}"
+        );
     }
 }

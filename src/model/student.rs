@@ -466,7 +466,18 @@ impl Student {
             return Ok(out);
         }
         if !self.plans.contains_key(&batch) {
-            let plan = self.build_plan(batch)?;
+            let oom = self
+                .gpu
+                .device
+                .push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+            let plan = self.build_plan(batch);
+            if let Some(e) = pollster::block_on(oom.pop()) {
+                bail!(
+                    "GPU out of memory allocating the activations of a batch of {batch}: {e}; try --batch {}",
+                    (batch / 2).max(1)
+                );
+            }
+            let plan = plan?;
             self.plans.insert(batch, plan);
         }
         let plan = &self.plans[&batch];
@@ -511,7 +522,10 @@ impl Student {
             bail!("GPU validation error while scoring a batch of {batch}: {e}");
         }
         if let Some(e) = pollster::block_on(oom.pop()) {
-            bail!("GPU out of memory scoring a batch of {batch}: {e}; try a smaller --batch");
+            bail!(
+                "GPU out of memory scoring a batch of {batch}: {e}; try --batch {}",
+                (batch / 2).max(1)
+            );
         }
         let data = g.read_mapped(&plan.readback, len)?;
         let (gh, gw) = (self.config.heads.grid_h, self.config.heads.grid_w);

@@ -171,15 +171,23 @@ pub fn parse_region(v: &Value, paths: &Resolver) -> Result<Region> {
     Ok(Region { image, kind })
 }
 
-fn read_lines(path: &Path) -> Result<Vec<(usize, String)>> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(text
-        .lines()
+fn read_lines(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    String::from_utf8(bytes).map_err(|e| {
+        anyhow!(
+            "{}: not UTF-8 text (byte {})",
+            path.display(),
+            e.utf8_error().valid_up_to()
+        )
+    })
+}
+
+/// Non-empty lines with their 1-based numbers.
+fn lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
+    text.lines()
         .enumerate()
-        .map(|(i, l)| (i + 1, l.trim().to_string()))
+        .map(|(i, l)| (i + 1, l.trim()))
         .filter(|(_, l)| !l.is_empty())
-        .collect())
 }
 
 /// Reads a pair file. Only an unreadable file is an error; bad lines come back in the second
@@ -191,11 +199,17 @@ pub fn read_pairs(path: &Path) -> Result<(Vec<Pair>, Vec<LineError>)> {
 /// [`read_pairs`], refusing paths outside `root` (`--root`).
 pub fn read_pairs_in(path: &Path, root: Option<&Path>) -> Result<(Vec<Pair>, Vec<LineError>)> {
     let base = Resolver::new(path, root)?;
+    Ok(parse_pairs(&read_lines(path)?, path, &base))
+}
+
+/// Parses the text of a pair file (`file` names it in errors).
+pub fn parse_pairs(content: &str, file: &Path, base: &Resolver) -> (Vec<Pair>, Vec<LineError>) {
+    let path = file;
     let mut pairs = Vec::new();
     let mut errors = Vec::new();
-    for (line, text) in read_lines(path)? {
+    for (line, text) in lines(content) {
         let parsed = (|| -> Result<Pair> {
-            let v: Value = serde_json::from_str(&text).map_err(|e| anyhow!("bad JSON: {e}"))?;
+            let v: Value = serde_json::from_str(text).map_err(|e| anyhow!("bad JSON: {e}"))?;
             let pos = parse_region(
                 v.get("pos").ok_or_else(|| anyhow!("missing \"pos\""))?,
                 &base,
@@ -227,7 +241,7 @@ pub fn read_pairs_in(path: &Path, root: Option<&Path>) -> Result<(Vec<Pair>, Vec
             }),
         }
     }
-    Ok((pairs, errors))
+    (pairs, errors)
 }
 
 /// One line of a non-ground file: `{"image": P, "mask": PNG}`, non-zero = non-ground.
@@ -248,11 +262,12 @@ pub fn read_nonground_in(
     root: Option<&Path>,
 ) -> Result<(Vec<NonGround>, Vec<LineError>)> {
     let base = Resolver::new(path, root)?;
+    let content = read_lines(path)?;
     let mut out = Vec::new();
     let mut errors = Vec::new();
-    for (line, text) in read_lines(path)? {
+    for (line, text) in lines(&content) {
         let parsed = (|| -> Result<NonGround> {
-            let v: Value = serde_json::from_str(&text).map_err(|e| anyhow!("bad JSON: {e}"))?;
+            let v: Value = serde_json::from_str(text).map_err(|e| anyhow!("bad JSON: {e}"))?;
             Ok(NonGround {
                 line,
                 image: base.resolve(string_field(&v, "image")?)?,
@@ -282,9 +297,14 @@ pub struct MaskImage {
 }
 
 pub fn read_mask(path: &Path) -> Result<MaskImage> {
-    let file = std::fs::File::open(path)
-        .with_context(|| format!("mask {}: cannot open", path.display()))?;
-    let mut dec = png::Decoder::new(std::io::BufReader::new(file));
+    let bytes =
+        std::fs::read(path).with_context(|| format!("mask {}: cannot open", path.display()))?;
+    decode_mask(&bytes, path)
+}
+
+/// [`read_mask`] on bytes in memory (`path` names it in errors).
+pub fn decode_mask(bytes: &[u8], path: &Path) -> Result<MaskImage> {
+    let mut dec = png::Decoder::new(std::io::Cursor::new(bytes));
     dec.set_transformations(png::Transformations::IDENTITY);
     let mut reader = dec
         .read_info()
