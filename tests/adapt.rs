@@ -3,7 +3,7 @@
 
 mod common;
 use common::*;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use travpro::metrics;
 use travpro::model::{Student, StudentWeights};
@@ -14,14 +14,6 @@ struct Scene {
     _tmp: tempfile::TempDir,
     dir: PathBuf,
     model: PathBuf,
-}
-
-fn npy(path: &Path) -> Vec<f32> {
-    let bytes = std::fs::read(path).unwrap();
-    npyz::NpyFile::new(&bytes[..])
-        .unwrap()
-        .into_vec::<f32>()
-        .unwrap()
 }
 
 /// 16 random frames; TRAIN and VAL point pairs ordered by d* = d + w*ᵀφ.
@@ -208,9 +200,9 @@ fn adapt_learns_a_hidden_site_and_score_applies_it() {
     };
     run(false, "plain");
     run(true, "site");
-    let d = npy(&s.dir.join("plain/frame3.preference.npy"));
-    let dp = npy(&s.dir.join("site/frame3.preference.npy"));
-    let phi = npy(&s.dir.join("plain/frame3.features.npy"));
+    let d = npy(&s.dir.join("plain/frame3.preference.npy")).1;
+    let dp = npy(&s.dir.join("site/frame3.preference.npy")).1;
+    let phi = npy(&s.dir.join("plain/frame3.features.npy")).1;
     for c in 0..d.len() {
         let want = d[c]
             + site

@@ -10,21 +10,6 @@ use std::process::{Command, Output};
 use travpro::model::weights::{Tensor, TensorFile};
 use travpro::model::StudentWeights;
 
-fn travpro(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_travpro"))
-        .args(args)
-        .output()
-        .expect("running travpro")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
 fn no_panic(o: &Output) {
     let t = text(o);
     assert!(
@@ -51,19 +36,6 @@ fn good_image(dir: &Path, name: &str) -> PathBuf {
     let p = dir.join(name);
     std::fs::copy(fixture("a_hd48_reg4").join("img0.png"), &p).unwrap();
     p
-}
-
-fn packed_a(dir: &Path) -> (PathBuf, StudentWeights) {
-    let f = fixture("a_hd48_reg4");
-    let w = StudentWeights::from_parts(
-        &f.join("backbone"),
-        Some(&f.join("lora")),
-        &f.join("heads.safetensors"),
-    )
-    .unwrap();
-    let p = dir.join("good.safetensors");
-    w.write_packed(&p, safetensors::Dtype::F32).unwrap();
-    (p, w)
 }
 
 /// Raw safetensors bytes from (name, dtype, shape, data) with a metadata map.

@@ -3,28 +3,7 @@
 mod common;
 use common::*;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn travpro(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_travpro"))
-        .args(args)
-        .output()
-        .expect("running travpro")
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
-
-fn npy(path: &Path) -> (Vec<u64>, Vec<f32>) {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let f = npyz::NpyFile::new(&bytes[..]).unwrap();
-    (f.shape().to_vec(), f.into_vec::<f32>().unwrap())
-}
+use std::process::Command;
 
 fn convert(name: &str, lora: bool, out: &Path, dtype: &str) {
     let dir = fixture(name);

@@ -4,7 +4,6 @@
 
 mod common;
 use common::*;
-use std::path::Path;
 use std::process::Command;
 use travpro::metrics;
 use travpro::model::{Student, StudentWeights};
@@ -15,19 +14,6 @@ use travpro::seed::Rng;
 fn expected() -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(fixture("eval").join("expected.json")).unwrap())
         .unwrap()
-}
-
-fn packed_a(dir: &Path) -> std::path::PathBuf {
-    let f = fixture("a_hd48_reg4");
-    let w = StudentWeights::from_parts(
-        &f.join("backbone"),
-        Some(&f.join("lora")),
-        &f.join("heads.safetensors"),
-    )
-    .unwrap();
-    let p = dir.join("a.safetensors");
-    w.write_packed(&p, safetensors::Dtype::F32).unwrap();
-    p
 }
 
 #[test]
@@ -139,7 +125,7 @@ fn coverage_is_adaptive_pooling_of_the_mask() {
 #[test]
 fn eval_matches_the_generator() {
     let tmp = tempfile::tempdir().unwrap();
-    let model = packed_a(tmp.path());
+    let (model, _) = packed_a(tmp.path());
     let dir = fixture("eval");
     let o = Command::new(env!("CARGO_BIN_EXE_travpro"))
         .args(["eval", "--model", model.to_str().unwrap(), "--json"])
@@ -229,7 +215,7 @@ fn each_distinct_image_runs_once() {
 #[test]
 fn eval_text_output_and_usage() {
     let tmp = tempfile::tempdir().unwrap();
-    let model = packed_a(tmp.path());
+    let (model, _) = packed_a(tmp.path());
     let dir = fixture("eval");
     let o = Command::new(env!("CARGO_BIN_EXE_travpro"))
         .args(["eval", "--model", model.to_str().unwrap(), "--nonground"])

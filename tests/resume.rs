@@ -86,7 +86,7 @@ fn kill_then_skip_existing_finishes_the_job() {
         complete += 1;
     }
     assert!(
-        complete >= 3 && complete < 180,
+        (3..180).contains(&complete),
         "killed mid-job: {complete} files"
     );
 

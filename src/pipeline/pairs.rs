@@ -212,12 +212,12 @@ pub fn parse_pairs(content: &str, file: &Path, base: &Resolver) -> (Vec<Pair>, V
             let v: Value = serde_json::from_str(text).map_err(|e| anyhow!("bad JSON: {e}"))?;
             let pos = parse_region(
                 v.get("pos").ok_or_else(|| anyhow!("missing \"pos\""))?,
-                &base,
+                base,
             )
             .context("\"pos\"")?;
             let neg = parse_region(
                 v.get("neg").ok_or_else(|| anyhow!("missing \"neg\""))?,
-                &base,
+                base,
             )
             .context("\"neg\"")?;
             let relation = match v.get("relation") {

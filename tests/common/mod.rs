@@ -48,3 +48,41 @@ pub fn item(t: &Tensor, i: usize) -> &[f32] {
     let per = t.data.len() / t.shape[0];
     &t.data[i * per..(i + 1) * per]
 }
+
+/// Runs the `travpro` binary.
+pub fn travpro(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_travpro"))
+        .args(args)
+        .output()
+        .expect("running travpro")
+}
+
+/// stdout then stderr, as text.
+pub fn text(o: &std::process::Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// An f32 `.npy` file's shape and values.
+pub fn npy(path: &Path) -> (Vec<u64>, Vec<f32>) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let f = npyz::NpyFile::new(&bytes[..]).unwrap();
+    (f.shape().to_vec(), f.into_vec::<f32>().unwrap())
+}
+
+/// Fixture A (LoRA merged) as host weights, and packed into `dir/a.safetensors`.
+pub fn packed_a(dir: &Path) -> (PathBuf, travpro::model::StudentWeights) {
+    let f = fixture("a_hd48_reg4");
+    let w = travpro::model::StudentWeights::from_parts(
+        &f.join("backbone"),
+        Some(&f.join("lora")),
+        &f.join("heads.safetensors"),
+    )
+    .unwrap();
+    let p = dir.join("a.safetensors");
+    w.write_packed(&p, safetensors::Dtype::F32).unwrap();
+    (p, w)
+}
