@@ -4,7 +4,7 @@
 
 use std::sync::{Arc, OnceLock};
 use travpro::gpu::Gpu;
-use travpro::ops::{self, attention, embed, glu, heads, layernorm, linear, pool, rope};
+use travpro::ops::{self, attention, embed, glu, heads, layernorm, linear, pool, rope, teacher};
 use travpro::seed::Rng;
 
 fn gpu() -> Arc<Gpu> {
@@ -372,4 +372,71 @@ fn heads_with_and_without_residual() {
 fn grid_folds_past_dispatch_limit() {
     assert_eq!(ops::grid_1d(256 * 70000, 256), [65535, 2, 1]);
     assert_eq!(ops::grid_1d(0, 256), [1, 1, 1]);
+}
+
+#[test]
+fn teacher_readout_odd_sizes() {
+    let g = gpu();
+    let op = teacher::Teacher::new(&g).unwrap();
+    let mut rng = Rng::new(11);
+    let s = teacher::Scalars {
+        log_tau: 0.1f32.ln(),
+        map_mean: 0.3,
+        map_std: 0.7,
+    };
+    // (tokens, K, C): one of everything, ragged everywhere, exact tiles, Qwen3-VL widths, K = 4096
+    for &(n, k, c) in &[
+        (1, 1, 1),
+        (7, 7, 5),
+        (65, 1, 17),
+        (64, 64, 16),
+        (130, 300, 131),
+        (37, 7, 2560),
+        (5, 300, 8192),
+        (3, 4096, 9),
+    ] {
+        let mean: Vec<f32> = rng.vec(c, 2.0);
+        let std: Vec<f32> = rng.vec(c, 0.5).iter().map(|v| v + 1.0).collect();
+        let mut tokens: Vec<f32> = (0..n * c)
+            .map(|i| mean[i % c] + std[i % c] * rng.uniform() * 1.7)
+            .collect();
+        if n > 2 {
+            // a token equal to the mean: ‖z‖ = 0, the 1e-12 floor, uniform α
+            tokens[2 * c..3 * c].copy_from_slice(&mean);
+        }
+        let bank = rng.vec(k * c, 0.52);
+        let scores = rng.vec(k, 1.0);
+        let up = |name: &str, v: &[f32]| g.upload(name, v).unwrap();
+        let (bt, bm, bs, bb, bsc) = (
+            up("tokens", &tokens),
+            up("mean", &mean),
+            up("std", &std),
+            up("bank", &bank),
+            up("scores", &scores),
+        );
+        let bd = g.storage("dhat", (n * 4) as u64).unwrap();
+        let ba = g.storage("alpha", (n * k * 4) as u64).unwrap();
+        let (want_d, want_a) = teacher::cpu(&tokens, &mean, &std, &bank, &scores, (n, k, c), s);
+        for with_alpha in [false, true] {
+            let a = with_alpha.then_some(&ba);
+            let dsp = op.record(&g, &bt, &bm, &bs, &bb, &bsc, &bd, a, (n, k, c), s);
+            ops::run(&g, &[dsp]);
+            let got = g.download(&bd, n).unwrap();
+            let e = rel_err(&got, &want_d);
+            assert!(e < 1e-5, "teacher d̂ N={n} K={k} C={c} alpha={with_alpha}: {e:e}");
+            if with_alpha {
+                let got_a = g.download(&ba, n * k).unwrap();
+                let e = got_a
+                    .iter()
+                    .zip(&want_a)
+                    .map(|(x, y)| (x - y).abs())
+                    .fold(0f32, f32::max);
+                assert!(e < 1e-5, "teacher α N={n} K={k} C={c}: max abs err {e:e}");
+                for t in 0..n {
+                    let sum: f32 = got_a[t * k..(t + 1) * k].iter().sum();
+                    assert!((sum - 1.0).abs() < 1e-4, "α row {t} sums to {sum}");
+                }
+            }
+        }
+    }
 }

@@ -14,6 +14,7 @@ pub mod layernorm;
 pub mod linear;
 pub mod pool;
 pub mod rope;
+pub mod teacher;
 
 use crate::gpu::Gpu;
 use anyhow::Result;
