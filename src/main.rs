@@ -1,12 +1,13 @@
-//! The `travpro` command line: `info`, `convert`, `score`.
+//! The `travpro` command line: `info`, `convert`, `score`, `teacher`, `teacher-norm`.
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use travpro::gpu::{self, Gpu};
-use travpro::model::{Site, Student, StudentWeights};
-use travpro::pipeline::{inputs, output::SaveSet, score};
+use travpro::model::teacher::DEFAULT_CHUNK_TOKENS;
+use travpro::model::{Bank, Site, Student, StudentWeights, Teacher};
+use travpro::pipeline::{inputs, output::SaveSet, score, teacher, tokens};
 
 #[derive(Parser)]
 #[command(
@@ -23,6 +24,11 @@ struct Cli {
 enum DType {
     F32,
     F16,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum TeacherSave {
+    Alpha,
 }
 
 #[derive(Subcommand)]
@@ -71,6 +77,54 @@ enum Command {
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
     },
+    /// Teacher maps d̂ from VLM patch tokens through a prototype bank: OUT/<stem>.teacher.npy.
+    Teacher {
+        /// bank.safetensors: bank [K, C], token_mean [C], token_std [C], scores [K], log_tau,
+        /// map_mean, map_std [1]
+        #[arg(long)]
+        bank: PathBuf,
+        /// output directory (mirrors the inputs' relative paths)
+        #[arg(short, long)]
+        output: PathBuf,
+        /// extra outputs: alpha (the soft assignments, <stem>.alpha.npy [.., K])
+        #[arg(long, value_enum, value_delimiter = ',')]
+        save: Vec<TeacherSave>,
+        /// prototype usage, effective number of prototypes and the Bhattacharyya matrix
+        /// between inputs: OUT/stats.json and a table
+        #[arg(long)]
+        stats: bool,
+        /// directory of ground masks (npy bool [h, w] or [N, h, w], same relative stem as the
+        /// tokens): the statistics count ground tokens only
+        #[arg(long)]
+        ground_masks: Option<PathBuf>,
+        /// tokens per GPU chunk (bounds memory; lowered to what the adapter binds)
+        #[arg(long, default_value_t = DEFAULT_CHUNK_TOKENS)]
+        chunk_tokens: usize,
+        /// token files (safetensors `tokens` or .npy, [h, w, C] or [N, h, w, C]) or directories
+        /// (walked recursively for .safetensors, .npy)
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+    },
+    /// Corpus statistics for a bank: token_mean, token_std (ddof = 0) over all tokens; with
+    /// --bank, also map_mean, map_std of f over ground tokens, written as a complete bank.
+    TeacherNorm {
+        /// output safetensors file
+        #[arg(short, long)]
+        output: PathBuf,
+        /// a bank with bank [K, C], scores [K], log_tau [1] (its statistics, if any, are
+        /// replaced): the output is then a complete bank
+        #[arg(long)]
+        bank: Option<PathBuf>,
+        /// directory of ground masks: map_mean/map_std over ground tokens only
+        #[arg(long)]
+        ground_masks: Option<PathBuf>,
+        /// tokens per chunk
+        #[arg(long, default_value_t = DEFAULT_CHUNK_TOKENS)]
+        chunk_tokens: usize,
+        /// token files or directories
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+    },
 }
 
 /// Usage or model error: exit 2. Some inputs failed: exit 1.
@@ -93,6 +147,131 @@ fn load_model(path: Option<&PathBuf>) -> Result<StudentWeights> {
             StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model")
         }
     }
+}
+
+/// Token files under the inputs, less any under the ground-mask directory.
+fn token_jobs(
+    inputs: &[PathBuf],
+    out: &std::path::Path,
+    masks: Option<&PathBuf>,
+) -> Result<(Vec<inputs::Job>, Vec<String>)> {
+    if let Some(m) = masks {
+        if !m.is_dir() {
+            anyhow::bail!("--ground-masks {}: not a directory", m.display());
+        }
+    }
+    let (mut jobs, problems) = inputs::collect_with(inputs, out, inputs::TOKEN_EXTENSIONS)?;
+    if let Some(m) = masks.and_then(|m| m.canonicalize().ok()) {
+        jobs.retain(|j| !j.input.canonicalize().is_ok_and(|p| p.starts_with(&m)));
+    }
+    Ok((jobs, problems))
+}
+
+fn run_teacher_norm(
+    output: PathBuf,
+    bank: Option<PathBuf>,
+    ground_masks: Option<PathBuf>,
+    chunk_tokens: usize,
+    inputs: Vec<PathBuf>,
+) -> Result<()> {
+    use anyhow::bail;
+    if chunk_tokens == 0 {
+        bail!("--chunk-tokens must be at least 1");
+    }
+    let (jobs, problems) = token_jobs(&inputs, std::path::Path::new(""), ground_masks.as_ref())?;
+    if let Some(p) = problems.first() {
+        bail!("{p}");
+    }
+    if jobs.is_empty() {
+        bail!("no token files found in the inputs");
+    }
+    let partial = match &bank {
+        Some(p) => Some(Bank::read_partial(p)?),
+        None => None,
+    };
+    // every file must open and agree on C before any statistic: a partial corpus would give
+    // other statistics
+    let mut files = Vec::new();
+    for j in &jobs {
+        files.push(tokens::TokenFile::open(&j.input)?);
+    }
+    let c = partial.as_ref().map_or(files[0].channels(), |b| b.c);
+    for f in &files {
+        teacher::check_channels(f, c).context(if partial.is_some() {
+            "the bank's C"
+        } else {
+            "the first token file's C"
+        })?;
+    }
+    let m = teacher::token_moments(&files, chunk_tokens)?;
+    let mean: Vec<f32> = m.mean.iter().map(|&v| v as f32).collect();
+    let std: Vec<f32> = m.std().iter().map(|&v| v as f32).collect();
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("tokens".to_string(), m.n.to_string());
+    meta.insert("inputs".to_string(), files.len().to_string());
+    meta.insert("ddof".to_string(), "0".to_string());
+    let out_tensors: Vec<(&str, Vec<usize>, Vec<f32>)>;
+    let summary;
+    match partial {
+        None => {
+            if ground_masks.is_some() {
+                eprintln!("travpro: warning: --ground-masks only matters with --bank (map_mean, map_std)");
+            }
+            if let Some(i) = std.iter().position(|&s| s <= 0.0) {
+                eprintln!("travpro: warning: channel {i} is constant over the corpus (token_std 0): a bank needs token_std > 0");
+            }
+            summary = format!("{} tokens, C = {c}", m.n);
+            out_tensors = vec![("token_mean", vec![c], mean), ("token_std", vec![c], std)];
+        }
+        Some(mut b) => {
+            if let Some(i) = std.iter().position(|&s| s <= 0.0) {
+                bail!("channel {i} is constant over the corpus (token_std 0): the teacher divides by token_std");
+            }
+            b.token_mean = mean;
+            b.token_std = std;
+            b.map_mean = 0.0;
+            b.map_std = 1.0;
+            let mut ground = Vec::new();
+            for j in &jobs {
+                ground.push(match &ground_masks {
+                    Some(d) => {
+                        let p = teacher::mask_path(d, j, std::path::Path::new(""));
+                        let f = tokens::TokenFile::open(&j.input)?;
+                        Some(tokens::read_mask(&p)?.for_grid(f.grid_shape(), &p.display().to_string())?)
+                    }
+                    None => None,
+                });
+            }
+            let gpu = Gpu::new()?;
+            let mut t = Teacher::new(gpu, &b, chunk_tokens).context("loading the bank onto the GPU")?;
+            let fm = teacher::map_moments(&mut t, &files, &ground)?;
+            if fm.n == 0 {
+                bail!("no ground tokens in the masks: map_mean and map_std are undefined");
+            }
+            b.map_mean = fm.mean[0] as f32;
+            b.map_std = fm.std()[0] as f32;
+            if b.map_std <= 0.0 {
+                bail!("f is constant over the ground tokens (map_std 0)");
+            }
+            meta.insert("ground_tokens".to_string(), fm.n.to_string());
+            summary = format!(
+                "{} tokens ({} counted for map_mean/map_std), K = {}, C = {c}, map_mean {:.6}, map_std {:.6}",
+                m.n, fm.n, b.k, b.map_mean, b.map_std
+            );
+            out_tensors = b
+                .tensors()
+                .into_iter()
+                .map(|(n, s, d)| (n, s, d.to_vec()))
+                .collect();
+        }
+    }
+    let views: Vec<(&str, Vec<usize>, &[f32])> = out_tensors
+        .iter()
+        .map(|(n, s, d)| (*n, s.clone(), &d[..]))
+        .collect();
+    travpro::model::weights::write_f32_tensors(&output, &views, meta)?;
+    println!("wrote {}: {summary}", output.display());
+    Ok(())
 }
 
 fn run(cli: Cli) -> Result<(), Failure> {
@@ -201,6 +380,100 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 Ok(())
             }
         }
+        Command::Teacher {
+            bank,
+            output,
+            save,
+            stats,
+            ground_masks,
+            chunk_tokens,
+            inputs,
+        } => run_teacher(bank, output, save, stats, ground_masks, chunk_tokens, inputs),
+        Command::TeacherNorm {
+            output,
+            bank,
+            ground_masks,
+            chunk_tokens,
+            inputs,
+        } => Ok(run_teacher_norm(
+            output,
+            bank,
+            ground_masks,
+            chunk_tokens,
+            inputs,
+        )?),
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_teacher(
+    bank_path: PathBuf,
+    output: PathBuf,
+    save: Vec<TeacherSave>,
+    stats: bool,
+    ground_masks: Option<PathBuf>,
+    chunk_tokens: usize,
+    inputs: Vec<PathBuf>,
+) -> Result<(), Failure> {
+    if chunk_tokens == 0 {
+        return Err(anyhow::anyhow!("--chunk-tokens must be at least 1").into());
+    }
+    let (jobs, walk_problems) = token_jobs(&inputs, &output, ground_masks.as_ref())?;
+    let bank = Bank::read(&bank_path)?;
+    let gpu = Gpu::new()?;
+    let mut t =
+        Teacher::new(gpu.clone(), &bank, chunk_tokens).context("loading the bank onto the GPU")?;
+    std::fs::create_dir_all(&output)
+        .with_context(|| format!("{}: cannot create the output directory", output.display()))?;
+    for p in &walk_problems {
+        eprintln!("travpro: skipped {p}");
+    }
+    if jobs.is_empty() {
+        eprintln!("travpro: no token files found in the inputs");
+    }
+    let opts = teacher::TeacherOptions {
+        save_alpha: save.contains(&TeacherSave::Alpha),
+        stats,
+        ground_masks: ground_masks.clone(),
+    };
+    let summary = teacher::teacher_all(&mut t, &jobs, &output, &opts, |p, msg| {
+        eprintln!("travpro: skipped {}: {msg}", p.display())
+    });
+    if stats {
+        let json = teacher::stats_json(
+            &bank_path.display().to_string(),
+            bank.k,
+            ground_masks.is_some(),
+            &summary.stats,
+        );
+        let path = output.join("stats.json");
+        let text = serde_json::to_string_pretty(&json).context("encoding stats.json")?;
+        travpro::util::write_atomic(&path, text.as_bytes())?;
+        print!("{}", teacher::stats_table(&summary.stats));
+        println!("wrote {}", path.display());
+    }
+    let failed = summary.failed.len() + walk_problems.len();
+    println!(
+        "teacher: {} files, {} tokens in {:.2} s ({:.0} tokens/s, {:.1} MB/s of token data) on {}, K = {}, C = {}, {} tokens per chunk{}",
+        summary.done,
+        summary.tokens,
+        summary.seconds,
+        summary.tokens_per_second(),
+        if summary.seconds > 0.0 { summary.bytes as f64 / summary.seconds / 1e6 } else { 0.0 },
+        gpu.describe(),
+        bank.k,
+        bank.c,
+        t.chunk_tokens(),
+        if failed > 0 {
+            format!("; {failed} failed")
+        } else {
+            String::new()
+        }
+    );
+    if failed > 0 {
+        Err(Failure::Inputs)
+    } else {
+        Ok(())
     }
 }
 

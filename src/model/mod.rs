@@ -1,14 +1,17 @@
 //! Layer 3: the model graph. Host weights and configuration ([`config`], [`weights`], [`lora`]),
-//! the site adapter ([`site`]) and the GPU student ([`student`]), written as the paper's equations.
+//! the site adapter ([`site`]) and the GPU student ([`student`]), written as the paper's equations;
+//! the teacher readout through a prototype bank ([`teacher`]).
 
 pub mod config;
 pub mod lora;
 pub mod site;
 pub mod student;
 pub mod synthetic;
+pub mod teacher;
 pub mod weights;
 
 pub use config::{BackboneConfig, HeadsConfig, ModelConfig};
 pub use site::Site;
 pub use student::{Maps, Student};
+pub use teacher::{Bank, Teacher};
 pub use weights::StudentWeights;

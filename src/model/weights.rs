@@ -457,3 +457,28 @@ impl LoraSummary {
         }
     }
 }
+
+/// Writes f32 tensors `(name, shape, data)` and string metadata as a safetensors file
+/// (atomically).
+pub fn write_f32_tensors(
+    path: &Path,
+    tensors: &[(&str, Vec<usize>, &[f32])],
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|(_, _, d)| d.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|((n, s, _), b)| {
+            Ok((
+                n.to_string(),
+                safetensors::tensor::TensorView::new(Dtype::F32, s.clone(), b)?,
+            ))
+        })
+        .collect::<Result<_, safetensors::SafeTensorError>>()?;
+    let out = safetensors::serialize(views, Some(metadata))?;
+    crate::util::write_atomic(path, &out)
+}

@@ -8,6 +8,9 @@ use std::path::{Path, PathBuf};
 /// Extensions `score` picks up when walking a directory (files named explicitly are always tried).
 pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg"];
 
+/// Extensions `teacher` and `teacher-norm` pick up when walking a directory.
+pub const TOKEN_EXTENSIONS: &[&str] = &["safetensors", "npy"];
+
 /// One image to score and where its outputs go (without the `.kind.ext` suffix).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Job {
@@ -16,16 +19,25 @@ pub struct Job {
     pub output_stem: PathBuf,
 }
 
-fn is_image(p: &Path) -> bool {
+fn has_extension(p: &Path, exts: &[&str]) -> bool {
     p.extension()
         .and_then(|e| e.to_str())
-        .is_some_and(|e| IMAGE_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()))
+        .is_some_and(|e| exts.contains(&e.to_ascii_lowercase().as_str()))
 }
 
 /// Expands inputs into jobs. A file maps to `OUT/<stem>`; a directory's images map to
 /// `OUT/<path below the directory>/<stem>`. Two inputs with one output stem are an error
 /// before any work. Unreadable directory entries are reported in the second value.
 pub fn collect(inputs: &[PathBuf], out: &Path) -> Result<(Vec<Job>, Vec<String>)> {
+    collect_with(inputs, out, IMAGE_EXTENSIONS)
+}
+
+/// [`collect`] for files with the given extensions (lower case, without the dot).
+pub fn collect_with(
+    inputs: &[PathBuf],
+    out: &Path,
+    extensions: &[&str],
+) -> Result<(Vec<Job>, Vec<String>)> {
     let mut jobs = Vec::new();
     let mut problems = Vec::new();
     for input in inputs {
@@ -36,7 +48,7 @@ pub fn collect(inputs: &[PathBuf], out: &Path) -> Result<(Vec<Job>, Vec<String>)
                 .sort_by_file_name()
             {
                 match entry {
-                    Ok(e) if e.file_type().is_file() && is_image(e.path()) => {
+                    Ok(e) if e.file_type().is_file() && has_extension(e.path(), extensions) => {
                         found.push(e.into_path())
                     }
                     Ok(_) => {}

@@ -1,8 +1,11 @@
 //! Layer 4: the pipeline around the model: decoding and preprocessing ([`preprocess`]), finding
 //! inputs and naming outputs ([`inputs`]), writing maps ([`output`]), and the batch driver
-//! ([`score`]) behind `travpro score`.
+//! ([`score`]) behind `travpro score`; token files ([`tokens`]) and the teacher drivers
+//! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`.
 
 pub mod inputs;
 pub mod output;
 pub mod preprocess;
 pub mod score;
+pub mod teacher;
+pub mod tokens;

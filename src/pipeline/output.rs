@@ -160,3 +160,120 @@ pub fn write_all(
     }
     Ok(())
 }
+
+/// The header of a v1.0 little-endian f32 C-order `.npy` file, padded to 64 bytes as numpy does.
+pub fn npy_header_f32(shape: &[usize]) -> Vec<u8> {
+    let dims = match shape.len() {
+        0 => "()".to_string(),
+        1 => format!("({},)", shape[0]),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    };
+    let mut dict = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {dims}, }}");
+    let unpadded = 10 + dict.len() + 1;
+    dict.push_str(&" ".repeat(unpadded.div_ceil(64) * 64 - unpadded));
+    dict.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend_from_slice(&(dict.len() as u16).to_le_bytes());
+    out.extend_from_slice(dict.as_bytes());
+    out
+}
+
+/// An f32 `.npy` written a chunk at a time into a temporary file next to `path` and renamed into
+/// place by [`NpyStream::finish`] once every element has arrived, so memory stays at one chunk
+/// and a failed run leaves no partial file (the temporary file is removed on drop).
+pub struct NpyStream {
+    path: std::path::PathBuf,
+    tmp: std::path::PathBuf,
+    file: Option<std::io::BufWriter<std::fs::File>>,
+    expected: usize,
+    written: usize,
+}
+
+impl NpyStream {
+    pub fn create(path: &Path, shape: &[usize]) -> Result<NpyStream> {
+        use std::io::Write;
+        let dir = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+        let f = std::fs::File::create(&tmp)
+            .map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
+        let mut s = NpyStream {
+            path: path.to_path_buf(),
+            tmp,
+            file: Some(std::io::BufWriter::with_capacity(1 << 20, f)),
+            expected: shape.iter().product(),
+            written: 0,
+        };
+        if let Some(w) = s.file.as_mut() {
+            w.write_all(&npy_header_f32(shape))
+                .map_err(|e| anyhow::anyhow!("writing {}: {e}", s.tmp.display()))?;
+        }
+        Ok(s)
+    }
+
+    pub fn write(&mut self, data: &[f32]) -> Result<()> {
+        use std::io::Write;
+        if self.written + data.len() > self.expected {
+            bail!(
+                "{}: {} elements written, more than the shape's {}",
+                self.path.display(),
+                self.written + data.len(),
+                self.expected
+            );
+        }
+        let w = self.file.as_mut().expect("NpyStream used after finish");
+        // .npy '<f4' is little-endian: the byte order of every target wgpu runs on
+        w.write_all(bytemuck::cast_slice(data))
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", self.tmp.display()))?;
+        self.written += data.len();
+        Ok(())
+    }
+
+    /// Flushes and renames the file into place; an error if fewer elements than the shape holds
+    /// were written.
+    pub fn finish(mut self) -> Result<()> {
+        if self.written != self.expected {
+            bail!(
+                "{}: {} of {} elements written",
+                self.path.display(),
+                self.written,
+                self.expected
+            );
+        }
+        let w = self.file.take().expect("NpyStream finished twice");
+        let res = w
+            .into_inner()
+            .map_err(|e| anyhow::anyhow!("writing {}: {}", self.tmp.display(), e.error()))
+            .and_then(|f| {
+                f.sync_data().ok();
+                drop(f);
+                std::fs::rename(&self.tmp, &self.path)
+                    .map_err(|e| anyhow::anyhow!("renaming into {}: {e}", self.path.display()))
+            });
+        if res.is_err() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+        res
+    }
+}
+
+impl Drop for NpyStream {
+    fn drop(&mut self) {
+        if self.file.take().is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
