@@ -102,6 +102,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         var acc3 = vec4<f32>(0.0);
         for (var ct = 0u; ct < ctiles; ct++) {
             let c0 = ct * BC + lc;
+            var qs = 0.0;
             for (var i = 0u; i < 4u; i++) {
                 let c = c0 + i;
                 var zv = 0.0;
@@ -114,19 +115,30 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
                         bv = bank[brow * p.C + c];
                     }
                 }
-                sq += zv * zv;
+                qs += zv * zv;
                 Zs[(lc + i) * 16u + lr / 4u][lr % 4u] = zv;
                 Bs[(lc + i) * 16u + lr / 4u][lr % 4u] = bv;
             }
+            sq += qs;
             workgroupBarrier();
+            // a partial sum per 16-channel stage, added to the running sums: blocked summation
+            // keeps the f32 error of C = 8192-long dot products near that of 512-long ones
+            var q0 = vec4<f32>(0.0);
+            var q1 = vec4<f32>(0.0);
+            var q2 = vec4<f32>(0.0);
+            var q3 = vec4<f32>(0.0);
             for (var k = 0u; k < BC; k++) {
                 let a = Zs[k * 16u + lid.y];
                 let b = Bs[k * 16u + lid.x];
-                acc0 += a.x * b;
-                acc1 += a.y * b;
-                acc2 += a.z * b;
-                acc3 += a.w * b;
+                q0 += a.x * b;
+                q1 += a.y * b;
+                q2 += a.z * b;
+                q3 += a.w * b;
             }
+            acc0 += q0;
+            acc1 += q1;
+            acc2 += q2;
+            acc3 += q3;
             workgroupBarrier();
         }
         if (kt == 0u) {
