@@ -215,7 +215,9 @@ fn run_teacher_norm(
     match partial {
         None => {
             if ground_masks.is_some() {
-                eprintln!("travpro: warning: --ground-masks only matters with --bank (map_mean, map_std)");
+                eprintln!(
+                    "travpro: warning: --ground-masks only matters with --bank (map_mean, map_std)"
+                );
             }
             if let Some(i) = std.iter().position(|&s| s <= 0.0) {
                 eprintln!("travpro: warning: channel {i} is constant over the corpus (token_std 0): a bank needs token_std > 0");
@@ -237,13 +239,17 @@ fn run_teacher_norm(
                     Some(d) => {
                         let p = teacher::mask_path(d, j, std::path::Path::new(""));
                         let f = tokens::TokenFile::open(&j.input)?;
-                        Some(tokens::read_mask(&p)?.for_grid(f.grid_shape(), &p.display().to_string())?)
+                        Some(
+                            tokens::read_mask(&p)?
+                                .for_grid(f.grid_shape(), &p.display().to_string())?,
+                        )
                     }
                     None => None,
                 });
             }
             let gpu = Gpu::new()?;
-            let mut t = Teacher::new(gpu, &b, chunk_tokens).context("loading the bank onto the GPU")?;
+            let mut t =
+                Teacher::new(gpu, &b, chunk_tokens).context("loading the bank onto the GPU")?;
             let fm = teacher::map_moments(&mut t, &files, &ground)?;
             if fm.n == 0 {
                 bail!("no ground tokens in the masks: map_mean and map_std are undefined");
@@ -388,7 +394,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
             ground_masks,
             chunk_tokens,
             inputs,
-        } => run_teacher(bank, output, save, stats, ground_masks, chunk_tokens, inputs),
+        } => run_teacher(
+            bank,
+            output,
+            save,
+            stats,
+            ground_masks,
+            chunk_tokens,
+            inputs,
+        ),
         Command::TeacherNorm {
             output,
             bank,

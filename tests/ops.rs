@@ -423,7 +423,10 @@ fn teacher_readout_odd_sizes() {
             ops::run(&g, &[dsp]);
             let got = g.download(&bd, n).unwrap();
             let e = rel_err(&got, &want_d);
-            assert!(e < 1e-5, "teacher d̂ N={n} K={k} C={c} alpha={with_alpha}: {e:e}");
+            assert!(
+                e < 1e-5,
+                "teacher d̂ N={n} K={k} C={c} alpha={with_alpha}: {e:e}"
+            );
             if with_alpha {
                 let got_a = g.download(&ba, n * k).unwrap();
                 let e = got_a

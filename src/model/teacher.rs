@@ -53,14 +53,17 @@ fn scalar(what: &str, t: &BTreeMap<String, Tensor>, name: &str) -> Result<Option
     match t.get(name) {
         None => Ok(None),
         Some(x) if x.data.len() == 1 && x.shape.len() <= 1 => Ok(Some(x.data[0])),
-        Some(x) => bail!(
-            "{what}: tensor {name}: shape {:?}, expected [1]",
-            x.shape
-        ),
+        Some(x) => bail!("{what}: tensor {name}: shape {:?}, expected [1]", x.shape),
     }
 }
 
-fn vector(what: &str, t: &BTreeMap<String, Tensor>, name: &str, len: usize, of: &str) -> Result<Option<Vec<f32>>> {
+fn vector(
+    what: &str,
+    t: &BTreeMap<String, Tensor>,
+    name: &str,
+    len: usize,
+    of: &str,
+) -> Result<Option<Vec<f32>>> {
     match t.get(name) {
         None => Ok(None),
         Some(x) if x.shape == [len] => Ok(Some(x.data.clone())),
@@ -73,7 +76,10 @@ fn vector(what: &str, t: &BTreeMap<String, Tensor>, name: &str, len: usize, of: 
 
 fn finite(what: &str, name: &str, v: &[f32]) -> Result<()> {
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        bail!("{what}: tensor {name}: element {i} is {} (must be finite)", v[i]);
+        bail!(
+            "{what}: tensor {name}: element {i} is {} (must be finite)",
+            v[i]
+        );
     }
     Ok(())
 }
@@ -115,13 +121,14 @@ impl Bank {
             );
         }
         let (k, c) = (b.shape[0], b.shape[1]);
-        let need = |name: &str, v: Option<Vec<f32>>, default: f32, len: usize| -> Result<Vec<f32>> {
-            match v {
-                Some(v) => Ok(v),
-                None if !complete => Ok(vec![default; len]),
-                None => Err(missing(name)),
-            }
-        };
+        let need =
+            |name: &str, v: Option<Vec<f32>>, default: f32, len: usize| -> Result<Vec<f32>> {
+                match v {
+                    Some(v) => Ok(v),
+                    None if !complete => Ok(vec![default; len]),
+                    None => Err(missing(name)),
+                }
+            };
         let token_mean = need(
             "token_mean",
             vector(what, t, "token_mean", c, "the bank's C")?,
@@ -134,7 +141,8 @@ impl Bank {
             1.0,
             c,
         )?;
-        let scores = vector(what, t, "scores", k, "the bank's K")?.ok_or_else(|| missing("scores"))?;
+        let scores =
+            vector(what, t, "scores", k, "the bank's K")?.ok_or_else(|| missing("scores"))?;
         let log_tau = scalar(what, t, "log_tau")?.ok_or_else(|| missing("log_tau"))?;
         let one = |name: &str, default: f32| -> Result<f32> {
             match scalar(what, t, name)? {
@@ -168,7 +176,11 @@ impl Bank {
             || self.token_std.len() != self.c
             || self.scores.len() != self.k
         {
-            bail!("{what}: bank tensors disagree on K = {}, C = {}", self.k, self.c);
+            bail!(
+                "{what}: bank tensors disagree on K = {}, C = {}",
+                self.k,
+                self.c
+            );
         }
         finite(what, "bank", &self.bank)?;
         finite(what, "token_mean", &self.token_mean)?;
@@ -335,7 +347,10 @@ impl Teacher {
     ) -> Result<()> {
         let (k, c) = (self.k, self.c);
         if !tokens.len().is_multiple_of(c) {
-            bail!("teacher: {} floats are not whole tokens of width C = {c}", tokens.len());
+            bail!(
+                "teacher: {} floats are not whole tokens of width C = {c}",
+                tokens.len()
+            );
         }
         let n = tokens.len() / c;
         if n > self.chunk {
@@ -356,7 +371,11 @@ impl Teacher {
         let invalid = g.device.push_error_scope(wgpu::ErrorFilter::Validation);
         g.queue
             .write_buffer(&self.tokens, 0, bytemuck::cast_slice(tokens));
-        let alpha_bufs = if want_alpha { self.alpha.as_ref() } else { None };
+        let alpha_bufs = if want_alpha {
+            self.alpha.as_ref()
+        } else {
+            None
+        };
         let dispatch = self.op.record(
             g,
             &self.tokens,
@@ -383,7 +402,9 @@ impl Teacher {
             bail!("GPU validation error in the teacher readout of {n} tokens: {e}");
         }
         if let Some(e) = pollster::block_on(oom.pop()) {
-            bail!("GPU out of memory in the teacher readout of {n} tokens: {e}; try a smaller chunk");
+            bail!(
+                "GPU out of memory in the teacher readout of {n} tokens: {e}; try a smaller chunk"
+            );
         }
         dhat.extend(g.read_mapped(&self.readback, n)?);
         if let Some((_, rb)) = alpha_bufs {

@@ -261,7 +261,10 @@ fn with_suffix(stem: &Path, suffix: &str) -> PathBuf {
 
 /// Where the ground mask of a job lies: `DIR/<path of the output stem below OUT>.npy`.
 pub fn mask_path(dir: &Path, job: &Job, out: &Path) -> PathBuf {
-    let rel = job.output_stem.strip_prefix(out).unwrap_or(&job.output_stem);
+    let rel = job
+        .output_stem
+        .strip_prefix(out)
+        .unwrap_or(&job.output_stem);
     with_suffix(&dir.join(rel), ".npy")
 }
 

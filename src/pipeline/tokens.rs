@@ -100,7 +100,11 @@ pub fn parse_npy_header(bytes: &[u8]) -> Result<NpyHeader> {
         .find(')')
         .ok_or_else(|| anyhow!(".npy header: unterminated shape"))?;
     let mut shape = Vec::new();
-    for part in s[1..end].split(',').map(str::trim).filter(|p| !p.is_empty()) {
+    for part in s[1..end]
+        .split(',')
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+    {
         let part = part.trim_end_matches('L');
         shape.push(
             part.parse::<usize>()
@@ -164,13 +168,18 @@ impl TokenFile {
             }
             let dtype = npy_float(&h.descr).with_context(|| what.clone())?;
             let n: usize = h.shape.iter().product();
-            ("array".to_string(), h.shape, dtype, h.data_offset, n * dtype.size())
+            (
+                "array".to_string(),
+                h.shape,
+                dtype,
+                h.data_offset,
+                n * dtype.size(),
+            )
         } else {
-            let st = safetensors::SafeTensors::deserialize(&map).map_err(|e| {
-                anyhow!("{what}: neither a .npy nor a valid safetensors file: {e}")
-            })?;
+            let st = safetensors::SafeTensors::deserialize(&map)
+                .map_err(|e| anyhow!("{what}: neither a .npy nor a valid safetensors file: {e}"))?;
             let names = st.names();
-            let name = if names.iter().any(|n| *n == "tokens") {
+            let name = if names.contains(&"tokens") {
                 "tokens".to_string()
             } else if names.len() == 1 {
                 names[0].to_string()
@@ -188,7 +197,13 @@ impl TokenFile {
                 .map_err(|e| anyhow!("{what}: tensor {name}: {e}"))?;
             let dtype = st_dtype(&name, view.dtype()).with_context(|| what.clone())?;
             let offset = view.data().as_ptr() as usize - map.as_ptr() as usize;
-            (name, view.shape().to_vec(), dtype, offset, view.data().len())
+            (
+                name,
+                view.shape().to_vec(),
+                dtype,
+                offset,
+                view.data().len(),
+            )
         };
         if !(shape.len() == 3 || shape.len() == 4) || shape.contains(&0) {
             bail!(
@@ -293,9 +308,12 @@ pub fn read_mask(path: &Path) -> Result<Mask> {
         bail!("ground mask {what}: Fortran-order .npy is not supported");
     }
     let n: usize = h.shape.iter().product();
-    let data = bytes
-        .get(h.data_offset..h.data_offset + n)
-        .ok_or_else(|| anyhow!("ground mask {what}: shape {:?} but the file is truncated", h.shape))?;
+    let data = bytes.get(h.data_offset..h.data_offset + n).ok_or_else(|| {
+        anyhow!(
+            "ground mask {what}: shape {:?} but the file is truncated",
+            h.shape
+        )
+    })?;
     Ok(Mask {
         shape: h.shape,
         ground: data.iter().map(|&b| b != 0).collect(),
@@ -310,7 +328,9 @@ impl Mask {
             return Ok(self.ground.clone());
         }
         if grid.len() == 3 && self.shape == grid[1..] {
-            return Ok((0..grid[0]).flat_map(|_| self.ground.iter().copied()).collect());
+            return Ok((0..grid[0])
+                .flat_map(|_| self.ground.iter().copied())
+                .collect());
         }
         bail!(
             "ground mask {what}: shape {:?}, expected {grid:?}{} (the tokens' shape without C)",
