@@ -17,7 +17,7 @@ use std::sync::Arc;
 
 /// Tokens per GPU chunk unless the caller asks otherwise (also capped by the adapter's largest
 /// storage binding for tokens [chunk, C] and α [chunk, K]).
-pub const DEFAULT_CHUNK_TOKENS: usize = 16384;
+pub const DEFAULT_CHUNK_TOKENS: usize = 8192;
 
 /// The tensor names of a bank file, in the order the README lists them.
 pub const BANK_TENSORS: [&str; 7] = [

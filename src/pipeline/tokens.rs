@@ -160,6 +160,8 @@ impl TokenFile {
     pub fn open(path: &Path) -> Result<TokenFile> {
         let what = path.display().to_string();
         let map = map_file(path)?;
+        #[cfg(unix)]
+        let _ = map.advise(memmap2::Advice::Sequential);
         let is_npy = map.starts_with(b"\x93NUMPY");
         let (tensor, shape, dtype, offset, nbytes) = if is_npy {
             let h = parse_npy_header(&map).with_context(|| what.clone())?;
@@ -282,6 +284,21 @@ impl TokenFile {
             Dtype::F64 => out.extend(bytes.chunks_exact(8).map(|b| {
                 f64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]) as f32
             })),
+        }
+        // The converted chunk is all we keep: let the kernel drop the file's pages we read, so
+        // the resident set stays at a chunk whatever the file size (the pages are clean and
+        // file-backed; touching them again reads the file again).
+        #[cfg(unix)]
+        {
+            // SAFETY: a read-only shared file mapping: MADV_DONTNEED only evicts clean pages,
+            // and no reference into this range outlives this function.
+            let _ = unsafe {
+                self.map.unchecked_advise_range(
+                    memmap2::UncheckedAdvice::DontNeed,
+                    b0,
+                    count * c * size,
+                )
+            };
         }
         Ok(())
     }
