@@ -196,12 +196,13 @@ fn run_teacher_norm(
         files.push(tokens::TokenFile::open(&j.input)?);
     }
     let c = partial.as_ref().map_or(files[0].channels(), |b| b.c);
+    let of = if partial.is_some() {
+        "the bank".to_string()
+    } else {
+        format!("the first token file ({})", files[0].path.display())
+    };
     for f in &files {
-        teacher::check_channels(f, c).context(if partial.is_some() {
-            "the bank's C"
-        } else {
-            "the first token file's C"
-        })?;
+        teacher::check_channels(f, c, &of)?;
     }
     let m = teacher::token_moments(&files, chunk_tokens)?;
     let mean: Vec<f32> = m.mean.iter().map(|&v| v as f32).collect();
@@ -234,11 +235,10 @@ fn run_teacher_norm(
             b.map_mean = 0.0;
             b.map_std = 1.0;
             let mut ground = Vec::new();
-            for j in &jobs {
+            for (j, f) in jobs.iter().zip(&files) {
                 ground.push(match &ground_masks {
                     Some(d) => {
                         let p = teacher::mask_path(d, j, std::path::Path::new(""));
-                        let f = tokens::TokenFile::open(&j.input)?;
                         Some(
                             tokens::read_mask(&p)?
                                 .for_grid(f.grid_shape(), &p.display().to_string())?,

@@ -394,10 +394,13 @@ fn token_file_errors() {
     let tf = TokenFile::open(&k300().join("tokens").join("a.safetensors")).unwrap();
     let e = format!(
         "{:#}",
-        travpro::pipeline::teacher::check_channels(&tf, 2560).unwrap_err()
+        travpro::pipeline::teacher::check_channels(&tf, 2560, "the bank").unwrap_err()
     );
     assert!(
-        e.contains("tensor x") && e.contains("[5, 7, 131]") && e.contains("expected [5, 7, 2560]"),
+        e.contains("tensor x")
+            && e.contains("[5, 7, 131]")
+            && e.contains("expected [5, 7, 2560]")
+            && e.contains("the C of the bank is 2560"),
         "{e}"
     );
 }

@@ -270,6 +270,14 @@ impl Teacher {
     pub fn new(gpu: Arc<Gpu>, bank: &Bank, chunk_tokens: usize) -> Result<Teacher> {
         bank.validate("bank")?;
         let (k, c) = (bank.k, bank.c);
+        let need = (k * c * 4) as u64;
+        if need > gpu.max_binding() {
+            bail!(
+                "bank [{k}, {c}] needs {need} bytes but this adapter binds at most {} bytes in one \
+                 storage buffer (max_storage_buffer_binding_size)",
+                gpu.max_binding()
+            );
+        }
         let chunk = chunk_bound(chunk_tokens, k, c, gpu.max_binding());
         let op = op::Teacher::new(&gpu)?;
         let t = Teacher {

@@ -268,13 +268,13 @@ pub fn mask_path(dir: &Path, job: &Job, out: &Path) -> PathBuf {
     with_suffix(&dir.join(rel), ".npy")
 }
 
-/// Checks that a token file's C is the bank's.
-pub fn check_channels(tf: &TokenFile, c: usize) -> Result<()> {
+/// Checks that a token file's C is `c`, the C of `of` (e.g. "the bank").
+pub fn check_channels(tf: &TokenFile, c: usize, of: &str) -> Result<()> {
     if tf.channels() != c {
         let mut want: Vec<String> = tf.grid_shape().iter().map(|d| d.to_string()).collect();
         want.push(c.to_string());
         bail!(
-            "{}: tensor {}: shape {:?}, expected [{}]: the bank's C is {c}, the tokens' C is {}",
+            "{}: tensor {}: shape {:?}, expected [{}]: the C of {of} is {c}, the tokens' C is {}",
             tf.path.display(),
             tf.tensor,
             tf.shape,
@@ -295,7 +295,7 @@ pub fn teacher_file(
     opts: &TeacherOptions,
 ) -> Result<FileOutcome> {
     let tf = TokenFile::open(input)?;
-    check_channels(&tf, teacher.c())?;
+    check_channels(&tf, teacher.c(), "the bank")?;
     let grid = tf.grid_shape().to_vec();
     let ground = match mask {
         Some(p) => Some(read_mask(p)?.for_grid(&grid, &p.display().to_string())?),
