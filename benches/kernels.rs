@@ -1,11 +1,12 @@
-//! Kernel throughput at the ViT-B/16 @ 512² shapes, on whatever adapter the environment selects:
-//! `cargo bench --bench kernels [-- ITERS]`. Wall-clock per dispatch (submit + wait), so small
-//! kernels include launch overhead; issue 5 adds timestamp queries. On lavapipe these numbers
-//! are for information only: lavapipe is a correctness device.
+//! Kernel throughput at the ViT-B/16 @ 512² shapes and of the teacher readout at K = 256,
+//! C = 2560, on whatever adapter the environment selects: `cargo bench --bench kernels
+//! [-- ITERS]`. Wall-clock per dispatch (submit + wait), so small kernels include launch
+//! overhead; issue 5 adds timestamp queries. On lavapipe these numbers are for information only:
+//! lavapipe is a correctness device.
 
 use std::time::Instant;
 use travpro::gpu::Gpu;
-use travpro::ops::{self, attention, linear};
+use travpro::ops::{self, attention, linear, teacher};
 use travpro::seed::Rng;
 
 fn time(gpu: &Gpu, d: &ops::Dispatch, iters: usize) -> f64 {
@@ -72,6 +73,45 @@ fn main() {
             "attention 12 heads x 1029 x 64 batch {batch}:  {:8.3} ms  {:8.1} GFLOP/s",
             s * 1e3,
             flops / s / 1e9
+        );
+    }
+    // the teacher readout at K = 256, C = 2560 on one 8192-token chunk (the default)
+    let op = teacher::Teacher::new(&gpu).unwrap();
+    let (n, k, c) = (8192, 256, 2560);
+    let up = |name: &str, v: &[f32]| gpu.upload(name, v).unwrap();
+    let tokens = up("tokens", &rng.vec(n * c, 1.0));
+    let mean = up("mean", &rng.vec(c, 0.1));
+    let std = up("std", &vec![1.0; c]);
+    let bank = up("bank", &rng.vec(k * c, 0.5));
+    let scores = up("scores", &rng.vec(k, 1.0));
+    let dhat = gpu.storage("dhat", (n * 4) as u64).unwrap();
+    let alpha = gpu.storage("alpha", (n * k * 4) as u64).unwrap();
+    let scalars = teacher::Scalars {
+        log_tau: -2.0,
+        map_mean: 0.0,
+        map_std: 1.0,
+    };
+    for a in [None, Some(&alpha)] {
+        let d = op.record(
+            &gpu,
+            &tokens,
+            &mean,
+            &std,
+            &bank,
+            &scores,
+            &dhat,
+            a,
+            (n, k, c),
+            scalars,
+        );
+        let s = time(&gpu, &d, iters);
+        println!(
+            "teacher {n} tokens K={k} C={c}{}:  {:8.3} ms  {:8.0} tokens/s  {:8.1} GB/s of f32 tokens  {:8.1} GFLOP/s",
+            if a.is_some() { " +alpha" } else { "" },
+            s * 1e3,
+            n as f64 / s,
+            (n * c * 4) as f64 / s / 1e9,
+            2.0 * (n * k * c) as f64 / s / 1e9
         );
     }
 }
