@@ -1,6 +1,7 @@
 //! Layer 4: the pipeline around the model: decoding and preprocessing ([`preprocess`]), finding
 //! inputs and naming outputs ([`inputs`]), writing maps ([`output`]), and the batch driver
-//! ([`score`]) behind `travpro score`.
+//! ([`score`]) behind `travpro score`; token files ([`tokens`]) and the teacher drivers
+//! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`.
 
 pub mod evaluate;
 pub mod inputs;
@@ -8,3 +9,5 @@ pub mod output;
 pub mod pairs;
 pub mod preprocess;
 pub mod score;
+pub mod teacher;
+pub mod tokens;
