@@ -205,6 +205,15 @@ enum Command {
         /// tokens per GPU chunk (bounds memory; lowered to what the adapter binds)
         #[arg(long, default_value_t = DEFAULT_CHUNK_TOKENS)]
         chunk_tokens: usize,
+        /// skip inputs whose outputs all exist (resume a killed job; not with --stats)
+        #[arg(long, conflicts_with = "stats")]
+        skip_existing: bool,
+        /// process only shard K of N (0 <= K < N), split by output path (not with --stats)
+        #[arg(long, value_name = "K/N", conflicts_with = "stats")]
+        shard: Option<inputs::Shard>,
+        /// stop at the first input that fails
+        #[arg(long)]
+        fail_fast: bool,
         /// token files (safetensors `tokens` or .npy, [h, w, C] or [N, h, w, C]) or directories
         /// (walked recursively for .safetensors, .npy)
         #[arg(required = true)]
@@ -458,28 +467,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             if batch == 0 {
                 return Err(anyhow::anyhow!("--batch must be at least 1").into());
             }
-            let (mut jobs, walk_problems) = inputs::collect(&inputs, &output)?;
-            let found = jobs.len();
-            if let Some(sh) = shard {
-                jobs.retain(|j| sh.keeps(j, &output));
-                eprintln!(
-                    "travpro: shard {}/{}: {} of {found} images",
-                    sh.index,
-                    sh.count,
-                    jobs.len()
-                );
-            }
-            if skip_existing {
-                let kinds = save.kinds();
-                let before = jobs.len();
-                jobs.retain(|j| !kinds.iter().all(|k| j.output(k).is_file()));
-                if before > jobs.len() {
-                    eprintln!(
-                        "travpro: --skip-existing: {} of {before} images already done",
-                        before - jobs.len()
-                    );
-                }
-            }
+            let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
+            let kinds = save.kinds();
+            let jobs = inputs::select(jobs, &output, shard, skip_existing.then_some(&kinds[..]));
             let weights = model.load()?;
             let site = adapter
                 .as_deref()
@@ -785,16 +775,27 @@ fn run(cli: Cli) -> Result<(), Failure> {
             stats,
             ground_masks,
             chunk_tokens,
+            skip_existing,
+            shard,
+            fail_fast,
             inputs,
-        } => run_teacher(
-            bank,
-            output,
-            save,
-            stats,
-            ground_masks,
-            chunk_tokens,
-            inputs,
-        ),
+        } => {
+            let jobs = JobChoice {
+                skip_existing,
+                shard,
+                fail_fast,
+            };
+            run_teacher(
+                bank,
+                output,
+                save,
+                stats,
+                ground_masks,
+                chunk_tokens,
+                jobs,
+                inputs,
+            )
+        }
         Command::TeacherNorm {
             output,
             bank,
@@ -811,6 +812,13 @@ fn run(cli: Cli) -> Result<(), Failure> {
     }
 }
 
+/// `--skip-existing`, `--shard`, `--fail-fast` of a batch command.
+struct JobChoice {
+    skip_existing: bool,
+    shard: Option<inputs::Shard>,
+    fail_fast: bool,
+}
+
 #[allow(clippy::too_many_arguments)]
 fn run_teacher(
     bank_path: PathBuf,
@@ -819,12 +827,23 @@ fn run_teacher(
     stats: bool,
     ground_masks: Option<PathBuf>,
     chunk_tokens: usize,
+    choice: JobChoice,
     inputs: Vec<PathBuf>,
 ) -> Result<(), Failure> {
     if chunk_tokens == 0 {
         return Err(anyhow::anyhow!("--chunk-tokens must be at least 1").into());
     }
     let (jobs, walk_problems) = token_jobs(&inputs, &output, ground_masks.as_ref())?;
+    let mut kinds = vec![".teacher.npy"];
+    if save.contains(&TeacherSave::Alpha) {
+        kinds.push(".alpha.npy");
+    }
+    let jobs = inputs::select(
+        jobs,
+        &output,
+        choice.shard,
+        choice.skip_existing.then_some(&kinds[..]),
+    );
     let bank = Bank::read(&bank_path)?;
     let gpu = Gpu::new()?;
     let mut t =
@@ -841,6 +860,7 @@ fn run_teacher(
         save_alpha: save.contains(&TeacherSave::Alpha),
         stats,
         ground_masks: ground_masks.clone(),
+        fail_fast: choice.fail_fast,
     };
     let summary = teacher::teacher_all(&mut t, &jobs, &output, &opts, |p, msg| {
         eprintln!("travpro: skipped {}: {msg}", p.display())

@@ -185,3 +185,52 @@ fn shards_partition_the_inputs() {
         );
     }
 }
+
+#[test]
+fn teacher_jobs_shard_and_resume_too() {
+    let dir = fixture("teacher").join("k300_c131");
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let (bank, tokens) = (dir.join("bank.safetensors"), dir.join("tokens"));
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "teacher",
+            "--bank",
+            bank.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        args.push(tokens.to_str().unwrap());
+        travpro(&args)
+    };
+    let mut done = 0;
+    for k in 0..2 {
+        let o = run(&["--shard", &format!("{k}/2")]);
+        assert!(o.status.success(), "{}", text(&o));
+        done += text(&o)
+            .split("teacher: ")
+            .nth(1)
+            .unwrap()
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse::<usize>()
+            .unwrap();
+    }
+    assert_eq!(done, 3, "two shards cover the three token files once");
+    let o = run(&["--skip-existing"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("3 of 3 inputs already done"),
+        "{}",
+        text(&o)
+    );
+    let o = run(&["--skip-existing", "--stats"]);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "--stats needs every input: {}",
+        text(&o)
+    );
+}

@@ -157,6 +157,7 @@ fn parity_k300_c131_maps_and_statistics() {
             save_alpha: true,
             stats: true,
             ground_masks: None,
+            fail_fast: false,
         };
         let mut stats = Vec::new();
         for (name, file) in [("a", "a.safetensors"), ("b", "b.npy"), ("c", "c.npy")] {
@@ -256,6 +257,7 @@ fn streamed_file_equals_in_memory() {
         save_alpha: true,
         stats: false,
         ground_masks: None,
+        fail_fast: false,
     };
     let o = teacher_file(&mut small, &file, &tmp.path().join("big"), None, &opts).unwrap();
     assert_eq!(o.tokens, n);

@@ -140,3 +140,34 @@ impl Job {
         PathBuf::from(s)
     }
 }
+
+/// Applies `--shard` and `--skip-existing` (jobs whose outputs of every `kind` exist) and says
+/// what was left out on stderr.
+pub fn select(
+    mut jobs: Vec<Job>,
+    out: &Path,
+    shard: Option<Shard>,
+    skip_existing: Option<&[&str]>,
+) -> Vec<Job> {
+    let found = jobs.len();
+    if let Some(sh) = shard {
+        jobs.retain(|j| sh.keeps(j, out));
+        eprintln!(
+            "travpro: shard {}/{}: {} of {found} inputs",
+            sh.index,
+            sh.count,
+            jobs.len()
+        );
+    }
+    if let Some(kinds) = skip_existing {
+        let before = jobs.len();
+        jobs.retain(|j| !kinds.iter().all(|k| j.output(k).is_file()));
+        if before > jobs.len() {
+            eprintln!(
+                "travpro: --skip-existing: {} of {before} inputs already done",
+                before - jobs.len()
+            );
+        }
+    }
+    jobs
+}

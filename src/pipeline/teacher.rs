@@ -25,6 +25,8 @@ pub struct TeacherOptions {
     pub stats: bool,
     /// directory of ground masks `<rel stem>.npy`; restricts the statistics to ground tokens
     pub ground_masks: Option<PathBuf>,
+    /// stop at the first input that fails
+    pub fail_fast: bool,
 }
 
 /// The smallest number of prototypes, largest α first, whose α reach `mass` of the row's sum.
@@ -393,6 +395,9 @@ pub fn teacher_all(
                 let msg = format!("{e:#}");
                 report(&job.input, &msg);
                 s.failed.push((job.input.clone(), msg));
+                if opts.fail_fast {
+                    break;
+                }
             }
         }
     }
