@@ -8,9 +8,10 @@ use super::config::ModelConfig;
 use super::site::Site;
 use super::weights::StudentWeights;
 use crate::gpu::Gpu;
+use crate::ops::frame::{self, Frame, FrameOp};
 use crate::ops::linear::{Epilogue, Scatter};
 use crate::ops::{attention, embed, glu, heads, layernorm, linear, pool, rope, Dispatch};
-use anyhow::{bail, Result};
+use anyhow::{anyhow, bail, Result};
 use std::collections::HashMap;
 use std::sync::Arc;
 
@@ -36,6 +37,7 @@ struct Kernels {
     glu: Option<glu::Glu>,
     pool: pool::Pool,
     heads: heads::Heads,
+    frame: FrameOp,
 }
 
 struct LayerBuffers {
@@ -74,6 +76,30 @@ struct Plan {
     readback: wgpu::Buffer,
     dispatches: Vec<Dispatch>,
     _keep: Vec<wgpu::Buffer>,
+    /// raw frames' bytes and one frame launch per image (grown only for a bigger batch of bytes)
+    staging: Option<Staging>,
+    /// submitted, not yet read back
+    busy: bool,
+}
+
+struct Staging {
+    buf: wgpu::Buffer,
+    bytes: usize,
+    dispatches: Vec<Dispatch>,
+}
+
+/// A batch submitted with [`Student::submit_frames`] whose maps are not read back yet.
+#[derive(Debug)]
+#[must_use = "a submitted batch must be finished to read its maps and free its slot"]
+pub struct Pending {
+    key: (usize, usize),
+    want_features: bool,
+}
+
+impl Pending {
+    pub fn batch(&self) -> usize {
+        self.key.0
+    }
 }
 
 pub struct Student {
@@ -82,7 +108,8 @@ pub struct Student {
     kernels: Kernels,
     w: WeightBuffers,
     head_rows: (Vec<f32>, [f32; 2]),
-    plans: HashMap<usize, Plan>,
+    /// by (batch size, slot): slots let one batch be in flight while the next is uploaded
+    plans: HashMap<(usize, usize), Plan>,
 }
 
 fn concat(parts: &[&[f32]]) -> Vec<f32> {
@@ -110,6 +137,7 @@ impl Student {
             },
             pool: pool::Pool::new(&gpu)?,
             heads: heads::Heads::new(&gpu)?,
+            frame: FrameOp::new(&gpu)?,
         };
         let up = |name: &str| gpu.upload(name, &weights.get(name).data);
         let up_or_zeros =
@@ -444,7 +472,29 @@ impl Student {
             readback,
             dispatches: ds,
             _keep: keep,
+            staging: None,
+            busy: false,
         })
+    }
+
+    fn ensure_plan(&mut self, key: (usize, usize)) -> Result<()> {
+        if self.plans.contains_key(&key) {
+            return Ok(());
+        }
+        let batch = key.0;
+        let oom = self
+            .gpu
+            .device
+            .push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let plan = self.build_plan(batch);
+        if let Some(e) = pollster::block_on(oom.pop()) {
+            bail!(
+                "GPU out of memory allocating the activations of a batch of {batch}: {e}; try --batch {}",
+                (batch / 2).max(1)
+            );
+        }
+        self.plans.insert(key, plan?);
+        Ok(())
     }
 
     /// Runs a batch. `images` holds `batch` normalized CHW images at the model's input size
@@ -465,33 +515,129 @@ impl Student {
             }
             return Ok(out);
         }
-        if !self.plans.contains_key(&batch) {
-            let oom = self
-                .gpu
-                .device
-                .push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-            let plan = self.build_plan(batch);
-            if let Some(e) = pollster::block_on(oom.pop()) {
-                bail!(
-                    "GPU out of memory allocating the activations of a batch of {batch}: {e}; try --batch {}",
-                    (batch / 2).max(1)
-                );
-            }
-            let plan = plan?;
-            self.plans.insert(batch, plan);
+        let key = (batch, 0);
+        self.ensure_plan(key)?;
+        let plan = &self.plans[&key];
+        self.gpu
+            .queue
+            .write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
+        let pending = self.submit(key, want_features, false)?;
+        self.finish(pending)
+    }
+
+    /// Runs a batch of raw 8-bit frames (any size, stride and channel order): unpacked, resized
+    /// and normalised on the GPU in the same submit as the model. Blocks until the maps are read.
+    pub fn run_frames(&mut self, frames: &[Frame], want_features: bool) -> Result<Vec<Maps>> {
+        let mut out = Vec::with_capacity(frames.len());
+        for chunk in frames.chunks(self.max_batch()) {
+            let p = self.submit_frames(0, chunk, want_features)?;
+            out.extend(self.finish(p)?);
         }
-        let plan = &self.plans[&batch];
+        Ok(out)
+    }
+
+    /// Uploads `frames` (at most [`Student::max_batch`]) into slot `slot`'s buffers and submits
+    /// them without waiting. A second slot can be submitted while the first is in flight; each
+    /// slot holds one batch until [`Student::finish`] reads it. Buffers are allocated on a slot's
+    /// first use and when a batch needs more staging bytes than before, never otherwise.
+    pub fn submit_frames(
+        &mut self,
+        slot: usize,
+        frames: &[Frame],
+        want_features: bool,
+    ) -> Result<Pending> {
+        if frames.is_empty() {
+            bail!("no frames to score");
+        }
+        if frames.len() > self.max_batch() {
+            bail!(
+                "{} frames in one submit; this adapter fits at most {}",
+                frames.len(),
+                self.max_batch()
+            );
+        }
+        for (i, f) in frames.iter().enumerate() {
+            f.validate().map_err(|e| anyhow!("frame {i}: {e:#}"))?;
+        }
+        let key = (frames.len(), slot);
+        self.ensure_plan(key)?;
+        if self.plans[&key].busy {
+            bail!(
+                "slot {slot} still holds a submitted batch of {}; finish it first",
+                key.0
+            );
+        }
+        let need: usize = frames.iter().map(frame::staged_len).sum();
+        if need as u64 >= u32::MAX as u64 {
+            bail!("frames of {need} bytes in one batch: at most 4 GiB");
+        }
+        let (g, per) = (self.gpu.clone(), self.input_len());
+        let (w, h) = (self.config.heads.image_w, self.config.heads.image_h);
+        let plan = self.plans.get_mut(&key).expect("plan was built");
+        if plan.staging.as_ref().is_none_or(|s| s.bytes < need) {
+            let bytes = need.div_ceil(1 << 16) << 16;
+            let buf = g.storage("frames", bytes as u64)?;
+            let dispatches = (0..key.0)
+                .map(|i| {
+                    let p = frame::Params::new(&frames[i], 0, w, h, i * per);
+                    self.kernels.frame.record(&g, &p, &buf, &plan.image)
+                })
+                .collect();
+            plan.staging = Some(Staging {
+                buf,
+                bytes,
+                dispatches,
+            });
+        }
+        let st = plan.staging.as_ref().expect("staging was built");
+        let mut offset = 0;
+        for (i, f) in frames.iter().enumerate() {
+            let len = frame::staged_len(f);
+            let size = wgpu::BufferSize::new(len as u64).expect("a frame has pixels");
+            let mut view = g
+                .queue
+                .write_buffer_with(&st.buf, offset as u64, size)
+                .ok_or_else(|| anyhow!("staging frame {i} failed"))?;
+            let span = f.span();
+            view.slice(..span).copy_from_slice(&f.pixels[..span]);
+            if len > span {
+                view.slice(span..).copy_from_slice(&[0u8; 4][..len - span]);
+            }
+            drop(view);
+            st.dispatches[i].write_params(&g, &frame::Params::new(f, offset, w, h, i * per));
+            offset += len;
+        }
+        self.submit(key, want_features, true)
+    }
+
+    /// Encodes (frame unpacking first when `frames`) the plan and the copies into its readback
+    /// buffer, and submits.
+    fn submit(
+        &mut self,
+        key: (usize, usize),
+        want_features: bool,
+        frames: bool,
+    ) -> Result<Pending> {
+        let plan = self.plans.get_mut(&key).expect("plan was built");
         let g = &self.gpu;
-        let cells = self.config.cells();
+        let batch = key.0;
         let cp = self.config.heads.channels;
-        let total = batch * cells;
+        let total = batch * self.config.cells();
         let oom = g.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let invalid = g.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        g.queue
-            .write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
         let mut enc = g.device.create_command_encoder(&Default::default());
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
+            if frames {
+                for d in &plan
+                    .staging
+                    .as_ref()
+                    .expect("frames were staged")
+                    .dispatches
+                {
+                    d.encode(&mut pass);
+                }
+            }
             for d in &plan.dispatches {
                 d.encode(&mut pass);
             }
@@ -505,7 +651,7 @@ impl Student {
             total as u64 * fb,
             Some(total as u64 * fb),
         );
-        let len = if want_features {
+        if want_features {
             enc.copy_buffer_to_buffer(
                 &plan.phi,
                 0,
@@ -513,10 +659,7 @@ impl Student {
                 2 * total as u64 * fb,
                 Some((total * cp) as u64 * fb),
             );
-            total * (2 + cp)
-        } else {
-            2 * total
-        };
+        }
         g.queue.submit([enc.finish()]);
         if let Some(e) = pollster::block_on(invalid.pop()) {
             bail!("GPU validation error while scoring a batch of {batch}: {e}");
@@ -527,7 +670,26 @@ impl Student {
                 (batch / 2).max(1)
             );
         }
-        let data = g.read_mapped(&plan.readback, len)?;
+        plan.busy = true;
+        Ok(Pending { key, want_features })
+    }
+
+    /// Waits for a submitted batch and reads its maps back.
+    pub fn finish(&mut self, pending: Pending) -> Result<Vec<Maps>> {
+        let (batch, cells) = (pending.key.0, self.config.cells());
+        let cp = self.config.heads.channels;
+        let total = batch * cells;
+        let len = if pending.want_features {
+            total * (2 + cp)
+        } else {
+            2 * total
+        };
+        let plan = self
+            .plans
+            .get_mut(&pending.key)
+            .ok_or_else(|| anyhow!("unknown batch"))?;
+        plan.busy = false;
+        let data = self.gpu.read_mapped(&plan.readback, len)?;
         let (gh, gw) = (self.config.heads.grid_h, self.config.heads.grid_w);
         Ok((0..batch)
             .map(|i| Maps {
@@ -535,7 +697,7 @@ impl Student {
                 grid_w: gw,
                 nonground: data[i * cells..(i + 1) * cells].to_vec(),
                 preference: data[total + i * cells..total + (i + 1) * cells].to_vec(),
-                features: want_features.then(|| {
+                features: pending.want_features.then(|| {
                     data[2 * total + i * cells * cp..2 * total + (i + 1) * cells * cp].to_vec()
                 }),
             })

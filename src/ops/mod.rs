@@ -8,6 +8,7 @@
 
 pub mod attention;
 pub mod embed;
+pub mod frame;
 pub mod glu;
 pub mod heads;
 pub mod layernorm;
@@ -151,7 +152,7 @@ impl Kernel {
             pipeline: self.pipeline.clone(),
             bind_group,
             grid,
-            _uniform: uniform,
+            uniform,
         }
     }
 }
@@ -161,10 +162,17 @@ pub struct Dispatch {
     pipeline: wgpu::ComputePipeline,
     bind_group: wgpu::BindGroup,
     grid: [u32; 3],
-    _uniform: wgpu::Buffer,
+    uniform: wgpu::Buffer,
 }
 
 impl Dispatch {
+    /// Rewrites the launch's uniform (same layout as recorded): one small queue write, no
+    /// allocation; takes effect at the next submit.
+    pub fn write_params<P: bytemuck::Pod>(&self, gpu: &Gpu, params: &P) {
+        gpu.queue
+            .write_buffer(&self.uniform, 0, bytemuck::bytes_of(params));
+    }
+
     pub fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
         pass.set_pipeline(&self.pipeline);
         pass.set_bind_group(0, &self.bind_group, &[]);

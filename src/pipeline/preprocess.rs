@@ -8,8 +8,7 @@ use anyhow::{anyhow, Context, Result};
 use image::RgbImage;
 use std::path::Path;
 
-pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+pub use crate::ops::frame::{IMAGENET_MEAN, IMAGENET_STD};
 
 /// The largest image side `decode` accepts, and the most memory one decode may allocate: a
 /// 20 000 × 20 000 file is refused before it is decoded, whatever its compressed size.
