@@ -118,20 +118,16 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
             .collect(),
         None => Default::default(),
     };
-    let (w, h) = (
-        student.config.heads.image_w as u32,
-        student.config.heads.image_h as u32,
-    );
     let images: Vec<&PathBuf> = users.keys().collect();
     let mut frames = 0;
     let want_features = req.want_phi || req.moments_of.is_some();
     for chunk in images.chunks(req.batch.max(1)) {
         let decoded: Vec<_> = chunk
             .par_iter()
-            .map(|p| (*p, preprocess::load(p, w, h)))
+            .map(|p| (*p, preprocess::decode_rgb(p)))
             .collect();
         let mut ok: Vec<(&PathBuf, usize, usize)> = Vec::new();
-        let mut input = Vec::new();
+        let mut decoded_ok = Vec::new();
         let fail = |p: &PathBuf,
                     msg: String,
                     summaries: &mut Vec<Vec<[Result<Summary, String>; 2]>>,
@@ -151,9 +147,9 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
         };
         for (p, r) in decoded {
             match r {
-                Ok((orig, x)) => {
+                Ok(orig) => {
                     ok.push((p, orig.width() as usize, orig.height() as usize));
-                    input.extend(x);
+                    decoded_ok.push(orig);
                 }
                 Err(e) => fail(p, format!("{e:#}"), &mut summaries, &mut nonground_errors),
             }
@@ -161,7 +157,7 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
         if ok.is_empty() {
             continue;
         }
-        let maps = match student.run(&input, want_features) {
+        let maps = match student.run_frames(&preprocess::frames(&decoded_ok), want_features) {
             Ok(m) => m,
             Err(e) => {
                 for (p, _, _) in &ok {

@@ -1,4 +1,9 @@
-//! Image decoding and preprocessing, as the training code's processor does it: decode (PNG, JPEG;
+//! Image decoding and preprocessing. `travpro score`, `eval`/`adapt` and the Engine only decode
+//! here ([`decode_rgb`]) and hand 8-bit RGB to the GPU frame op (`ops::frame`), which resizes and
+//! normalises: one path, so the library and the CLI give bit-identical inputs. The CPU
+//! [`resize`] + [`normalize_into`] below remain as the reference the tests compare against.
+//!
+//! The CPU path, as the training code's processor does it: decode (PNG, JPEG;
 //! gray, RGBA, 16-bit all become 8-bit RGB), resize to the model's input with bilinear +
 //! antialias (PIL `Image.resize(…, BILINEAR)`; the `image` crate's Triangle filter widens its
 //! support by the downscale factor as PIL does, agreeing within ±2 levels), skipped when the image
@@ -8,6 +13,7 @@ use anyhow::{anyhow, Context, Result};
 use image::RgbImage;
 use std::path::Path;
 
+use crate::ops::frame::Frame;
 pub use crate::ops::frame::{IMAGENET_MEAN, IMAGENET_STD};
 
 /// The largest image side `decode` accepts, and the most memory one decode may allocate: a
@@ -55,6 +61,23 @@ pub fn decode(path: &Path) -> Result<RgbImage> {
     Ok(img.to_rgb8())
 }
 
+/// Decodes an image file to 8-bit RGB with at least one pixel: what the GPU frame op takes.
+pub fn decode_rgb(path: &Path) -> Result<RgbImage> {
+    let img = decode(path)?;
+    if img.width() == 0 || img.height() == 0 {
+        return Err(anyhow!("{}: image has no pixels", path.display()));
+    }
+    Ok(img)
+}
+
+/// Decoded images as GPU frames (RGB8, tightly packed).
+pub fn frames(images: &[RgbImage]) -> Vec<Frame<'_>> {
+    images
+        .iter()
+        .map(|i| Frame::rgb(i.as_raw(), i.width(), i.height()))
+        .collect()
+}
+
 /// Resizes to `width`×`height` like PIL's BILINEAR (antialiased); a no-op at that size.
 pub fn resize(img: &RgbImage, width: u32, height: u32) -> RgbImage {
     if img.width() == width && img.height() == height {
@@ -76,10 +99,7 @@ pub fn normalize_into(img: &RgbImage, out: &mut [f32]) {
 
 /// decode → resize → normalize: the model input for one image file, and the decoded original.
 pub fn load(path: &Path, width: u32, height: u32) -> Result<(RgbImage, Vec<f32>)> {
-    let img = decode(path)?;
-    if img.width() == 0 || img.height() == 0 {
-        return Err(anyhow!("{}: image has no pixels", path.display()));
-    }
+    let img = decode_rgb(path)?;
     let resized = resize(&img, width, height);
     let mut x = vec![0f32; 3 * width as usize * height as usize];
     normalize_into(&resized, &mut x);

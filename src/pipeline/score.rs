@@ -42,28 +42,26 @@ impl Summary {
 
 struct Decoded {
     jobs: Vec<Job>,
+    /// decoded 8-bit RGB, at the file's size: resized and normalised on the GPU
     originals: Vec<RgbImage>,
-    input: Vec<f32>,
     failed: Vec<(PathBuf, String)>,
 }
 
-fn decode_batch(jobs: &[Job], w: u32, h: u32) -> Decoded {
+fn decode_batch(jobs: &[Job]) -> Decoded {
     let results: Vec<_> = jobs
         .par_iter()
-        .map(|j| (j.clone(), preprocess::load(&j.input, w, h)))
+        .map(|j| (j.clone(), preprocess::decode_rgb(&j.input)))
         .collect();
     let mut d = Decoded {
         jobs: vec![],
         originals: vec![],
-        input: vec![],
         failed: vec![],
     };
     for (job, r) in results {
         match r {
-            Ok((orig, x)) => {
+            Ok(orig) => {
                 d.jobs.push(job);
                 d.originals.push(orig);
-                d.input.extend_from_slice(&x);
             }
             Err(e) => d.failed.push((job.input, format!("{e:#}"))),
         }
@@ -75,10 +73,6 @@ fn decode_batch(jobs: &[Job], w: u32, h: u32) -> Decoded {
 /// are collected with their path and the rest are scored. A GPU error fails the remaining images.
 pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summary {
     let start = Instant::now();
-    let (w, h) = (
-        student.config.heads.image_w as u32,
-        student.config.heads.image_h as u32,
-    );
     let channels = student.config.heads.channels;
     let batch = opts.batch.clamp(1, student.max_batch());
     let pb = if opts.progress && std::io::stderr().is_terminal() {
@@ -101,7 +95,7 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
         let chunks: Vec<Vec<Job>> = jobs.chunks(batch).map(|c| c.to_vec()).collect();
         scope.spawn(move || {
             for c in chunks {
-                if tx.send(decode_batch(&c, w, h)).is_err() {
+                if tx.send(decode_batch(&c)).is_err() {
                     break;
                 }
             }
@@ -119,7 +113,8 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                 continue;
             }
             let want_features = opts.save.features;
-            match student.run(&d.input, want_features) {
+            let frames = preprocess::frames(&d.originals);
+            match student.run_frames(&frames, want_features) {
                 Ok(maps) => {
                     let written: Vec<_> = d
                         .jobs
