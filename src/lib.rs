@@ -11,6 +11,10 @@ pub mod pipeline;
 pub mod seed;
 pub mod util;
 
+pub use model::Maps;
+pub use ops::frame::{Frame, PixelFormat};
+pub use pipeline::engine::{Engine, EngineOptions, SiteId};
+
 /// The untrained demo model shipped in `weights/` (its maps mean nothing; it makes the README's
 /// first command work on a fresh clone).
 pub const DEMO_MODEL: &[u8] = include_bytes!("../weights/demo.safetensors");

@@ -3,6 +3,7 @@
 //! ([`score`]) behind `travpro score`; token files ([`tokens`]) and the teacher drivers
 //! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`.
 
+pub mod engine;
 pub mod evaluate;
 pub mod inputs;
 pub mod output;

@@ -1,0 +1,181 @@
+//! The robot-side library API: a model loaded once, camera frames in, maps out.
+//!
+//! ```ignore
+//! let mut engine = Engine::new(&weights, EngineOptions::default())?;
+//! let site = engine.load_site(Path::new("site.safetensors"))?;
+//! engine.set_site(Some(site))?;                       // d′ from now on; no reload
+//! let maps = engine.infer(&Frame { pixels, width, height, stride, format: PixelFormat::Bgr8 })?;
+//! // streaming: frame i + 1 is uploaded and submitted before frame i is read back
+//! for frame in camera { if let Some(maps) = engine.push(&frame)? { plan(maps) } }
+//! let last = engine.flush()?;
+//! ```
+//!
+//! Frames of any size, stride and channel order are unpacked, resized and normalised on the GPU
+//! (`ops::frame`), in the same submit as the model: the CPU copies the pixels once into wgpu's
+//! staging memory and does nothing else. GPU buffers are allocated on first use of each slot (and
+//! when a bigger frame arrives), never per frame.
+//!
+//! Double buffering: [`Engine::push`] has two slots (two sets of activation, staging and readback
+//! buffers). It submits the new frame into the free slot, then waits for the older one and returns
+//! its maps, so the upload and submit of frame i + 1 overlap the GPU work of frame i and the
+//! steady-state period is the GPU time. The price is one frame of latency in the returned maps
+//! (and the memory of a second plan). [`Engine::infer`] / [`Engine::infer_batch`] use a third,
+//! synchronous slot and may be mixed with `push`.
+
+use crate::gpu::Gpu;
+use crate::model::student::Pending;
+use crate::model::{Maps, Site, Student, StudentWeights};
+use crate::ops::frame::Frame;
+use anyhow::{anyhow, Result};
+use std::collections::VecDeque;
+use std::path::Path;
+use std::sync::Arc;
+
+/// A loaded site adapter, by the order of [`Engine::load_site`] calls.
+pub type SiteId = usize;
+
+#[derive(Clone, Debug, Default)]
+pub struct EngineOptions {
+    /// Also read back φ [grid_h, grid_w, C′] for every frame.
+    pub want_features: bool,
+}
+
+const STREAM_SLOTS: usize = 2;
+const SYNC_SLOT: usize = STREAM_SLOTS;
+
+pub struct Engine {
+    student: Student,
+    options: EngineOptions,
+    sites: Vec<Site>,
+    active: Option<SiteId>,
+    /// stream frames submitted, oldest first (at most one between calls)
+    in_flight: VecDeque<Pending>,
+    next_slot: usize,
+}
+
+impl Engine {
+    /// Opens the adapter the environment selects (WGPU_BACKEND, WGPU_ADAPTER_NAME) and uploads
+    /// the model.
+    pub fn new(weights: &StudentWeights, options: EngineOptions) -> Result<Engine> {
+        Engine::with_gpu(Gpu::new()?, weights, options)
+    }
+
+    pub fn with_gpu(
+        gpu: Arc<Gpu>,
+        weights: &StudentWeights,
+        options: EngineOptions,
+    ) -> Result<Engine> {
+        Ok(Engine {
+            student: Student::new(gpu, weights)?,
+            options,
+            sites: Vec::new(),
+            active: None,
+            in_flight: VecDeque::new(),
+            next_slot: 0,
+        })
+    }
+
+    /// A packed model file, or the embedded demo model for `None`.
+    pub fn from_file(path: Option<&Path>, options: EngineOptions) -> Result<Engine> {
+        let weights = match path {
+            Some(p) => StudentWeights::read_packed(p)?,
+            None => StudentWeights::parse_packed(crate::DEMO_MODEL, "embedded demo model")?,
+        };
+        Engine::new(&weights, options)
+    }
+
+    pub fn student(&self) -> &Student {
+        &self.student
+    }
+
+    /// The model's input size (width, height): frames of another size are resized on the GPU.
+    pub fn input_size(&self) -> (u32, u32) {
+        let h = &self.student.config.heads;
+        (h.image_w as u32, h.image_h as u32)
+    }
+
+    /// The output grid (rows, columns).
+    pub fn grid(&self) -> (usize, usize) {
+        let h = &self.student.config.heads;
+        (h.grid_h, h.grid_w)
+    }
+
+    /// One frame, synchronously: π, d (d′ with a site) and optionally φ.
+    pub fn infer(&mut self, frame: &Frame) -> Result<Maps> {
+        let mut maps = self.infer_batch(std::slice::from_ref(frame))?;
+        maps.pop().ok_or_else(|| anyhow!("no maps came back"))
+    }
+
+    /// Several frames (any mix of sizes and formats), one submit per chunk of
+    /// [`Student::max_batch`] frames.
+    pub fn infer_batch(&mut self, frames: &[Frame]) -> Result<Vec<Maps>> {
+        let want = self.options.want_features;
+        let mut out = Vec::with_capacity(frames.len());
+        for chunk in frames.chunks(self.student.max_batch()) {
+            let p = self.student.submit_frames(SYNC_SLOT, chunk, want)?;
+            out.extend(self.student.finish(p)?);
+        }
+        Ok(out)
+    }
+
+    /// Streaming: submits `frame` and returns the maps of the frame pushed before it (`None` for
+    /// the first). Frame i + 1 is on the GPU queue before frame i is read back.
+    pub fn push(&mut self, frame: &Frame) -> Result<Option<Maps>> {
+        let slot = self.next_slot;
+        let p = self.student.submit_frames(
+            slot,
+            std::slice::from_ref(frame),
+            self.options.want_features,
+        )?;
+        self.next_slot = (slot + 1) % STREAM_SLOTS;
+        self.in_flight.push_back(p);
+        if self.in_flight.len() < STREAM_SLOTS {
+            return Ok(None);
+        }
+        self.finish_oldest()
+    }
+
+    /// The maps of the last pushed frame, if one is still in flight.
+    pub fn flush(&mut self) -> Result<Option<Maps>> {
+        self.finish_oldest()
+    }
+
+    /// Stream frames submitted and not yet returned (0 or 1 between calls).
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.len()
+    }
+
+    fn finish_oldest(&mut self) -> Result<Option<Maps>> {
+        match self.in_flight.pop_front() {
+            Some(p) => Ok(self.student.finish(p)?.pop()),
+            None => Ok(None),
+        }
+    }
+
+    /// Reads a site adapter file (checked against the model's C′) and keeps it; activating it
+    /// later is a 1 KiB buffer write.
+    pub fn load_site(&mut self, path: &Path) -> Result<SiteId> {
+        let site = Site::read(path, self.student.config.heads.channels)?;
+        self.sites.push(site);
+        Ok(self.sites.len() - 1)
+    }
+
+    /// Activates a loaded site (d′ = d + wᵀφ + b) or none, for every frame submitted after this
+    /// call (a frame already in flight keeps the adapter it was submitted with). No model reload,
+    /// no pipeline rebuild.
+    pub fn set_site(&mut self, id: Option<SiteId>) -> Result<()> {
+        let site = match id {
+            Some(i) => Some(self.sites.get(i).ok_or_else(|| {
+                anyhow!("site {i} was never loaded ({} loaded)", self.sites.len())
+            })?),
+            None => None,
+        };
+        self.student.set_site(site)?;
+        self.active = id;
+        Ok(())
+    }
+
+    pub fn site(&self) -> Option<SiteId> {
+        self.active
+    }
+}

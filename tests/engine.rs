@@ -1,0 +1,221 @@
+//! The Engine (library API for the robot) against `travpro score`: bit-identical maps at f32 on
+//! the same images; BGR, RGBA and padded frames equal their RGB originals; sites switch like
+//! `--adapter`; frames of another size are resized on the GPU close to the CPU (PIL) path;
+//! the streaming API returns what the synchronous one does.
+
+mod common;
+use common::*;
+use std::path::Path;
+use travpro::model::{Student, StudentWeights};
+use travpro::pipeline::preprocess;
+use travpro::{Engine, EngineOptions, Frame, PixelFormat};
+
+fn engine(w: &StudentWeights) -> Engine {
+    Engine::with_gpu(gpu(), w, EngineOptions::default()).unwrap()
+}
+
+fn demo() -> StudentWeights {
+    StudentWeights::parse_packed(travpro::DEMO_MODEL, "demo").unwrap()
+}
+
+fn examples() -> Vec<std::path::PathBuf> {
+    ["grass.png", "gravel.png", "rocket.jpg"]
+        .iter()
+        .map(|n| {
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("examples/images")
+                .join(n)
+        })
+        .collect()
+}
+
+/// `img` re-laid out as `format` with `pad` bytes after each row.
+fn relayout(img: &image::RgbImage, format: PixelFormat, pad: usize) -> (Vec<u8>, u32) {
+    let bpp = format.bytes_per_pixel();
+    let stride = img.width() as usize * bpp + pad;
+    let mut out = vec![0xAB; stride * img.height() as usize];
+    for (x, y, p) in img.enumerate_pixels() {
+        let o = y as usize * stride + x as usize * bpp;
+        let [r, g, b] = p.0;
+        match format {
+            PixelFormat::Rgb8 => out[o..o + 3].copy_from_slice(&[r, g, b]),
+            PixelFormat::Bgr8 => out[o..o + 3].copy_from_slice(&[b, g, r]),
+            PixelFormat::Rgba8 => out[o..o + 4].copy_from_slice(&[r, g, b, 77]),
+        }
+    }
+    (out, stride as u32)
+}
+
+fn score_cli(model: &Path, input: &Path, out: &Path, extra: &[&str]) {
+    let mut args = vec![
+        "score",
+        "-q",
+        "--model",
+        model.to_str().unwrap(),
+        "-o",
+        out.to_str().unwrap(),
+        "--save",
+        "preference,nonground",
+        "--batch",
+        "1",
+    ];
+    args.extend_from_slice(extra);
+    args.push(input.to_str().unwrap());
+    let o = travpro(&args);
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+#[test]
+fn engine_equals_travpro_score_bit_for_bit_with_and_without_a_site() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (model, w) = packed_a(tmp.path());
+    let f = fixture("a_hd48_reg4");
+    let site_path = f.join("site.safetensors");
+    let input = tmp.path().join("in");
+    std::fs::create_dir_all(&input).unwrap();
+    for n in ["img0.png", "img1.png"] {
+        std::fs::copy(f.join(n), input.join(n)).unwrap();
+    }
+    // an image that is not at the model's size (64×96) goes through the GPU resize
+    let big = image::imageops::resize(
+        &preprocess::decode(&f.join("img0.png")).unwrap(),
+        131,
+        77,
+        image::imageops::FilterType::Nearest,
+    );
+    big.save(input.join("img2.png")).unwrap();
+    score_cli(&model, &input, &tmp.path().join("plain"), &[]);
+    score_cli(
+        &model,
+        &input,
+        &tmp.path().join("site"),
+        &["--adapter", site_path.to_str().unwrap()],
+    );
+    let mut e = engine(&w);
+    let site = e.load_site(&site_path).unwrap();
+    for active in [None, Some(site), None] {
+        e.set_site(active).unwrap();
+        assert_eq!(e.site(), active);
+        let dir = tmp
+            .path()
+            .join(if active.is_some() { "site" } else { "plain" });
+        for n in ["img0", "img1", "img2"] {
+            let img = preprocess::decode(&input.join(format!("{n}.png"))).unwrap();
+            let m = e
+                .infer(&Frame::rgb(img.as_raw(), img.width(), img.height()))
+                .unwrap();
+            let (shape, d) = npy(&dir.join(format!("{n}.preference.npy")));
+            assert_eq!(shape, vec![3, 4]);
+            assert_eq!(
+                m.preference, d,
+                "{n} site {active:?}: d differs from travpro score"
+            );
+            let (_, pi) = npy(&dir.join(format!("{n}.nonground.npy")));
+            assert_eq!(m.nonground, pi, "{n} site {active:?}: π differs");
+        }
+    }
+    assert!(e.set_site(Some(7)).is_err());
+    let bad = tmp.path().join("nope.safetensors");
+    assert!(e.load_site(&bad).is_err());
+}
+
+#[test]
+fn bgr_rgba_and_padded_frames_equal_rgb() {
+    let w = demo();
+    let mut e = engine(&w);
+    let img = preprocess::decode(&examples()[2]).unwrap();
+    let rgb = e
+        .infer(&Frame::rgb(img.as_raw(), img.width(), img.height()))
+        .unwrap();
+    assert_eq!((rgb.grid_h, rgb.grid_w), e.grid());
+    for (format, pad) in [
+        (PixelFormat::Rgb8, 5),
+        (PixelFormat::Bgr8, 0),
+        (PixelFormat::Bgr8, 3),
+        (PixelFormat::Rgba8, 0),
+        (PixelFormat::Rgba8, 64),
+    ] {
+        let (px, stride) = relayout(&img, format, pad);
+        let f = Frame {
+            pixels: &px,
+            width: img.width(),
+            height: img.height(),
+            stride,
+            format,
+        };
+        let m = e.infer(&f).unwrap();
+        assert_eq!(m, rgb, "{format:?} pad {pad}");
+    }
+    // a bad frame is an error, and the engine goes on
+    let short = Frame::rgb(&img.as_raw()[..100], img.width(), img.height());
+    assert!(e.infer(&short).is_err());
+    let again = e
+        .infer(&Frame::rgb(img.as_raw(), img.width(), img.height()))
+        .unwrap();
+    assert_eq!(again, rgb);
+}
+
+#[test]
+fn other_sizes_are_resized_on_the_gpu_close_to_the_cpu_path() {
+    let w = demo();
+    let mut e = engine(&w);
+    let mut s = Student::new(gpu(), &w).unwrap();
+    let (iw, ih) = e.input_size();
+    for p in examples() {
+        let img = preprocess::decode(&p).unwrap();
+        assert_ne!((img.width(), img.height()), (iw, ih));
+        let got = e
+            .infer(&Frame::rgb(img.as_raw(), img.width(), img.height()))
+            .unwrap();
+        let (_, x) = preprocess::load(&p, iw, ih).unwrap();
+        let want = s.run(&x, false).unwrap().remove(0);
+        let ed = rel_err(&got.preference, &want.preference);
+        let ep = rel_err(&got.nonground, &want.nonground);
+        println!("{}: d {ed:.2e}, π {ep:.2e}", p.display());
+        // the CPU path rounds the resized image to 8 bits (±0.5 level); the GPU path does not
+        assert!(ed < 5e-2 && ep < 5e-2, "{}: d {ed}, π {ep}", p.display());
+    }
+}
+
+#[test]
+fn streaming_returns_the_synchronous_maps_one_frame_later() {
+    let w = demo();
+    let mut e = Engine::with_gpu(
+        gpu(),
+        &w,
+        EngineOptions {
+            want_features: true,
+        },
+    )
+    .unwrap();
+    let imgs: Vec<_> = examples()
+        .iter()
+        .map(|p| preprocess::decode(p).unwrap())
+        .collect();
+    let frames = preprocess::frames(&imgs);
+    let want = e.infer_batch(&frames).unwrap();
+    let want_one: Vec<_> = frames.iter().map(|f| e.infer(f).unwrap()).collect();
+    for (a, b) in want.iter().zip(&want_one) {
+        assert!(rel_err(&a.preference, &b.preference) < 1e-5);
+        assert_eq!(
+            a.features.as_ref().unwrap().len(),
+            7 * 13 * w.config.heads.channels
+        );
+    }
+    let mut got = Vec::new();
+    for round in 0..2 {
+        for f in &frames {
+            if let Some(m) = e.push(f).unwrap() {
+                got.push(m);
+            }
+            assert_eq!(e.in_flight(), 1, "round {round}");
+        }
+    }
+    got.extend(e.flush().unwrap());
+    assert_eq!(e.in_flight(), 0);
+    assert!(e.flush().unwrap().is_none());
+    assert_eq!(got.len(), 2 * frames.len());
+    for (i, m) in got.iter().enumerate() {
+        assert_eq!(m, &want_one[i % frames.len()], "stream frame {i}");
+    }
+}
