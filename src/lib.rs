@@ -3,6 +3,7 @@
 //! Layers (arrows only downward; see ARCHITECTURE.md):
 //! [`gpu`] → [`ops`] → [`model`] → [`pipeline`] → the `travpro` binary.
 
+pub mod capi;
 pub mod gpu;
 pub mod metrics;
 pub mod model;

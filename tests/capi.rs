@@ -1,0 +1,126 @@
+//! The C ABI: the committed header is what cbindgen generates from src/capi.rs, and a C program
+//! (tests/c/test_capi.c, built with the system `cc`) linked against libtravpro.so scores a
+//! fixture image through it with the same π, d and d′ as the Rust API, bit for bit.
+
+mod common;
+use common::*;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use travpro::pipeline::preprocess;
+use travpro::{Engine, EngineOptions, Frame};
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn generate_header() -> String {
+    let config = cbindgen::Config::from_file(root().join("cbindgen.toml")).unwrap();
+    let mut out = Vec::new();
+    cbindgen::Builder::new()
+        .with_crate(root())
+        .with_config(config)
+        .generate()
+        .expect("cbindgen")
+        .write(&mut out);
+    String::from_utf8(out).unwrap()
+}
+
+#[test]
+fn header_is_up_to_date() {
+    let fresh = generate_header();
+    let path = root().join("include/travpro.h");
+    if std::env::var_os("TRAVPRO_UPDATE_HEADER").is_some() {
+        std::fs::write(&path, &fresh).unwrap();
+    }
+    let committed = std::fs::read_to_string(&path).unwrap_or_default();
+    assert!(
+        committed == fresh,
+        "include/travpro.h is stale: run TRAVPRO_UPDATE_HEADER=1 cargo test --release --test capi"
+    );
+}
+
+/// libtravpro.so sits next to the travpro binary (target/<profile>/).
+fn lib_dir() -> PathBuf {
+    let dir = Path::new(env!("CARGO_BIN_EXE_travpro"))
+        .parent()
+        .unwrap()
+        .to_path_buf();
+    assert!(
+        dir.join("libtravpro.so").exists(),
+        "{}: no libtravpro.so (crate-type cdylib)",
+        dir.display()
+    );
+    dir
+}
+
+#[test]
+fn c_program_matches_the_rust_api() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (model, w) = packed_a(tmp.path());
+    let f = fixture("a_hd48_reg4");
+    let site = f.join("site.safetensors");
+    // a frame not at the model's size, so the GPU resize is part of the check
+    let img = image::imageops::resize(
+        &preprocess::decode(&f.join("img1.png")).unwrap(),
+        101,
+        67,
+        image::imageops::FilterType::Nearest,
+    );
+    let raw = tmp.path().join("frame.rgb");
+    std::fs::write(&raw, img.as_raw()).unwrap();
+
+    let exe = tmp.path().join("test_capi");
+    let lib = lib_dir();
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let o = Command::new(&cc)
+        .arg(root().join("tests/c/test_capi.c"))
+        .arg("-std=c99")
+        .arg("-Wall")
+        .arg("-Werror")
+        .arg("-I")
+        .arg(root().join("include"))
+        .arg("-L")
+        .arg(&lib)
+        .arg(format!("-Wl,-rpath,{}", lib.display()))
+        .arg("-ltravpro")
+        .arg("-o")
+        .arg(&exe)
+        .output()
+        .unwrap_or_else(|e| panic!("running {cc}: {e}"));
+    assert!(o.status.success(), "building the C test: {}", text(&o));
+
+    let out = tmp.path().join("out.bin");
+    let o = Command::new(&exe)
+        .arg(&model)
+        .arg(&raw)
+        .arg(img.width().to_string())
+        .arg(img.height().to_string())
+        .arg(&site)
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "the C test failed: {}", text(&o));
+    assert!(text(&o).contains("ok"), "{}", text(&o));
+
+    let bytes = std::fs::read(&out).unwrap();
+    let got: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let mut e = Engine::with_gpu(gpu(), &w, EngineOptions::default()).unwrap();
+    let frame = Frame::rgb(img.as_raw(), img.width(), img.height());
+    let plain = e.infer(&frame).unwrap();
+    let id = e.load_site(&site).unwrap();
+    e.set_site(Some(id)).unwrap();
+    let with_site = e.infer(&frame).unwrap();
+    let cells = plain.grid_h * plain.grid_w;
+    assert_eq!(got.len(), 4 * cells);
+    assert_eq!(&got[..cells], &plain.nonground[..], "π");
+    assert_eq!(&got[cells..2 * cells], &plain.preference[..], "d");
+    assert_eq!(
+        &got[2 * cells..3 * cells],
+        &with_site.nonground[..],
+        "π with a site"
+    );
+    assert_eq!(&got[3 * cells..], &with_site.preference[..], "d′");
+}
