@@ -238,3 +238,32 @@ fn streaming_returns_the_synchronous_maps_one_frame_later() {
         assert_eq!(m, &want_one[i % frames.len()], "stream frame {i}");
     }
 }
+
+#[test]
+fn unified_memory_uploads_give_the_same_maps() {
+    // frames written through mapped storage buffers (the integrated-GPU path), forced on here
+    let g = travpro::gpu::Gpu::open(Some(true)).unwrap();
+    println!("{}", g.describe());
+    let w = demo();
+    let mut uma = Engine::with_gpu(g, &w, EngineOptions::default()).unwrap();
+    let mut e = engine(&w);
+    let imgs: Vec<_> = examples()
+        .iter()
+        .map(|p| preprocess::decode(p).unwrap())
+        .collect();
+    let frames = preprocess::frames(&imgs);
+    for round in 0..2 {
+        for f in &frames {
+            assert_eq!(uma.infer(f).unwrap(), e.infer(f).unwrap(), "round {round}");
+        }
+    }
+    let mut streamed = Vec::new();
+    for f in &frames {
+        streamed.extend(uma.push(f).unwrap());
+    }
+    streamed.extend(uma.flush().unwrap());
+    for (m, f) in streamed.iter().zip(&frames) {
+        assert_eq!(m, &e.infer(f).unwrap());
+    }
+    assert_eq!(uma.infer_batch(&frames).unwrap(), e.infer_batch(&frames).unwrap());
+}

@@ -12,6 +12,9 @@ pub struct Gpu {
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
+    /// The device was opened with `MAPPABLE_PRIMARY_BUFFERS`: frames are written straight into
+    /// mapped storage buffers (no staging copy). Only where CPU and GPU share memory.
+    pub unified_memory: bool,
 }
 
 /// The instance over the backends selected by `WGPU_BACKEND`.
@@ -68,15 +71,36 @@ fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
 impl Gpu {
     /// Opens the adapter chosen by the environment and requests a device with the adapter's own
     /// limits (not wgpu's small defaults).
+    ///
+    /// Unified memory (mappable storage buffers for frame uploads) is used on integrated GPUs
+    /// (Jetson, laptops) when the adapter offers `MAPPABLE_PRIMARY_BUFFERS`;
+    /// `TRAVPRO_UNIFIED_MEMORY=0` turns it off, `=1` asks for it on any adapter.
     pub fn new() -> Result<Arc<Gpu>> {
+        let want = match std::env::var("TRAVPRO_UNIFIED_MEMORY").as_deref() {
+            Ok("0") => Some(false),
+            Ok("1") => Some(true),
+            _ => None,
+        };
+        Gpu::open(want)
+    }
+
+    /// As [`Gpu::new`], with unified memory on (`Some(true)`, where the adapter allows), off, or
+    /// chosen by the device type (`None`: integrated GPUs only).
+    pub fn open(unified_memory: Option<bool>) -> Result<Arc<Gpu>> {
         let instance = instance_from_env();
         let adapter = pick_adapter(&instance)?;
         let info = adapter.get_info();
         let limits = adapter.limits();
-        let wanted = wgpu::Features::SHADER_F16
+        let mappable = wgpu::Features::MAPPABLE_PRIMARY_BUFFERS;
+        let unified = unified_memory.unwrap_or(info.device_type == wgpu::DeviceType::IntegratedGpu)
+            && adapter.features().contains(mappable);
+        let mut wanted = wgpu::Features::SHADER_F16
             | wgpu::Features::SUBGROUP
             | wgpu::Features::TIMESTAMP_QUERY
             | wgpu::Features::PIPELINE_CACHE;
+        if unified {
+            wanted |= mappable;
+        }
         let features = adapter.features() & wanted;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("travpro"),
@@ -96,14 +120,22 @@ impl Gpu {
             queue,
             info,
             limits,
+            unified_memory: unified,
         }))
     }
 
     /// A one-line description: adapter name and backend.
     pub fn describe(&self) -> String {
         format!(
-            "{} ({:?}, {:?})",
-            self.info.name, self.info.backend, self.info.device_type
+            "{} ({:?}, {:?}{})",
+            self.info.name,
+            self.info.backend,
+            self.info.device_type,
+            if self.unified_memory {
+                ", unified memory"
+            } else {
+                ""
+            }
         )
     }
 
@@ -131,6 +163,23 @@ impl Gpu {
                 | wgpu::BufferUsages::COPY_DST
                 | wgpu::BufferUsages::COPY_SRC,
             mapped_at_creation: false,
+        }))
+    }
+
+    /// A storage buffer the CPU writes through a mapping (unified memory only), created mapped.
+    pub fn mapped_storage(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer> {
+        let size = bytes.max(4).div_ceil(4) * 4;
+        if size > self.max_binding() {
+            bail!(
+                "buffer {label:?} needs {size} bytes but this adapter binds at most {} bytes",
+                self.max_binding()
+            );
+        }
+        Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::MAP_WRITE,
+            mapped_at_creation: true,
         }))
     }
 

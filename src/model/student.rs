@@ -13,6 +13,7 @@ use crate::ops::linear::{Epilogue, Scatter};
 use crate::ops::{attention, embed, glu, heads, layernorm, linear, pool, rope, Dispatch};
 use anyhow::{anyhow, bail, Result};
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 /// The student's outputs for one image, at the output grid (row-major [grid_h, grid_w]).
@@ -86,6 +87,8 @@ struct Staging {
     buf: wgpu::Buffer,
     bytes: usize,
     dispatches: Vec<Dispatch>,
+    /// unified memory: `buf` is mapped for writing (set by the map callback)
+    mapped: Arc<AtomicBool>,
 }
 
 /// A batch submitted with [`Student::submit_frames`] whose maps are not read back yet.
@@ -576,7 +579,11 @@ impl Student {
         let plan = self.plans.get_mut(&key).expect("plan was built");
         if plan.staging.as_ref().is_none_or(|s| s.bytes < need) {
             let bytes = need.div_ceil(1 << 16) << 16;
-            let buf = g.storage("frames", bytes as u64)?;
+            let buf = if g.unified_memory {
+                g.mapped_storage("frames", bytes as u64)?
+            } else {
+                g.storage("frames", bytes as u64)?
+            };
             let dispatches = (0..key.0)
                 .map(|i| {
                     let p = frame::Params::new(&frames[i], 0, w, h, i * per);
@@ -587,9 +594,42 @@ impl Student {
                 buf,
                 bytes,
                 dispatches,
+                mapped: Arc::new(AtomicBool::new(g.unified_memory)),
             });
         }
         let st = plan.staging.as_ref().expect("staging was built");
+        if g.unified_memory {
+            // mapped again by `finish`, after the GPU is done with it; wait here only otherwise
+            if !st.mapped.load(Ordering::Acquire) {
+                map_for_writing(st);
+                g.device
+                    .poll(wgpu::PollType::wait_indefinitely())
+                    .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+            }
+            if !st.mapped.load(Ordering::Acquire) {
+                bail!("mapping the frame buffer for writing failed");
+            }
+            let mut offset = 0;
+            for (i, f) in frames.iter().enumerate() {
+                let len = frame::staged_len(f);
+                let span = f.span();
+                {
+                    let mut view = st
+                        .buf
+                        .get_mapped_range_mut(offset as u64..(offset + len) as u64)
+                        .map_err(|e| anyhow!("writing frame {i}: {e:?}"))?;
+                    view.slice(..span).copy_from_slice(&f.pixels[..span]);
+                    if len > span {
+                        view.slice(span..).copy_from_slice(&[0u8; 4][..len - span]);
+                    }
+                }
+                st.dispatches[i].write_params(&g, &frame::Params::new(f, offset, w, h, i * per));
+                offset += len;
+            }
+            st.buf.unmap();
+            st.mapped.store(false, Ordering::Release);
+            return self.submit(key, want_features, true);
+        }
         let mut offset = 0;
         for (i, f) in frames.iter().enumerate() {
             let len = frame::staged_len(f);
@@ -703,4 +743,12 @@ impl Student {
             })
             .collect())
     }
+}
+
+/// Asks for `st.buf` to be mapped for writing; `st.mapped` is set when the next poll completes it.
+fn map_for_writing(st: &Staging) {
+    let flag = st.mapped.clone();
+    st.buf.slice(..).map_async(wgpu::MapMode::Write, move |r| {
+        flag.store(r.is_ok(), Ordering::Release);
+    });
 }
