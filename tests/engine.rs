@@ -265,5 +265,39 @@ fn unified_memory_uploads_give_the_same_maps() {
     for (m, f) in streamed.iter().zip(&frames) {
         assert_eq!(m, &e.infer(f).unwrap());
     }
-    assert_eq!(uma.infer_batch(&frames).unwrap(), e.infer_batch(&frames).unwrap());
+    assert_eq!(
+        uma.infer_batch(&frames).unwrap(),
+        e.infer_batch(&frames).unwrap()
+    );
+}
+
+#[test]
+fn the_stream_example_plays_a_folder() {
+    // cargo test builds the examples next to the binary: target/<profile>/examples/
+    let exe = Path::new(env!("CARGO_BIN_EXE_travpro"))
+        .parent()
+        .unwrap()
+        .join("examples/stream");
+    assert!(exe.exists(), "{}: not built", exe.display());
+    let images = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/images");
+    for extra in [&[][..], &["--drop-when-busy"][..]] {
+        let o = std::process::Command::new(&exe)
+            .arg(&images)
+            .args(["--hz", "40", "--frames", "6"])
+            .args(extra)
+            .output()
+            .unwrap();
+        let t = text(&o);
+        assert!(o.status.success(), "{t}");
+        assert!(t.contains("p50") && t.contains("p99"), "{t}");
+        if extra.is_empty() {
+            assert!(t.contains("scored 6 frames, dropped 0"), "{t}");
+        }
+    }
+    let o = std::process::Command::new(&exe)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("src"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(text(&o).contains("no PNG or JPEG frames"), "{}", text(&o));
 }
