@@ -5,7 +5,7 @@
 //! All functions return `TRAVPRO_OK` (0) or a negative error code; `travpro_last_error()` then
 //! describes it. A handle may be used from one thread at a time.
 
-use crate::ops::frame::{Frame, PixelFormat};
+use crate::ops::frame::{Frame, PixelFormat, MAX_SIDE};
 use crate::pipeline::engine::{Engine, EngineOptions};
 use std::cell::RefCell;
 use std::ffi::{c_char, c_int, CStr, CString};
@@ -205,7 +205,13 @@ pub unsafe extern "C" fn travpro_engine_infer(
             format,
         };
         let row = width as usize * format.bytes_per_pixel();
-        if width == 0 || height == 0 || (stride as usize) < row {
+        // sides first: the span below must not overflow before the slice is made
+        if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
+            return Err(arg(&format!(
+                "bad frame: {width}×{height} (1 to {MAX_SIDE} pixels a side)"
+            )));
+        }
+        if (stride as usize) < row {
             return Err(arg(&format!(
                 "bad frame: {width}×{height}, stride {stride} (a row is {row} bytes)"
             )));

@@ -39,18 +39,25 @@ fn header_is_up_to_date() {
     );
 }
 
-/// libtravpro.so sits next to the travpro binary (target/<profile>/).
+/// The libtravpro.so this `cargo test` built: cargo writes it to target/<profile>/deps/ and
+/// copies it next to the binary only on `cargo build`, so the newer of the two is used.
 fn lib_dir() -> PathBuf {
     let dir = Path::new(env!("CARGO_BIN_EXE_travpro"))
         .parent()
         .unwrap()
         .to_path_buf();
-    assert!(
-        dir.join("libtravpro.so").exists(),
-        "{}: no libtravpro.so (crate-type cdylib)",
-        dir.display()
-    );
-    dir
+    let modified = |d: &Path| {
+        std::fs::metadata(d.join("libtravpro.so"))
+            .and_then(|m| m.modified())
+            .ok()
+    };
+    let deps = dir.join("deps");
+    match (modified(&dir), modified(&deps)) {
+        (Some(a), Some(b)) if a >= b => dir,
+        (_, Some(_)) => deps,
+        (Some(_), None) => dir,
+        (None, None) => panic!("{}: no libtravpro.so (crate-type cdylib)", dir.display()),
+    }
 }
 
 #[test]
@@ -90,7 +97,9 @@ fn c_program_matches_the_rust_api() {
     assert!(o.status.success(), "building the C test: {}", text(&o));
 
     let out = tmp.path().join("out.bin");
+    // cargo's LD_LIBRARY_PATH would win over the rpath and may name a stale copy
     let o = Command::new(&exe)
+        .env("LD_LIBRARY_PATH", &lib)
         .arg(&model)
         .arg(&raw)
         .arg(img.width().to_string())

@@ -76,6 +76,11 @@ int main(int argc, char **argv) {
     CHECK(rc == TRAVPRO_ERR_ARGUMENT && strstr(travpro_last_error(), "format"), "format 7: %d", rc);
     rc = travpro_engine_infer(e, rgb, w, h, w * 3 - 1, TRAVPRO_FORMAT_RGB8, pi2, d2, cells, &gh, &gw);
     CHECK(rc == TRAVPRO_ERR_ARGUMENT, "short stride: %d", rc);
+    rc = travpro_engine_infer(e, rgb, 4000000000u, 4000000000u, 4000000000u, TRAVPRO_FORMAT_RGB8,
+                              pi2, d2, cells, &gh, &gw);
+    CHECK(rc == TRAVPRO_ERR_ARGUMENT && strstr(travpro_last_error(), "a side"), "huge: %d", rc);
+    rc = travpro_engine_infer(e, rgb, 0, h, w * 3, TRAVPRO_FORMAT_RGB8, pi2, d2, cells, &gh, &gw);
+    CHECK(rc == TRAVPRO_ERR_ARGUMENT, "zero width: %d", rc);
     rc = travpro_engine_infer(e, rgb, w, h, w * 3, TRAVPRO_FORMAT_RGB8, pi2, d2, cells - 1, &gh, &gw);
     CHECK(rc == TRAVPRO_ERR_CAPACITY && gh * gw == cells, "capacity: %d", rc);
     rc = travpro_engine_infer(NULL, rgb, w, h, w * 3, TRAVPRO_FORMAT_RGB8, pi2, d2, cells, &gh, &gw);
