@@ -300,3 +300,47 @@ pub unsafe extern "C" fn travpro_engine_free(handle: *mut TravproEngine) {
 pub extern "C" fn travpro_last_error() -> *const c_char {
     LAST_ERROR.with(|e| e.borrow().as_ptr())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn last() -> String {
+        // SAFETY: travpro_last_error returns a valid NUL-terminated string
+        unsafe { CStr::from_ptr(travpro_last_error()) }
+            .to_string_lossy()
+            .into_owned()
+    }
+
+    #[test]
+    fn a_panic_becomes_an_error_code() {
+        assert_eq!(guard(|| panic!("boom {}", 7)), TRAVPRO_ERR_PANIC);
+        assert!(last().contains("boom 7"), "{}", last());
+        assert_eq!(guard(|| Err(arg("bad\0arg"))), TRAVPRO_ERR_ARGUMENT);
+        assert_eq!(last(), "bad arg");
+        assert_eq!(guard(|| Ok(())), TRAVPRO_OK);
+        assert_eq!(last(), "");
+    }
+
+    #[test]
+    fn null_pointers_are_argument_errors() {
+        // SAFETY: every pointer is null, which the functions check
+        unsafe {
+            assert_eq!(
+                travpro_engine_new(std::ptr::null(), std::ptr::null_mut()),
+                TRAVPRO_ERR_ARGUMENT
+            );
+            assert_eq!(
+                travpro_engine_set_site(std::ptr::null_mut(), 0),
+                TRAVPRO_ERR_ARGUMENT
+            );
+            let mut id = 0;
+            assert_eq!(
+                travpro_engine_load_site(std::ptr::null_mut(), std::ptr::null(), &mut id),
+                TRAVPRO_ERR_ARGUMENT
+            );
+            travpro_engine_free(std::ptr::null_mut());
+        }
+        assert!(last().contains("null"));
+    }
+}
