@@ -521,6 +521,9 @@ impl Student {
         let key = (batch, 0);
         self.ensure_plan(key)?;
         let plan = &self.plans[&key];
+        if plan.busy {
+            bail!("slot 0 still holds a submitted batch of {batch}; finish it first");
+        }
         self.gpu
             .queue
             .write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
