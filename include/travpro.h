@@ -99,6 +99,39 @@ int travpro_engine_infer(struct TravproEngine *handle,
                          uint32_t *grid_w);
 
 /**
+ * Streaming (double buffered): submits the frame and, when the frame pushed before it is done,
+ * writes that frame's π and d to the outputs and sets `*ready` to 1 (0 for the first frame).
+ * Frame i + 1 is uploaded and on the GPU queue before frame i is read back.
+ *
+ * # Safety
+ * As `travpro_engine_infer`; `ready` is writable.
+ */
+int travpro_engine_push(struct TravproEngine *handle,
+                        const uint8_t *pixels,
+                        uint32_t width,
+                        uint32_t height,
+                        uint32_t stride,
+                        uint32_t format,
+                        float *out_pi,
+                        float *out_d,
+                        size_t capacity,
+                        int *ready);
+
+/**
+ * Streaming: writes the last pushed frame's maps (`*ready` = 1), or sets `*ready` to 0 when no
+ * frame is in flight.
+ *
+ * # Safety
+ * `handle` comes from `travpro_engine_new`; `out_pi`, `out_d` hold `capacity` floats; `ready` is
+ * writable.
+ */
+int travpro_engine_flush(struct TravproEngine *handle,
+                         float *out_pi,
+                         float *out_d,
+                         size_t capacity,
+                         int *ready);
+
+/**
  * Reads a site adapter file and writes its id (≥ 0) to `site_id`. Does not activate it.
  *
  * # Safety

@@ -87,6 +87,83 @@ fn path_arg(p: *const c_char, what: &str) -> Result<PathBuf, Failure> {
     Ok(PathBuf::from(s))
 }
 
+fn write_grid(grid_h: *mut u32, grid_w: *mut u32, gh: usize, gw: usize) {
+    // SAFETY: the callers check both pointers non-null first
+    unsafe {
+        *grid_h = gh as u32;
+        *grid_w = gw as u32;
+    }
+}
+
+fn check_capacity(capacity: usize, cells: usize) -> Result<(), Failure> {
+    if capacity < cells {
+        return Err((
+            TRAVPRO_ERR_CAPACITY,
+            format!("capacity {capacity} < the grid's {cells} floats"),
+        ));
+    }
+    Ok(())
+}
+
+/// The caller's pixels as a checked frame.
+///
+/// # Safety
+/// `pixels` holds `(height − 1) · stride + width · bytes_per_pixel` readable bytes.
+unsafe fn frame_arg<'a>(
+    pixels: *const u8,
+    width: u32,
+    height: u32,
+    stride: u32,
+    format: u32,
+) -> Result<Frame<'a>, Failure> {
+    if pixels.is_null() {
+        return Err(arg("pixels is null"));
+    }
+    let format = PixelFormat::from_code(format).ok_or_else(|| {
+        arg(&format!(
+            "unknown pixel format {format} (0 RGB8, 1 BGR8, 2 RGBA8)"
+        ))
+    })?;
+    // sides first: the span below must not overflow before the slice is made
+    if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
+        return Err(arg(&format!(
+            "bad frame: {width}×{height} (1 to {MAX_SIDE} pixels a side)"
+        )));
+    }
+    let row = width as usize * format.bytes_per_pixel();
+    if (stride as usize) < row {
+        return Err(arg(&format!(
+            "bad frame: stride {stride} is less than a row of {width} pixels ({row} bytes)"
+        )));
+    }
+    let probe = Frame {
+        pixels: &[],
+        width,
+        height,
+        stride,
+        format,
+    };
+    // SAFETY: the caller guarantees `span` readable bytes at `pixels`
+    let px = unsafe { std::slice::from_raw_parts(pixels, probe.span()) };
+    let frame = Frame {
+        pixels: px,
+        ..probe
+    };
+    frame.validate().map_err(|e| arg(&format!("{e:#}")))?;
+    Ok(frame)
+}
+
+/// # Safety
+/// `out_pi` and `out_d` hold the maps' cell count of writable floats.
+unsafe fn write_maps(maps: &crate::model::Maps, out_pi: *mut f32, out_d: *mut f32) {
+    let n = maps.nonground.len();
+    // SAFETY: per the contract above
+    unsafe {
+        std::ptr::copy_nonoverlapping(maps.nonground.as_ptr(), out_pi, n);
+        std::ptr::copy_nonoverlapping(maps.preference.as_ptr(), out_d, n);
+    }
+}
+
 fn engine_mut<'a>(h: *mut TravproEngine) -> Result<&'a mut Engine, Failure> {
     if h.is_null() {
         return Err(arg("engine handle is null"));
@@ -174,62 +251,99 @@ pub unsafe extern "C" fn travpro_engine_infer(
 ) -> c_int {
     guard(|| {
         let e = engine_mut(handle)?;
-        if pixels.is_null() || out_pi.is_null() || out_d.is_null() {
-            return Err(arg("pixels, out_pi or out_d is null"));
+        if out_pi.is_null() || out_d.is_null() || grid_h.is_null() || grid_w.is_null() {
+            return Err(arg("out_pi, out_d, grid_h or grid_w is null"));
         }
-        if grid_h.is_null() || grid_w.is_null() {
-            return Err(arg("grid_h or grid_w is null"));
-        }
-        let format = PixelFormat::from_code(format).ok_or_else(|| {
-            arg(&format!(
-                "unknown pixel format {format} (0 RGB8, 1 BGR8, 2 RGBA8)"
-            ))
-        })?;
         let (gh, gw) = e.grid();
-        // SAFETY: checked non-null
-        unsafe {
-            *grid_h = gh as u32;
-            *grid_w = gw as u32;
-        }
-        if capacity < gh * gw {
-            return Err((
-                TRAVPRO_ERR_CAPACITY,
-                format!("capacity {capacity} < grid {gh}×{gw} = {} floats", gh * gw),
-            ));
-        }
-        let probe = Frame {
-            pixels: &[],
-            width,
-            height,
-            stride,
-            format,
-        };
-        let row = width as usize * format.bytes_per_pixel();
-        // sides first: the span below must not overflow before the slice is made
-        if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
-            return Err(arg(&format!(
-                "bad frame: {width}×{height} (1 to {MAX_SIDE} pixels a side)"
-            )));
-        }
-        if (stride as usize) < row {
-            return Err(arg(&format!(
-                "bad frame: {width}×{height}, stride {stride} (a row is {row} bytes)"
-            )));
-        }
-        // SAFETY: the caller guarantees `span` readable bytes at `pixels`
-        let px = unsafe { std::slice::from_raw_parts(pixels, probe.span()) };
-        let frame = Frame {
-            pixels: px,
-            ..probe
-        };
-        frame.validate().map_err(|e| arg(&format!("{e:#}")))?;
+        write_grid(grid_h, grid_w, gh, gw);
+        check_capacity(capacity, gh * gw)?;
+        // SAFETY: forwarded from the caller's contract
+        let frame = unsafe { frame_arg(pixels, width, height, stride, format)? };
         let maps = e
             .infer(&frame)
             .map_err(|e| (TRAVPRO_ERR_INFER, format!("{e:#}")))?;
         // SAFETY: capacity ≥ gh·gw floats at each output (checked above)
-        unsafe {
-            std::ptr::copy_nonoverlapping(maps.nonground.as_ptr(), out_pi, gh * gw);
-            std::ptr::copy_nonoverlapping(maps.preference.as_ptr(), out_d, gh * gw);
+        unsafe { write_maps(&maps, out_pi, out_d) };
+        Ok(())
+    })
+}
+
+/// Streaming (double buffered): submits the frame and, when the frame pushed before it is done,
+/// writes that frame's π and d to the outputs and sets `*ready` to 1 (0 for the first frame).
+/// Frame i + 1 is uploaded and on the GPU queue before frame i is read back.
+///
+/// # Safety
+/// As `travpro_engine_infer`; `ready` is writable.
+#[no_mangle]
+pub unsafe extern "C" fn travpro_engine_push(
+    handle: *mut TravproEngine,
+    pixels: *const u8,
+    width: u32,
+    height: u32,
+    stride: u32,
+    format: u32,
+    out_pi: *mut f32,
+    out_d: *mut f32,
+    capacity: usize,
+    ready: *mut c_int,
+) -> c_int {
+    guard(|| {
+        let e = engine_mut(handle)?;
+        if out_pi.is_null() || out_d.is_null() || ready.is_null() {
+            return Err(arg("out_pi, out_d or ready is null"));
+        }
+        // SAFETY: checked non-null
+        unsafe { *ready = 0 };
+        let (gh, gw) = e.grid();
+        check_capacity(capacity, gh * gw)?;
+        // SAFETY: forwarded from the caller's contract
+        let frame = unsafe { frame_arg(pixels, width, height, stride, format)? };
+        if let Some(maps) = e
+            .push(&frame)
+            .map_err(|e| (TRAVPRO_ERR_INFER, format!("{e:#}")))?
+        {
+            // SAFETY: capacity checked, pointers non-null
+            unsafe {
+                write_maps(&maps, out_pi, out_d);
+                *ready = 1;
+            }
+        }
+        Ok(())
+    })
+}
+
+/// Streaming: writes the last pushed frame's maps (`*ready` = 1), or sets `*ready` to 0 when no
+/// frame is in flight.
+///
+/// # Safety
+/// `handle` comes from `travpro_engine_new`; `out_pi`, `out_d` hold `capacity` floats; `ready` is
+/// writable.
+#[no_mangle]
+pub unsafe extern "C" fn travpro_engine_flush(
+    handle: *mut TravproEngine,
+    out_pi: *mut f32,
+    out_d: *mut f32,
+    capacity: usize,
+    ready: *mut c_int,
+) -> c_int {
+    guard(|| {
+        let e = engine_mut(handle)?;
+        if out_pi.is_null() || out_d.is_null() || ready.is_null() {
+            return Err(arg("out_pi, out_d or ready is null"));
+        }
+        // SAFETY: checked non-null
+        unsafe { *ready = 0 };
+        let (gh, gw) = e.grid();
+        check_capacity(capacity, gh * gw)?;
+        if let Some(maps) = e
+            .flush()
+            .map_err(|e| (TRAVPRO_ERR_INFER, format!("{e:#}")))?
+        {
+            // SAFETY: capacity checked, pointers non-null
+            unsafe {
+                write_maps(&maps, out_pi, out_d);
+                *ready = 1;
+            }
         }
         Ok(())
     })

@@ -101,6 +101,23 @@ int main(int argc, char **argv) {
     rc = travpro_engine_infer(e, rgb, w, h, w * 3, TRAVPRO_FORMAT_RGB8, pi2, d2, cells, &gh, &gw);
     CHECK(rc == TRAVPRO_OK && !memcmp(d, d2, cells * 4), "site off is not d");
 
+    /* streaming: each push returns the previous frame's maps; flush returns the last */
+    int ready = -1;
+    rc = travpro_engine_push(e, rgb, w, h, w * 3, TRAVPRO_FORMAT_RGB8, pi2, d2, cells, &ready);
+    CHECK(rc == TRAVPRO_OK && ready == 0, "first push: %d, ready %d", rc, ready);
+    for (int k = 0; k < 3; k++) {
+        memset(pi2, 0, cells * 4);
+        rc = travpro_engine_push(e, bgr, w, h, w * 3, TRAVPRO_FORMAT_BGR8, pi2, d2, cells, &ready);
+        CHECK(rc == TRAVPRO_OK && ready == 1, "push %d: %d, ready %d", k, rc, ready);
+        CHECK(!memcmp(pi, pi2, cells * 4) && !memcmp(d, d2, cells * 4), "pushed maps differ");
+    }
+    rc = travpro_engine_push(e, rgb, w, h, w * 3, 9, pi2, d2, cells, &ready);
+    CHECK(rc == TRAVPRO_ERR_ARGUMENT && ready == 0, "bad push: %d", rc);
+    rc = travpro_engine_flush(e, pi2, d2, cells, &ready);
+    CHECK(rc == TRAVPRO_OK && ready == 1 && !memcmp(d, d2, cells * 4), "flush: %d", rc);
+    rc = travpro_engine_flush(e, pi2, d2, cells, &ready);
+    CHECK(rc == TRAVPRO_OK && ready == 0, "empty flush: %d, ready %d", rc, ready);
+
     FILE *o = fopen(argv[6], "wb");
     CHECK(o != NULL, "opening %s", argv[6]);
     fwrite(pi, 4, cells, o);
