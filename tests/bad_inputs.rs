@@ -738,3 +738,54 @@ fn site_and_model_mismatches() {
     let f = TensorFile::read(&fixture("a_hd48_reg4").join("site.safetensors")).unwrap();
     assert!(f.tensors.contains_key("residual.weight"));
 }
+
+#[test]
+fn a_photo_larger_than_one_gpu_binding_is_scored_beside_small_ones() {
+    // 7000 × 6500 RGB = 136 MB of pixels: more than lavapipe's (and many GPUs') 128 MiB storage
+    // binding, so it is shrunk on the CPU to the model's input and the batch still runs
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("in");
+    std::fs::create_dir_all(&input).unwrap();
+    {
+        let f = std::fs::File::create(input.join("big.png")).unwrap();
+        let mut enc = png::Encoder::new(std::io::BufWriter::new(f), 7000, 6500);
+        enc.set_color(png::ColorType::Rgb);
+        let mut w = enc.write_header().unwrap().into_stream_writer().unwrap();
+        let row: Vec<u8> = (0..7000 * 3).map(|i| (i % 251) as u8).collect();
+        for _ in 0..6500 {
+            std::io::Write::write_all(&mut w, &row).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    good_image(&input, "small.png");
+    let out = tmp.path().join("out");
+    let o = travpro(&[
+        "score",
+        "-q",
+        "--save",
+        "preference,nonground",
+        "--batch",
+        "2",
+        "-o",
+        out.to_str().unwrap(),
+        input.to_str().unwrap(),
+    ]);
+    no_panic(&o);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    for stem in ["big", "small"] {
+        let (shape, d) = npy(&out.join(format!("{stem}.preference.npy")));
+        assert_eq!(shape, vec![7, 13]);
+        assert!(d.iter().all(|v| v.is_finite()));
+    }
+    let img = image::RgbImage::from_pixel(100, 80, image::Rgb([1, 2, 3]));
+    assert_eq!(
+        travpro::pipeline::preprocess::shrink_for_gpu(&img, 1 << 20, 10, 10),
+        None
+    );
+    assert_eq!(
+        travpro::pipeline::preprocess::shrink_for_gpu(&img, 1000, 10, 12)
+            .unwrap()
+            .dimensions(),
+        (10, 12)
+    );
+}

@@ -535,11 +535,36 @@ impl Student {
     /// and normalised on the GPU in the same submit as the model. Blocks until the maps are read.
     pub fn run_frames(&mut self, frames: &[Frame], want_features: bool) -> Result<Vec<Maps>> {
         let mut out = Vec::with_capacity(frames.len());
-        for chunk in frames.chunks(self.max_batch()) {
-            let p = self.submit_frames(0, chunk, want_features)?;
+        let mut rest = frames;
+        while !rest.is_empty() {
+            let n = self.frames_per_submit(rest);
+            let p = self.submit_frames(0, &rest[..n], want_features)?;
             out.extend(self.finish(p)?);
+            rest = &rest[n..];
         }
         Ok(out)
+    }
+
+    /// How many of `frames` (at least one) one submit takes: at most [`Student::max_batch`], and
+    /// no more pixels than one staging buffer (one storage binding) holds.
+    pub fn frames_per_submit(&self, frames: &[Frame]) -> usize {
+        let budget = self.max_frame_bytes();
+        let mut bytes = 0usize;
+        let mut n = 0;
+        for f in frames.iter().take(self.max_batch()) {
+            bytes += frame::staged_len(f);
+            if n > 0 && bytes > budget {
+                break;
+            }
+            n += 1;
+        }
+        n.max(1)
+    }
+
+    /// The most pixel bytes one submit may stage (a frame larger than this must be shrunk on
+    /// the CPU first: [`crate::pipeline::preprocess::shrink_for_gpu`]).
+    pub fn max_frame_bytes(&self) -> usize {
+        (self.gpu.max_binding() as usize).saturating_sub(1 << 16)
     }
 
     /// Uploads `frames` (at most [`Student::max_batch`]) into slot `slot`'s buffers and submits

@@ -157,7 +157,19 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
         if ok.is_empty() {
             continue;
         }
-        let maps = match student.run_frames(&preprocess::frames(&decoded_ok), want_features) {
+        let limit = student.max_frame_bytes();
+        let (w, h) = (
+            student.config.heads.image_w as u32,
+            student.config.heads.image_h as u32,
+        );
+        let shrunk: Vec<_> = decoded_ok
+            .iter()
+            .map(|o| preprocess::shrink_for_gpu(o, limit, w, h))
+            .collect();
+        let maps = match student.run_frames(
+            &preprocess::frames_or_shrunk(&decoded_ok, &shrunk),
+            want_features,
+        ) {
             Ok(m) => m,
             Err(e) => {
                 for (p, _, _) in &ok {

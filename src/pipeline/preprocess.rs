@@ -70,6 +70,34 @@ pub fn decode_rgb(path: &Path) -> Result<RgbImage> {
     Ok(img)
 }
 
+/// A copy resized on the CPU to the model's `width`×`height` when `img` has more bytes than one
+/// GPU staging buffer takes (`max_bytes`, [`crate::model::Student::max_frame_bytes`]): a 50 MP
+/// photo is scored, not refused. `None` when the GPU takes it as it is.
+pub fn shrink_for_gpu(
+    img: &RgbImage,
+    max_bytes: usize,
+    width: u32,
+    height: u32,
+) -> Option<RgbImage> {
+    let bytes = (img.width() as usize * 3).div_ceil(4) * 4 * img.height() as usize;
+    (bytes > max_bytes).then(|| resize(img, width, height))
+}
+
+/// Frames for `images`, each taken from its shrunk copy where it has one.
+pub fn frames_or_shrunk<'a>(
+    images: &'a [RgbImage],
+    shrunk: &'a [Option<RgbImage>],
+) -> Vec<Frame<'a>> {
+    images
+        .iter()
+        .zip(shrunk)
+        .map(|(i, s)| {
+            let i = s.as_ref().unwrap_or(i);
+            Frame::rgb(i.as_raw(), i.width(), i.height())
+        })
+        .collect()
+}
+
 /// Decoded images as GPU frames (RGB8, tightly packed).
 pub fn frames(images: &[RgbImage]) -> Vec<Frame<'_>> {
     images

@@ -113,7 +113,17 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                 continue;
             }
             let want_features = opts.save.features;
-            let frames = preprocess::frames(&d.originals);
+            let (w, h, limit) = (
+                student.config.heads.image_w as u32,
+                student.config.heads.image_h as u32,
+                student.max_frame_bytes(),
+            );
+            let shrunk: Vec<_> = d
+                .originals
+                .iter()
+                .map(|o| preprocess::shrink_for_gpu(o, limit, w, h))
+                .collect();
+            let frames = preprocess::frames_or_shrunk(&d.originals, &shrunk);
             match student.run_frames(&frames, want_features) {
                 Ok(maps) => {
                     let written: Vec<_> = d
