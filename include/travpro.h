@@ -162,6 +162,11 @@ void travpro_engine_free(struct TravproEngine *handle);
  */
 const char *travpro_last_error(void);
 
+/**
+ * The same as [`travpro_last_error`], under the `travpro_engine_` prefix of the other calls.
+ */
+const char *travpro_engine_last_error(void);
+
 #ifdef __cplusplus
 }  // extern "C"
 #endif  // __cplusplus

@@ -415,6 +415,12 @@ pub extern "C" fn travpro_last_error() -> *const c_char {
     LAST_ERROR.with(|e| e.borrow().as_ptr())
 }
 
+/// The same as [`travpro_last_error`], under the `travpro_engine_` prefix of the other calls.
+#[no_mangle]
+pub extern "C" fn travpro_engine_last_error() -> *const c_char {
+    travpro_last_error()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

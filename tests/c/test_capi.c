@@ -32,6 +32,7 @@ int main(int argc, char **argv) {
     int rc = travpro_engine_new("/nonexistent/model.safetensors", &bad);
     CHECK(rc == TRAVPRO_ERR_MODEL && bad == NULL, "bad path gave %d", rc);
     CHECK(strlen(travpro_last_error()) > 0, "no message for a bad path");
+    CHECK(strcmp(travpro_last_error(), travpro_engine_last_error()) == 0, "the two spellings differ");
     CHECK(travpro_engine_new(NULL, NULL) == TRAVPRO_ERR_ARGUMENT, "null out");
 
     TravproEngine *e = NULL;
