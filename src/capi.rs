@@ -164,6 +164,26 @@ unsafe fn write_maps(maps: &crate::model::Maps, out_pi: *mut f32, out_d: *mut f3
     }
 }
 
+/// The streaming calls' result: maps written and `*ready = 1` when a frame completed.
+///
+/// # Safety
+/// As [`write_maps`]; `ready` is writable.
+unsafe fn deliver(
+    maps: anyhow::Result<Option<crate::model::Maps>>,
+    out_pi: *mut f32,
+    out_d: *mut f32,
+    ready: *mut c_int,
+) -> Result<(), Failure> {
+    if let Some(maps) = maps.map_err(|e| (TRAVPRO_ERR_INFER, format!("{e:#}")))? {
+        // SAFETY: per the contract above
+        unsafe {
+            write_maps(&maps, out_pi, out_d);
+            *ready = 1;
+        }
+    }
+    Ok(())
+}
+
 fn engine_mut<'a>(h: *mut TravproEngine) -> Result<&'a mut Engine, Failure> {
     if h.is_null() {
         return Err(arg("engine handle is null"));
@@ -298,17 +318,9 @@ pub unsafe extern "C" fn travpro_engine_push(
         check_capacity(capacity, gh * gw)?;
         // SAFETY: forwarded from the caller's contract
         let frame = unsafe { frame_arg(pixels, width, height, stride, format)? };
-        if let Some(maps) = e
-            .push(&frame)
-            .map_err(|e| (TRAVPRO_ERR_INFER, format!("{e:#}")))?
-        {
-            // SAFETY: capacity checked, pointers non-null
-            unsafe {
-                write_maps(&maps, out_pi, out_d);
-                *ready = 1;
-            }
-        }
-        Ok(())
+        let maps = e.push(&frame);
+        // SAFETY: capacity checked, pointers non-null
+        unsafe { deliver(maps, out_pi, out_d, ready) }
     })
 }
 
@@ -335,17 +347,9 @@ pub unsafe extern "C" fn travpro_engine_flush(
         unsafe { *ready = 0 };
         let (gh, gw) = e.grid();
         check_capacity(capacity, gh * gw)?;
-        if let Some(maps) = e
-            .flush()
-            .map_err(|e| (TRAVPRO_ERR_INFER, format!("{e:#}")))?
-        {
-            // SAFETY: capacity checked, pointers non-null
-            unsafe {
-                write_maps(&maps, out_pi, out_d);
-                *ready = 1;
-            }
-        }
-        Ok(())
+        let maps = e.flush();
+        // SAFETY: capacity checked, pointers non-null
+        unsafe { deliver(maps, out_pi, out_d, ready) }
     })
 }
 
