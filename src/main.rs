@@ -11,7 +11,7 @@ use travpro::model::weights::Load;
 use travpro::model::{Bank, Site, Student, StudentWeights, Teacher};
 use travpro::pipeline::evaluate::{self, Request};
 use travpro::pipeline::pairs;
-use travpro::pipeline::{inputs, output::SaveSet, score, teacher, tokens};
+use travpro::pipeline::{bench, inputs, output::SaveSet, score, teacher, tokens};
 
 #[derive(Parser)]
 #[command(
@@ -117,6 +117,31 @@ enum Command {
         /// image files or directories (walked recursively for .png, .jpg, .jpeg)
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
+    },
+    /// Benchmark the student: startup, latency p50/p90, images/s, GPU time and GFLOP/s per kernel family.
+    Bench {
+        /// a packed model file, `demo` (the embedded one), or a named synthetic configuration
+        /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64)
+        #[arg(long, default_value = "vitb16-512")]
+        model: String,
+        /// batch sizes, comma-separated
+        #[arg(long, default_value = "1", value_delimiter = ',')]
+        batch: Vec<usize>,
+        /// f32, f16 (needs SHADER_F16) or auto (f16 where the adapter has it)
+        #[arg(long, default_value = "auto")]
+        precision: String,
+        /// timed batches per batch size
+        #[arg(long, default_value_t = 10)]
+        iters: usize,
+        /// untimed batches first
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// skip the startup measurement (it compiles every kernel twice)
+        #[arg(long)]
+        no_startup: bool,
+        /// print the report as JSON
+        #[arg(long)]
+        json: bool,
     },
     /// Pairwise ranking accuracy on ordered region pairs, and the pixel AUROC of π.
     Eval {
@@ -409,6 +434,55 @@ fn run_teacher_norm(
 
 fn run(cli: Cli) -> Result<(), Failure> {
     match cli.command {
+        Command::Bench {
+            model,
+            batch,
+            precision,
+            iters,
+            warmup,
+            no_startup,
+            json,
+        } => {
+            let weights = bench_weights(&model)?;
+            let precision = parse_precision(&precision)?;
+            let build = |gpu: std::sync::Arc<Gpu>| build_student(gpu, &weights, precision);
+            let opts = bench::BenchOptions {
+                batches: batch,
+                iters,
+                warmup,
+                startup_cache_dir: None,
+            };
+            let (startup, gpu, mut student) = if no_startup {
+                let gpu = Gpu::new()?;
+                let s = build(gpu.clone())?;
+                (None, gpu, s)
+            } else {
+                let dir =
+                    std::env::temp_dir().join(format!("travpro-bench-{}", std::process::id()));
+                let r = bench::startup(&dir, &build);
+                let _ = std::fs::remove_dir_all(&dir);
+                let (s, g, st) = r?;
+                (Some(s), g, st)
+            };
+            let runs = bench::run(&mut student, &opts)?;
+            let report = bench::BenchReport {
+                adapter: gpu.describe(),
+                model,
+                precision: precision_name(&student),
+                startup,
+                weight_bytes: student.weight_bytes(),
+                runs,
+            };
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?
+                );
+            } else {
+                print!("{}", bench::format(&report));
+            }
+            Ok(())
+        }
         Command::Info => {
             print!("{}", gpu::info_report());
             Ok(())
@@ -901,6 +975,39 @@ fn run_teacher(
     } else {
         Ok(())
     }
+}
+
+/// `travpro bench --model`: a file, `demo`, or a named synthetic configuration.
+fn bench_weights(model: &str) -> Result<StudentWeights> {
+    match model {
+        "vitb16-512" => {
+            let cfg = travpro::model::synthetic::vitb16_512_config(64);
+            travpro::model::synthetic::seeded_weights(&cfg, None)
+        }
+        "demo" => StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model"),
+        path => StudentWeights::read_packed(std::path::Path::new(path)).with_context(|| {
+            format!("--model {path:?} is neither a model file nor one of: vitb16-512, demo")
+        }),
+    }
+}
+
+/// Placeholder until the f16 path lands: f32 only.
+#[derive(Clone, Copy)]
+struct Precision;
+
+fn parse_precision(s: &str) -> Result<Precision> {
+    match s {
+        "f32" | "auto" => Ok(Precision),
+        other => anyhow::bail!("--precision {other:?}: this build offers f32 only"),
+    }
+}
+
+fn build_student(gpu: std::sync::Arc<Gpu>, w: &StudentWeights, _p: Precision) -> Result<Student> {
+    Student::new(gpu, w)
+}
+
+fn precision_name(_s: &Student) -> String {
+    "f32".into()
 }
 
 fn main() -> ExitCode {

@@ -3,6 +3,8 @@
 //! Nothing here knows about the model; ops build on it.
 
 use anyhow::{anyhow, bail, Context, Result};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
 /// A device and its queue, created once per process (or per engine) and shared.
@@ -15,6 +17,26 @@ pub struct Gpu {
     /// The device was opened with `MAPPABLE_PRIMARY_BUFFERS`: frames are written straight into
     /// mapped storage buffers (no staging copy). Only where CPU and GPU share memory.
     pub unified_memory: bool,
+    /// compiled pipelines, loaded from and saved to `cache_file` (Vulkan; `PIPELINE_CACHE`)
+    cache: Option<wgpu::PipelineCache>,
+    cache_file: Option<PathBuf>,
+    cache_loaded: usize,
+    /// bytes of every buffer created through these helpers (buffers live as long as the model
+    /// and its batch plans, so this is the peak)
+    bytes: AtomicU64,
+}
+
+/// Where compiled pipelines are kept between runs: `TRAVPRO_PIPELINE_CACHE` (a directory, or
+/// `0`/`off` for none), else `$XDG_CACHE_HOME/travpro`, else `~/.cache/travpro`.
+pub fn pipeline_cache_dir_from_env() -> Option<PathBuf> {
+    match std::env::var_os("TRAVPRO_PIPELINE_CACHE") {
+        Some(v) if v == "0" || v == "off" || v.is_empty() => None,
+        Some(v) => Some(PathBuf::from(v)),
+        None => std::env::var_os("XDG_CACHE_HOME")
+            .map(PathBuf::from)
+            .or_else(|| std::env::var_os("HOME").map(|h| Path::new(&h).join(".cache")))
+            .map(|d| d.join("travpro")),
+    }
 }
 
 /// The instance over the backends selected by `WGPU_BACKEND`.
@@ -87,6 +109,11 @@ impl Gpu {
     /// As [`Gpu::new`], with unified memory on (`Some(true)`, where the adapter allows), off, or
     /// chosen by the device type (`None`: integrated GPUs only).
     pub fn open(unified_memory: Option<bool>) -> Result<Arc<Gpu>> {
+        Gpu::open_with(unified_memory, pipeline_cache_dir_from_env().as_deref())
+    }
+
+    /// As [`Gpu::open`], keeping compiled pipelines in `cache_dir` (none: no pipeline cache).
+    pub fn open_with(unified_memory: Option<bool>, cache_dir: Option<&Path>) -> Result<Arc<Gpu>> {
         let instance = instance_from_env();
         let adapter = pick_adapter(&instance)?;
         let info = adapter.get_info();
@@ -114,6 +141,21 @@ impl Gpu {
         device.on_uncaptured_error(Arc::new(|e| {
             eprintln!("travpro: GPU error: {e}");
         }));
+        let cache_file = cache_dir
+            .filter(|_| features.contains(wgpu::Features::PIPELINE_CACHE))
+            .and_then(|d| wgpu::util::pipeline_cache_key(&info).map(|k| d.join(k)));
+        let data = cache_file.as_ref().and_then(|f| std::fs::read(f).ok());
+        let cache = cache_file.as_ref().map(|_| {
+            // SAFETY: `data` is what `get_data` wrote for this adapter key; wgpu and the driver
+            // check its header (vendor, device, driver) and `fallback` starts empty if it is stale.
+            unsafe {
+                device.create_pipeline_cache(&wgpu::PipelineCacheDescriptor {
+                    label: Some("travpro"),
+                    data: data.as_deref(),
+                    fallback: true,
+                })
+            }
+        });
         Ok(Arc::new(Gpu {
             adapter,
             device,
@@ -121,7 +163,52 @@ impl Gpu {
             info,
             limits,
             unified_memory: unified,
+            cache,
+            cache_file,
+            cache_loaded: data.map_or(0, |d| d.len()),
+            bytes: AtomicU64::new(0),
         }))
+    }
+
+    /// The pipeline cache every kernel is compiled through, if any.
+    pub fn pipeline_cache(&self) -> Option<&wgpu::PipelineCache> {
+        self.cache.as_ref()
+    }
+
+    /// Bytes of pipeline cache read at start (0: none or cold).
+    pub fn pipeline_cache_loaded(&self) -> usize {
+        self.cache_loaded
+    }
+
+    /// Writes the pipeline cache to disk (atomically) when it holds more than was loaded.
+    /// Failing to write is not an error for the caller's work: it returns the reason.
+    pub fn save_pipeline_cache(&self) -> Result<()> {
+        let (Some(cache), Some(file)) = (&self.cache, &self.cache_file) else {
+            return Ok(());
+        };
+        let Some(data) = cache.get_data() else {
+            return Ok(());
+        };
+        if data.len() <= self.cache_loaded {
+            return Ok(());
+        }
+        if let Some(dir) = file.parent() {
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("creating the pipeline cache folder {}", dir.display()))?;
+        }
+        let tmp = file.with_extension(format!("tmp{}", std::process::id()));
+        std::fs::write(&tmp, &data)
+            .and_then(|_| std::fs::rename(&tmp, file))
+            .with_context(|| format!("writing the pipeline cache {}", file.display()))
+    }
+
+    /// Bytes of all buffers created so far (weights, activations, staging, readback).
+    pub fn buffer_bytes(&self) -> u64 {
+        self.bytes.load(Ordering::Relaxed)
+    }
+
+    fn count(&self, size: u64) {
+        self.bytes.fetch_add(size, Ordering::Relaxed);
     }
 
     /// A one-line description: adapter name and backend.
@@ -156,6 +243,7 @@ impl Gpu {
                 self.max_binding()
             );
         }
+        self.count(size);
         Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,
@@ -175,6 +263,7 @@ impl Gpu {
                 self.max_binding()
             );
         }
+        self.count(size);
         Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,
@@ -194,9 +283,11 @@ impl Gpu {
 
     /// A buffer the CPU maps for reading.
     pub fn readback(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        let size = bytes.max(4).div_ceil(4) * 4;
+        self.count(size);
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
-            size: bytes.max(4).div_ceil(4) * 4,
+            size,
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
         })

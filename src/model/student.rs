@@ -10,7 +10,9 @@ use super::weights::StudentWeights;
 use crate::gpu::Gpu;
 use crate::ops::frame::{self, Frame, FrameOp};
 use crate::ops::linear::{Epilogue, Scatter};
-use crate::ops::{attention, embed, glu, heads, layernorm, linear, pool, rope, Dispatch};
+use crate::ops::{
+    attention, embed, glu, heads, layernorm, linear, pool, rope, Cost, Dispatch, Family,
+};
 use anyhow::{anyhow, bail, Result};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -113,6 +115,10 @@ pub struct Student {
     head_rows: (Vec<f32>, [f32; 2]),
     /// by (batch size, slot): slots let one batch be in flight while the next is uploaded
     plans: HashMap<(usize, usize), Plan>,
+    /// seconds spent compiling the kernels in [`Student::new`]
+    compile_s: f64,
+    /// bytes of the weight buffers
+    weight_bytes: u64,
 }
 
 fn concat(parts: &[&[f32]]) -> Vec<f32> {
@@ -127,6 +133,8 @@ impl Student {
         let b = &c.backbone;
         let (d, inter, hd) = (b.hidden_size, b.intermediate_size, b.head_dim());
         let act = b.activation()?;
+        let bytes_before = gpu.buffer_bytes();
+        let t = std::time::Instant::now();
         let kernels = Kernels {
             linear: linear::Linear::new(&gpu)?,
             layernorm: layernorm::LayerNorm::new(&gpu)?,
@@ -142,6 +150,7 @@ impl Student {
             heads: heads::Heads::new(&gpu)?,
             frame: FrameOp::new(&gpu)?,
         };
+        let compile_s = t.elapsed().as_secs_f64();
         let up = |name: &str| gpu.upload(name, &weights.get(name).data);
         let up_or_zeros =
             |name: &str, len: usize| gpu.upload(name, &weights.get_or_zeros(name, len));
@@ -223,8 +232,14 @@ impl Student {
             w,
             head_rows,
             plans: HashMap::new(),
+            compile_s,
+            weight_bytes: 0,
         };
+        s.weight_bytes = s.gpu.buffer_bytes() - bytes_before;
         s.set_site(None)?;
+        if let Err(e) = s.gpu.save_pipeline_cache() {
+            eprintln!("travpro: warning: {e:#}");
+        }
         Ok(s)
     }
 
@@ -312,6 +327,13 @@ impl Student {
         let readback = g.readback("readback", (cells * (2 + cp)) as u64 * f);
         let eps = b.layer_norm_eps as f32;
         let w = &self.w;
+        // bytes per weight element, for the counted memory traffic
+        let wb = 4;
+        let hd = b.head_dim();
+        let mlp_width = if b.use_gated_mlp { 2 * inter } else { inter };
+        let (f_pe, f_ln, f_h) = (Family::PatchEmbed, Family::LayerNorm, Family::Heads);
+        let ln_cost = Cost::pass(m * d, 8.0);
+        let pixels = batch * np * b.num_channels * p * p;
 
         let mut ds = Vec::new();
         // tokens: [CLS, registers…, patches row-major]; patch embedding = patchify + GEMM
@@ -324,24 +346,39 @@ impl Student {
             prefix: r1,
             hidden: d,
         };
-        ds.push(k.embed.record_patchify(g, &es, &image, &patches));
+        ds.push(
+            k.embed
+                .record_patchify(g, &es, &image, &patches)
+                .tagged(f_pe, Cost::pass(pixels, 0.0)),
+        );
         let into_seq = Scatter {
             rows_per_group: np,
             group_stride: n,
             group_offset: r1,
         };
-        ds.push(k.linear.record(
-            g,
-            Epilogue::Bias,
-            &patches,
-            &w.patch.0,
-            &w.patch.1,
-            &w.patch.1,
-            &x,
-            (batch * np, d, b.num_channels * p * p),
-            into_seq,
-        ));
-        ds.push(k.embed.record_prefix(g, &es, &w.prefix, &x));
+        ds.push(
+            k.linear
+                .record(
+                    g,
+                    Epilogue::Bias,
+                    &patches,
+                    &w.patch.0,
+                    &w.patch.1,
+                    &w.patch.1,
+                    &x,
+                    (batch * np, d, b.num_channels * p * p),
+                    into_seq,
+                )
+                .tagged(
+                    f_pe,
+                    Cost::gemm(batch * np, d, b.num_channels * p * p, wb, false),
+                ),
+        );
+        ds.push(
+            k.embed
+                .record_prefix(g, &es, &w.prefix, &x)
+                .tagged(f_pe, Cost::pass(batch * r1 * d, 0.0)),
+        );
 
         let rs = rope::Shape {
             batch,
@@ -357,86 +394,125 @@ impl Student {
             // x += γ₁ ⊙ o_proj(attn(LN₁ x))
             ds.push(
                 k.layernorm
-                    .record(g, &x, &l.norm1.0, &l.norm1.1, &xn, m, d, eps),
+                    .record(g, &x, &l.norm1.0, &l.norm1.1, &xn, m, d, eps)
+                    .tagged(f_ln, ln_cost),
             );
-            ds.push(k.linear.record(
-                g,
-                Epilogue::Bias,
-                &xn,
-                &l.qkv.0,
-                &l.qkv.1,
-                &l.qkv.1,
-                &qkv,
-                (m, 3 * d, d),
-                all,
-            ));
-            ds.push(k.rope.record(g, &rs, &w.cos, &w.sin, &qkv));
-            ds.push(k.attention.record(g, &qkv, &att, batch, n, heads));
-            ds.push(k.linear.record(
-                g,
-                Epilogue::Residual,
-                &att,
-                &l.o.0,
-                &l.o.1,
-                &l.ls1,
-                &x,
-                (m, d, d),
-                all,
-            ));
-            // x += γ₂ ⊙ down(act(up(LN₂ x)))   (or down(act(gate)·up) when gated)
             ds.push(
-                k.layernorm
-                    .record(g, &x, &l.norm2.0, &l.norm2.1, &xn, m, d, eps),
-            );
-            match (&k.glu, &gated) {
-                (Some(glu), Some(gu)) => {
-                    ds.push(k.linear.record(
+                k.linear
+                    .record(
                         g,
                         Epilogue::Bias,
                         &xn,
-                        &l.up.0,
-                        &l.up.1,
-                        &l.up.1,
-                        gu,
-                        (m, 2 * inter, d),
+                        &l.qkv.0,
+                        &l.qkv.1,
+                        &l.qkv.1,
+                        &qkv,
+                        (m, 3 * d, d),
                         all,
-                    ));
-                    ds.push(glu.record(g, gu, &hidden, m, inter));
+                    )
+                    .tagged(Family::Qkv, Cost::gemm(m, 3 * d, d, wb, false)),
+            );
+            ds.push(
+                k.rope
+                    .record(g, &rs, &w.cos, &w.sin, &qkv)
+                    .tagged(Family::Rope, Cost::pass(batch * np * 2 * d, 3.0)),
+            );
+            let att_cost = Cost {
+                flops: 4.0 * (batch * heads * n * n * hd) as f64,
+                bytes: 4.0 * (m * 4 * d) as f64,
+            };
+            ds.push(
+                k.attention
+                    .record(g, &qkv, &att, batch, n, heads)
+                    .tagged(Family::Attention, att_cost),
+            );
+            ds.push(
+                k.linear
+                    .record(
+                        g,
+                        Epilogue::Residual,
+                        &att,
+                        &l.o.0,
+                        &l.o.1,
+                        &l.ls1,
+                        &x,
+                        (m, d, d),
+                        all,
+                    )
+                    .tagged(Family::OutProj, Cost::gemm(m, d, d, wb, true)),
+            );
+            // x += γ₂ ⊙ down(act(up(LN₂ x)))   (or down(act(gate)·up) when gated)
+            ds.push(
+                k.layernorm
+                    .record(g, &x, &l.norm2.0, &l.norm2.1, &xn, m, d, eps)
+                    .tagged(f_ln, ln_cost),
+            );
+            let up_cost = Cost::gemm(m, mlp_width, d, wb, false);
+            match (&k.glu, &gated) {
+                (Some(glu), Some(gu)) => {
+                    ds.push(
+                        k.linear
+                            .record(
+                                g,
+                                Epilogue::Bias,
+                                &xn,
+                                &l.up.0,
+                                &l.up.1,
+                                &l.up.1,
+                                gu,
+                                (m, 2 * inter, d),
+                                all,
+                            )
+                            .tagged(Family::Mlp, up_cost),
+                    );
+                    ds.push(
+                        glu.record(g, gu, &hidden, m, inter)
+                            .tagged(Family::Mlp, Cost::pass(m * inter, 6.0)),
+                    );
                 }
                 _ => {
                     let epi = match b.activation()? {
                         glu::Act::Gelu => Epilogue::Gelu,
                         glu::Act::Silu => Epilogue::Silu,
                     };
-                    ds.push(k.linear.record(
-                        g,
-                        epi,
-                        &xn,
-                        &l.up.0,
-                        &l.up.1,
-                        &l.up.1,
-                        &hidden,
-                        (m, inter, d),
-                        all,
-                    ));
+                    ds.push(
+                        k.linear
+                            .record(
+                                g,
+                                epi,
+                                &xn,
+                                &l.up.0,
+                                &l.up.1,
+                                &l.up.1,
+                                &hidden,
+                                (m, inter, d),
+                                all,
+                            )
+                            .tagged(Family::Mlp, up_cost),
+                    );
                 }
             }
-            ds.push(k.linear.record(
-                g,
-                Epilogue::Residual,
-                &hidden,
-                &l.down.0,
-                &l.down.1,
-                &l.ls2,
-                &x,
-                (m, d, inter),
-                all,
-            ));
+            ds.push(
+                k.linear
+                    .record(
+                        g,
+                        Epilogue::Residual,
+                        &hidden,
+                        &l.down.0,
+                        &l.down.1,
+                        &l.ls2,
+                        &x,
+                        (m, d, inter),
+                        all,
+                    )
+                    .tagged(Family::Mlp, Cost::gemm(m, d, inter, wb, true)),
+            );
         }
         // final LayerNorm, patch tokens pooled to the grid, φ = GELU(proj), heads
         ds.push(
             k.layernorm
-                .record(g, &x, &w.norm.0, &w.norm.1, &xn, m, d, eps),
+                .record(g, &x, &w.norm.0, &w.norm.1, &xn, m, d, eps)
+                .tagged(f_ln, ln_cost),
         );
         let ps = pool::Shape {
             batch,
@@ -448,21 +524,30 @@ impl Student {
             gw: c.heads.grid_w,
             d,
         };
-        ds.push(k.pool.record(g, &ps, &xn, &pooled));
-        ds.push(k.linear.record(
-            g,
-            Epilogue::Gelu,
-            &pooled,
-            &w.proj.0,
-            &w.proj.1,
-            &w.proj.1,
-            &phi,
-            (cells, cp, d),
-            Scatter::contiguous(cells),
-        ));
+        ds.push(
+            k.pool
+                .record(g, &ps, &xn, &pooled)
+                .tagged(f_h, Cost::pass(batch * np * d, 1.0)),
+        );
+        ds.push(
+            k.linear
+                .record(
+                    g,
+                    Epilogue::Gelu,
+                    &pooled,
+                    &w.proj.0,
+                    &w.proj.1,
+                    &w.proj.1,
+                    &phi,
+                    (cells, cp, d),
+                    Scatter::contiguous(cells),
+                )
+                .tagged(f_h, Cost::gemm(cells, cp, d, wb, false)),
+        );
         ds.push(
             k.heads
-                .record(g, &phi, &w.head_w, &w.head_b, &pi, &dd, cells, cp),
+                .record(g, &phi, &w.head_w, &w.head_b, &pi, &dd, cells, cp)
+                .tagged(f_h, Cost::pass(cells * cp, 6.0)),
         );
 
         let mut keep = vec![patches, x, xn, qkv, att, hidden, pooled];
@@ -615,7 +700,11 @@ impl Student {
             let dispatches = (0..key.0)
                 .map(|i| {
                     let p = frame::Params::new(&frames[i], 0, w, h, i * per);
-                    self.kernels.frame.record(&g, &p, &buf, &plan.image)
+                    let cost = Cost::pass(per, 20.0);
+                    self.kernels
+                        .frame
+                        .record(&g, &p, &buf, &plan.image)
+                        .tagged(Family::Preprocess, cost)
                 })
                 .collect();
             plan.staging = Some(Staging {
@@ -769,6 +858,56 @@ impl Student {
                     data[2 * total + i * cells * cp..2 * total + (i + 1) * cells * cp].to_vec()
                 }),
             })
+            .collect())
+    }
+}
+
+impl Student {
+    /// Seconds [`Student::new`] spent compiling kernels (through the pipeline cache, if any).
+    pub fn compile_seconds(&self) -> f64 {
+        self.compile_s
+    }
+
+    /// Bytes of GPU buffers holding the weights.
+    pub fn weight_bytes(&self) -> u64 {
+        self.weight_bytes
+    }
+
+    /// The summed counted cost of one batch of `batch` (built plan in slot 0 needed).
+    pub fn counted_cost(&self, batch: usize) -> Option<Cost> {
+        let plan = self.plans.get(&(batch, 0))?;
+        let staged = plan.staging.iter().flat_map(|s| s.dispatches.iter());
+        Some(
+            staged
+                .chain(plan.dispatches.iter())
+                .fold(Cost::default(), |a, d| Cost {
+                    flops: a.flops + d.cost.flops,
+                    bytes: a.bytes + d.cost.bytes,
+                }),
+        )
+    }
+
+    /// GPU time of every launch of the last batch submitted in slot 0 with `batch` images
+    /// (frame preprocessing first when that batch came as frames), by timestamp queries:
+    /// `(family, seconds, counted cost)` in launch order. Runs the batch once more; blocks.
+    pub fn profile(&mut self, batch: usize) -> Result<Vec<(Family, f64, Cost)>> {
+        let plan = self
+            .plans
+            .get(&(batch, 0))
+            .ok_or_else(|| anyhow!("run a batch of {batch} before profiling it"))?;
+        if plan.busy {
+            bail!("a batch of {batch} is still in flight; finish it first");
+        }
+        let mut all: Vec<&Dispatch> = Vec::new();
+        if let Some(st) = &plan.staging {
+            all.extend(st.dispatches.iter());
+        }
+        all.extend(plan.dispatches.iter());
+        let times = crate::ops::profile(&self.gpu, &all)?;
+        Ok(all
+            .iter()
+            .zip(times)
+            .map(|(d, t)| (d.family, t, d.cost))
             .collect())
     }
 }

@@ -97,7 +97,7 @@ impl Kernel {
                 constants,
                 zero_initialize_workgroup_memory: false,
             },
-            cache: None,
+            cache: gpu.pipeline_cache(),
         });
         if let Some(err) = pollster::block_on(scope.pop()) {
             anyhow::bail!("compiling kernel {name}: {err}");
@@ -153,6 +153,91 @@ impl Kernel {
             bind_group,
             grid,
             uniform,
+            family: Family::Other,
+            cost: Cost::default(),
+        }
+    }
+}
+
+/// The kernel families `travpro bench` reports GPU time for.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, PartialOrd, Ord)]
+pub enum Family {
+    /// raw frames unpacked, resized and normalised
+    Preprocess,
+    /// patchify, the patch GEMM and the CLS/register prefix
+    PatchEmbed,
+    LayerNorm,
+    /// the fused q, k, v projection
+    Qkv,
+    /// a separate rotary-embedding pass (absent when attention applies it)
+    Rope,
+    Attention,
+    /// o_proj with LayerScale and the residual add
+    OutProj,
+    /// up (and gate), activation, down with LayerScale and the residual add
+    Mlp,
+    /// pooling to the output grid, φ = GELU(proj), π and d
+    Heads,
+    Other,
+}
+
+impl Family {
+    pub const ALL: [Family; 10] = [
+        Family::Preprocess,
+        Family::PatchEmbed,
+        Family::LayerNorm,
+        Family::Qkv,
+        Family::Rope,
+        Family::Attention,
+        Family::OutProj,
+        Family::Mlp,
+        Family::Heads,
+        Family::Other,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Family::Preprocess => "preprocess",
+            Family::PatchEmbed => "patch embed",
+            Family::LayerNorm => "layernorm",
+            Family::Qkv => "qkv gemm",
+            Family::Rope => "rope",
+            Family::Attention => "attention",
+            Family::OutProj => "out-proj",
+            Family::Mlp => "mlp",
+            Family::Heads => "heads",
+            Family::Other => "other",
+        }
+    }
+}
+
+/// The arithmetic and the global-memory traffic of one launch (counted, not measured): what the
+/// bench divides GPU time by.
+#[derive(Clone, Copy, Default, Debug, PartialEq)]
+pub struct Cost {
+    pub flops: f64,
+    /// bytes read plus bytes written, each tensor once (the ideal of a perfectly cached kernel)
+    pub bytes: f64,
+}
+
+impl Cost {
+    /// A GEMM `[m, k] · [n, k]ᵀ`: 2mnk FLOPs; x, w (at `w_bytes` per element) and y once each
+    /// (y twice when the epilogue reads it: the residual).
+    pub fn gemm(m: usize, n: usize, k: usize, w_bytes: usize, reads_y: bool) -> Cost {
+        let (m, n, k) = (m as f64, n as f64, k as f64);
+        Cost {
+            flops: 2.0 * m * n * k,
+            bytes: 4.0 * m * k
+                + w_bytes as f64 * n * k
+                + 4.0 * m * n * if reads_y { 2.0 } else { 1.0 },
+        }
+    }
+
+    /// An elementwise-style pass over `elems` f32 values read and written, `flops_per` each.
+    pub fn pass(elems: usize, flops_per: f64) -> Cost {
+        Cost {
+            flops: elems as f64 * flops_per,
+            bytes: 8.0 * elems as f64,
         }
     }
 }
@@ -163,9 +248,18 @@ pub struct Dispatch {
     bind_group: wgpu::BindGroup,
     grid: [u32; 3],
     uniform: wgpu::Buffer,
+    pub family: Family,
+    pub cost: Cost,
 }
 
 impl Dispatch {
+    /// Labels the launch with its family and counted cost (for the profiler).
+    pub fn tagged(mut self, family: Family, cost: Cost) -> Dispatch {
+        self.family = family;
+        self.cost = cost;
+        self
+    }
+
     /// Rewrites the launch's uniform (same layout as recorded): one small queue write, no
     /// allocation; takes effect at the next submit.
     pub fn write_params<P: bytemuck::Pod>(&self, gpu: &Gpu, params: &P) {
@@ -190,6 +284,67 @@ pub fn run(gpu: &Gpu, dispatches: &[Dispatch]) {
         }
     }
     gpu.queue.submit([enc.finish()]);
+}
+
+/// Runs `dispatches` once, each in its own compute pass between two timestamp writes, and
+/// returns every launch's GPU time in seconds (same order). Needs `TIMESTAMP_QUERY`; blocks.
+/// Separate passes add a little per-launch overhead, so the sum is a bit above the one-pass time.
+pub fn profile(gpu: &Gpu, dispatches: &[&Dispatch]) -> Result<Vec<f64>> {
+    if !gpu
+        .device
+        .features()
+        .contains(wgpu::Features::TIMESTAMP_QUERY)
+    {
+        anyhow::bail!(
+            "adapter {:?} has no timestamp queries; no per-kernel times",
+            gpu.info.name
+        );
+    }
+    let mut times = Vec::with_capacity(dispatches.len());
+    // a query set holds at most 4096 timestamps: 2048 launches per submit
+    for chunk in dispatches.chunks(2048) {
+        let count = 2 * chunk.len() as u32;
+        let set = gpu.device.create_query_set(&wgpu::QuerySetDescriptor {
+            label: Some("profile"),
+            ty: wgpu::QueryType::Timestamp,
+            count,
+        });
+        let bytes = count as u64 * 8;
+        let resolve = gpu.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("profile.resolve"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let rb = gpu.readback("profile.readback", bytes);
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        for (i, d) in chunk.iter().enumerate() {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(d.family.name()),
+                timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                    query_set: &set,
+                    beginning_of_pass_write_index: Some(2 * i as u32),
+                    end_of_pass_write_index: Some(2 * i as u32 + 1),
+                }),
+            });
+            d.encode(&mut pass);
+        }
+        enc.resolve_query_set(&set, 0..count, &resolve, 0);
+        enc.copy_buffer_to_buffer(&resolve, 0, &rb, 0, Some(bytes));
+        gpu.queue.submit([enc.finish()]);
+        let raw = gpu.read_mapped(&rb, 2 * count as usize)?;
+        // u64 ticks read back as pairs of f32 words (little-endian)
+        let ticks: Vec<u64> = raw
+            .chunks_exact(2)
+            .map(|w| w[0].to_bits() as u64 | (w[1].to_bits() as u64) << 32)
+            .collect();
+        let period = gpu.queue.get_timestamp_period() as f64 * 1e-9;
+        for i in 0..chunk.len() {
+            let (a, b) = (ticks[2 * i], ticks[2 * i + 1]);
+            times.push(b.saturating_sub(a) as f64 * period);
+        }
+    }
+    Ok(times)
 }
 
 /// A grid of `ceil(threads / wg)` workgroups, folded into y past the 65535-per-dimension limit;

@@ -1,8 +1,10 @@
 //! Layer 4: the pipeline around the model: decoding and preprocessing ([`preprocess`]), finding
 //! inputs and naming outputs ([`inputs`]), writing maps ([`output`]), and the batch driver
 //! ([`score`]) behind `travpro score`; token files ([`tokens`]) and the teacher drivers
-//! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`.
+//! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`; the benchmark ([`bench`])
+//! behind `travpro bench`.
 
+pub mod bench;
 pub mod engine;
 pub mod evaluate;
 pub mod inputs;

@@ -1,0 +1,293 @@
+//! `travpro bench`: startup (device, pipelines cold and from the pipeline cache), latency p50/p90
+//! per batch, images/s one batch at a time and with two batches in flight, GPU time per kernel
+//! family from timestamp queries, achieved GFLOP/s and GB/s, and the GPU buffer memory held.
+//!
+//! Inputs are seeded 8-bit RGB frames at the model's input size, so the timed path is what a
+//! robot runs: frame upload → GPU preprocessing → student → π, d read back.
+
+use crate::gpu::Gpu;
+use crate::model::Student;
+use crate::ops::{frame::Frame, Cost, Family};
+use anyhow::{bail, Context, Result};
+use serde::Serialize;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    pub batches: Vec<usize>,
+    /// timed batches per batch size (after `warmup`)
+    pub iters: usize,
+    pub warmup: usize,
+    /// measure startup twice (empty pipeline cache, then the one just written) in this folder
+    pub startup_cache_dir: Option<std::path::PathBuf>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Startup {
+    /// instance, adapter and device
+    pub device_s: f64,
+    /// kernels compiled and weights uploaded, with an empty pipeline cache
+    pub model_cold_s: f64,
+    /// the same with the pipeline cache written by the cold start (null: the backend has none)
+    pub model_cached_s: Option<f64>,
+    /// of which compiling the kernels, cold and cached
+    pub pipelines_cold_s: f64,
+    pub pipelines_cached_s: Option<f64>,
+    pub cache_bytes: usize,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct FamilyTime {
+    pub family: String,
+    pub launches: usize,
+    pub gpu_ms: f64,
+    /// share of the summed GPU time
+    pub share: f64,
+    pub gflop: f64,
+    pub gflops: f64,
+    /// counted bytes (each tensor once) / GPU time
+    pub gbps: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BatchReport {
+    pub batch: usize,
+    /// wall-clock per batch: upload, submit, wait, read back
+    pub p50_ms: f64,
+    pub p90_ms: f64,
+    pub min_ms: f64,
+    /// batch / p50
+    pub images_per_s: f64,
+    /// two batches in flight (the next submitted before the last is read back)
+    pub pipelined_images_per_s: f64,
+    /// summed timestamp time of every launch of one batch (absent without timestamp queries)
+    pub gpu_ms: Option<f64>,
+    pub gflop: f64,
+    /// counted FLOPs / summed GPU time
+    pub gflops: Option<f64>,
+    pub families: Vec<FamilyTime>,
+    /// bytes of all GPU buffers held after this batch size ran (weights + every plan so far)
+    pub buffer_bytes: u64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    pub adapter: String,
+    pub model: String,
+    pub precision: String,
+    pub startup: Option<Startup>,
+    pub weight_bytes: u64,
+    pub runs: Vec<BatchReport>,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+/// Times the cold and the cached start in a fresh pipeline-cache folder `dir`.
+pub fn startup(
+    dir: &Path,
+    build: &dyn Fn(Arc<Gpu>) -> Result<Student>,
+) -> Result<(Startup, Arc<Gpu>, Student)> {
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    let t = Instant::now();
+    let gpu = Gpu::open_with(None, Some(dir))?;
+    let device_s = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let cold = build(gpu.clone())?;
+    let model_cold_s = t.elapsed().as_secs_f64();
+    let pipelines_cold_s = cold.compile_seconds();
+    let has_cache = gpu.pipeline_cache().is_some();
+    drop(cold);
+    drop(gpu);
+    let gpu = Gpu::open_with(None, Some(dir))?;
+    let cache_bytes = gpu.pipeline_cache_loaded();
+    let t = Instant::now();
+    let warm = build(gpu.clone())?;
+    let model_cached_s = t.elapsed().as_secs_f64();
+    let s = Startup {
+        device_s,
+        model_cold_s,
+        model_cached_s: has_cache.then_some(model_cached_s),
+        pipelines_cold_s,
+        pipelines_cached_s: has_cache.then_some(warm.compile_seconds()),
+        cache_bytes,
+    };
+    Ok((s, gpu, warm))
+}
+
+/// Runs every batch size of `opts` on `student`.
+pub fn run(student: &mut Student, opts: &BenchOptions) -> Result<Vec<BatchReport>> {
+    let (h, w) = (student.config.heads.image_h, student.config.heads.image_w);
+    let pixels = crate::model::synthetic::seeded_image(h, w);
+    let frame = Frame::rgb(&pixels, w as u32, h as u32);
+    let gpu = student.gpu().clone();
+    let timestamps = gpu
+        .device
+        .features()
+        .contains(wgpu::Features::TIMESTAMP_QUERY);
+    let mut out = Vec::new();
+    for &batch in &opts.batches {
+        if batch == 0 || batch > student.max_batch() {
+            bail!(
+                "batch {batch}: this adapter fits 1..={} images of this model in one submit",
+                student.max_batch()
+            );
+        }
+        let frames = vec![frame; batch];
+        for _ in 0..opts.warmup.max(1) {
+            student.run_frames(&frames, false)?;
+        }
+        let mut lat = Vec::with_capacity(opts.iters);
+        for _ in 0..opts.iters.max(1) {
+            let t = Instant::now();
+            student.run_frames(&frames, false)?;
+            lat.push(t.elapsed().as_secs_f64());
+        }
+        lat.sort_by(f64::total_cmp);
+        // two slots: batch i + 1 is submitted before batch i is read back
+        let n = opts.iters.max(2);
+        let t = Instant::now();
+        let mut inflight = Some(student.submit_frames(0, &frames, false)?);
+        for i in 1..n {
+            let next = student.submit_frames(i % 2, &frames, false)?;
+            if let Some(p) = inflight.replace(next) {
+                student.finish(p)?;
+            }
+        }
+        if let Some(p) = inflight {
+            student.finish(p)?;
+        }
+        let pipelined = (n * batch) as f64 / t.elapsed().as_secs_f64();
+
+        let mut per: Vec<(Family, f64, Cost)> = Vec::new();
+        if timestamps {
+            // the fastest of three profiled runs, launch by launch
+            for rep in 0..3 {
+                let p = student.profile(batch)?;
+                if rep == 0 {
+                    per = p;
+                } else {
+                    for (a, b) in per.iter_mut().zip(p) {
+                        a.1 = a.1.min(b.1);
+                    }
+                }
+            }
+        }
+        let total_gpu: f64 = per.iter().map(|p| p.1).sum();
+        let gflop = student_flops(student, batch) / 1e9;
+        let mut families = Vec::new();
+        for f in Family::ALL {
+            let items: Vec<_> = per.iter().filter(|p| p.0 == f).collect();
+            if items.is_empty() {
+                continue;
+            }
+            let s: f64 = items.iter().map(|p| p.1).sum();
+            let fl: f64 = items.iter().map(|p| p.2.flops).sum();
+            let by: f64 = items.iter().map(|p| p.2.bytes).sum();
+            families.push(FamilyTime {
+                family: f.name().to_string(),
+                launches: items.len(),
+                gpu_ms: s * 1e3,
+                share: if total_gpu > 0.0 { s / total_gpu } else { 0.0 },
+                gflop: fl / 1e9,
+                gflops: if s > 0.0 { fl / s / 1e9 } else { 0.0 },
+                gbps: if s > 0.0 { by / s / 1e9 } else { 0.0 },
+            });
+        }
+        let p50 = percentile(&lat, 0.5);
+        out.push(BatchReport {
+            batch,
+            p50_ms: p50 * 1e3,
+            p90_ms: percentile(&lat, 0.9) * 1e3,
+            min_ms: lat[0] * 1e3,
+            images_per_s: batch as f64 / p50,
+            pipelined_images_per_s: pipelined,
+            gpu_ms: timestamps.then_some(total_gpu * 1e3),
+            gflop,
+            gflops: (timestamps && total_gpu > 0.0).then(|| gflop / total_gpu),
+            families,
+            buffer_bytes: gpu.buffer_bytes(),
+        });
+    }
+    Ok(out)
+}
+
+/// Counted FLOPs of one batch (every launch's cost, as the profiler sees it).
+pub fn student_flops(student: &Student, batch: usize) -> f64 {
+    student.counted_cost(batch).map_or(0.0, |c| c.flops)
+}
+
+/// The human-readable report.
+pub fn format(r: &BenchReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    let _ = writeln!(s, "adapter:   {}", r.adapter);
+    let _ = writeln!(s, "model:     {}  precision {}", r.model, r.precision);
+    let _ = writeln!(s, "weights:   {:.1} MiB on the GPU", mib(r.weight_bytes));
+    if let Some(st) = &r.startup {
+        let _ = writeln!(
+            s,
+            "startup:   device {:.3} s; model cold {:.3} s (pipelines {:.3} s){}",
+            st.device_s,
+            st.model_cold_s,
+            st.pipelines_cold_s,
+            match (st.model_cached_s, st.pipelines_cached_s) {
+                (Some(m), Some(p)) => format!(
+                    "; with pipeline cache ({} KiB) {m:.3} s (pipelines {p:.3} s)",
+                    st.cache_bytes / 1024
+                ),
+                _ => "; no pipeline cache on this backend".to_string(),
+            }
+        );
+    }
+    for b in &r.runs {
+        let _ = writeln!(
+            s,
+            "\nbatch {}: latency p50 {:.2} ms  p90 {:.2} ms  min {:.2} ms  |  {:.2} images/s, {:.2} images/s with 2 in flight",
+            b.batch, b.p50_ms, b.p90_ms, b.min_ms, b.images_per_s, b.pipelined_images_per_s
+        );
+        match (b.gpu_ms, b.gflops) {
+            (Some(ms), Some(gf)) => {
+                let _ = writeln!(
+                    s,
+                    "  GPU time {ms:.2} ms for {:.1} GFLOP: {gf:.1} GFLOP/s overall; GPU buffers {:.1} MiB",
+                    b.gflop,
+                    mib(b.buffer_bytes)
+                );
+                let _ = writeln!(
+                    s,
+                    "  {:<12} {:>8} {:>10} {:>7} {:>9} {:>10} {:>8}",
+                    "family", "launches", "GPU ms", "share", "GFLOP", "GFLOP/s", "GB/s"
+                );
+                for f in &b.families {
+                    let _ = writeln!(
+                        s,
+                        "  {:<12} {:>8} {:>10.3} {:>6.1}% {:>9.2} {:>10.1} {:>8.1}",
+                        f.family,
+                        f.launches,
+                        f.gpu_ms,
+                        100.0 * f.share,
+                        f.gflop,
+                        f.gflops,
+                        f.gbps
+                    );
+                }
+            }
+            _ => {
+                let _ = writeln!(
+                    s,
+                    "  no timestamp queries on this adapter: no per-kernel times; GPU buffers {:.1} MiB",
+                    mib(b.buffer_bytes)
+                );
+            }
+        }
+    }
+    s
+}
