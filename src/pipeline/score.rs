@@ -4,7 +4,9 @@
 use super::inputs::Job;
 use super::output::{write_all, SaveSet};
 use super::preprocess;
+use crate::model::student::{Maps, Pending};
 use crate::model::Student;
+use anyhow::Result;
 use image::RgbImage;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rayon::prelude::*;
@@ -69,6 +71,47 @@ fn decode_batch(jobs: &[Job]) -> Decoded {
     d
 }
 
+/// Writes one scored batch's outputs (in parallel), or fails its images with the GPU error.
+fn deliver(
+    d: &Decoded,
+    maps: Result<Vec<Maps>>,
+    summary: &mut Summary,
+    report: &dyn Fn(&ProgressBar, &PathBuf, &str),
+    pb: &ProgressBar,
+    opts: &ScoreOptions,
+    channels: usize,
+) {
+    match maps {
+        Ok(maps) => {
+            let written: Vec<_> = d
+                .jobs
+                .par_iter()
+                .zip(&d.originals)
+                .zip(&maps)
+                .map(|((j, orig), m)| (j, write_all(&j.output_stem, opts.save, orig, m, channels)))
+                .collect();
+            for (j, r) in written {
+                match r {
+                    Ok(()) => summary.scored += 1,
+                    Err(e) => {
+                        let msg = format!("writing outputs: {e:#}");
+                        report(pb, &j.input, &msg);
+                        summary.failed.push((j.input.clone(), msg));
+                    }
+                }
+            }
+        }
+        Err(e) => {
+            for j in &d.jobs {
+                let msg = format!("GPU error: {e:#}");
+                report(pb, &j.input, &msg);
+                summary.failed.push((j.input.clone(), msg));
+            }
+        }
+    }
+    pb.inc(d.jobs.len() as u64);
+}
+
 /// Scores `jobs` in batches of `opts.batch`. Never stops at a bad image: failures (decode, write)
 /// are collected with their path and the rest are scored. A GPU error fails the remaining images.
 pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summary {
@@ -89,6 +132,7 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
         pb.suspend(|| eprintln!("travpro: skipped {}: {msg}", path.display()))
     };
 
+    let want_features = opts.save.features;
     std::thread::scope(|scope| {
         // one decoded batch in flight ahead of the GPU
         let (tx, rx) = std::sync::mpsc::sync_channel::<Decoded>(1);
@@ -100,6 +144,10 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                 }
             }
         });
+        // batch i + 1 is uploaded and submitted (alternating slots) before batch i is read back
+        // and written, so the GPU never waits for the writers
+        let mut inflight: Option<(Decoded, Result<Pending>)> = None;
+        let mut slot = 0;
         for d in rx {
             if opts.fail_fast && !summary.failed.is_empty() {
                 break; // dropping the receiver stops the decoder
@@ -108,11 +156,10 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                 report(&pb, p, e);
             }
             pb.inc(d.failed.len() as u64);
-            summary.failed.extend(d.failed);
+            summary.failed.extend(d.failed.iter().cloned());
             if d.jobs.is_empty() || (opts.fail_fast && !summary.failed.is_empty()) {
                 continue;
             }
-            let want_features = opts.save.features;
             let (w, h, limit) = (
                 student.config.heads.image_w as u32,
                 student.config.heads.image_h as u32,
@@ -124,37 +171,27 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                 .map(|o| preprocess::shrink_for_gpu(o, limit, w, h))
                 .collect();
             let frames = preprocess::frames_or_shrunk(&d.originals, &shrunk);
-            match student.run_frames(&frames, want_features) {
-                Ok(maps) => {
-                    let written: Vec<_> = d
-                        .jobs
-                        .par_iter()
-                        .zip(&d.originals)
-                        .zip(&maps)
-                        .map(|((j, orig), m)| {
-                            (j, write_all(&j.output_stem, opts.save, orig, m, channels))
-                        })
-                        .collect();
-                    for (j, r) in written {
-                        match r {
-                            Ok(()) => summary.scored += 1,
-                            Err(e) => {
-                                let msg = format!("writing outputs: {e:#}");
-                                report(&pb, &j.input, &msg);
-                                summary.failed.push((j.input.clone(), msg));
-                            }
-                        }
-                    }
+            if student.frames_per_submit(&frames) < frames.len() {
+                // does not fit one submit: drain, then score it in pieces, synchronously
+                if let Some((prev, p)) = inflight.take() {
+                    let maps = p.and_then(|p| student.finish(p));
+                    deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
                 }
-                Err(e) => {
-                    for j in &d.jobs {
-                        let msg = format!("GPU error: {e:#}");
-                        report(&pb, &j.input, &msg);
-                        summary.failed.push((j.input.clone(), msg));
-                    }
-                }
+                let maps = student.run_frames(&frames, want_features);
+                deliver(&d, maps, &mut summary, &report, &pb, opts, channels);
+                continue;
             }
-            pb.inc(d.jobs.len() as u64);
+            let submitted = student.submit_frames(slot, &frames, want_features);
+            slot = 1 - slot;
+            drop(frames);
+            if let Some((prev, p)) = inflight.replace((d, submitted)) {
+                let maps = p.and_then(|p| student.finish(p));
+                deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
+            }
+        }
+        if let Some((prev, p)) = inflight.take() {
+            let maps = p.and_then(|p| student.finish(p));
+            deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
         }
     });
     pb.finish_and_clear();
