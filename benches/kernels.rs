@@ -1,7 +1,7 @@
 //! Kernel throughput at the ViT-B/16 @ 512² shapes and of the teacher readout at K = 256,
 //! C = 2560, on whatever adapter the environment selects: `cargo bench --bench kernels
-//! [-- ITERS]`. Wall-clock per dispatch (submit + wait), so small kernels include launch
-//! overhead; issue 5 adds timestamp queries. On lavapipe these numbers are for information only:
+//! [-- ITERS]`. GPU time per launch from timestamp queries (the fastest of ITERS), or wall-clock
+//! per submit + wait where the adapter has no timestamps. On lavapipe these numbers are for information only:
 //! lavapipe is a correctness device.
 
 use std::time::Instant;
@@ -9,7 +9,19 @@ use travpro::gpu::Gpu;
 use travpro::ops::{self, attention, linear, teacher};
 use travpro::seed::Rng;
 
+/// Seconds per launch: the fastest of `iters` timestamp-query measurements where the adapter
+/// has timestamps (GPU time only), else wall-clock per submit + wait.
 fn time(gpu: &Gpu, d: &ops::Dispatch, iters: usize) -> f64 {
+    if gpu
+        .device
+        .features()
+        .contains(wgpu::Features::TIMESTAMP_QUERY)
+    {
+        ops::profile(gpu, &[d]).unwrap();
+        return (0..iters.max(1))
+            .map(|_| ops::profile(gpu, &[d]).unwrap()[0])
+            .fold(f64::INFINITY, f64::min);
+    }
     let once = || {
         ops::run(gpu, std::slice::from_ref(d));
         gpu.device

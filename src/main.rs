@@ -136,6 +136,9 @@ enum Command {
         /// untimed batches first
         #[arg(long, default_value_t = 2)]
         warmup: usize,
+        /// profiled runs per batch size (timestamps per launch; the fastest of each is kept)
+        #[arg(long, default_value_t = 3)]
+        profile_reps: usize,
         /// skip the startup measurement (it compiles every kernel twice)
         #[arg(long)]
         no_startup: bool,
@@ -440,6 +443,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
             precision,
             iters,
             warmup,
+            profile_reps,
             no_startup,
             json,
         } => {
@@ -450,7 +454,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 batches: batch,
                 iters,
                 warmup,
-                startup_cache_dir: None,
+                profile_reps,
             };
             let (startup, gpu, mut student) = if no_startup {
                 let gpu = Gpu::new()?;

@@ -20,8 +20,8 @@ pub struct BenchOptions {
     /// timed batches per batch size (after `warmup`)
     pub iters: usize,
     pub warmup: usize,
-    /// measure startup twice (empty pipeline cache, then the one just written) in this folder
-    pub startup_cache_dir: Option<std::path::PathBuf>,
+    /// profiled runs per batch size (the fastest time of each launch is kept)
+    pub profile_reps: usize,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -46,6 +46,8 @@ pub struct FamilyTime {
     /// share of the summed GPU time
     pub share: f64,
     pub gflop: f64,
+    /// counted global-memory traffic, GB (each tensor read or written once)
+    pub gbytes: f64,
     pub gflops: f64,
     /// counted bytes (each tensor once) / GPU time
     pub gbps: f64,
@@ -167,8 +169,8 @@ pub fn run(student: &mut Student, opts: &BenchOptions) -> Result<Vec<BatchReport
 
         let mut per: Vec<(Family, f64, Cost)> = Vec::new();
         if timestamps {
-            // the fastest of three profiled runs, launch by launch
-            for rep in 0..3 {
+            // the fastest of the profiled runs, launch by launch
+            for rep in 0..opts.profile_reps.max(1) {
                 let p = student.profile(batch)?;
                 if rep == 0 {
                     per = p;
@@ -196,6 +198,7 @@ pub fn run(student: &mut Student, opts: &BenchOptions) -> Result<Vec<BatchReport
                 gpu_ms: s * 1e3,
                 share: if total_gpu > 0.0 { s / total_gpu } else { 0.0 },
                 gflop: fl / 1e9,
+                gbytes: by / 1e9,
                 gflops: if s > 0.0 { fl / s / 1e9 } else { 0.0 },
                 gbps: if s > 0.0 { by / s / 1e9 } else { 0.0 },
             });
