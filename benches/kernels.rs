@@ -6,7 +6,7 @@
 
 use std::time::Instant;
 use travpro::gpu::Gpu;
-use travpro::ops::{self, attention, linear, teacher};
+use travpro::ops::{self, attention, linear, rope, teacher};
 use travpro::seed::Rng;
 
 fn time(gpu: &Gpu, d: &ops::Dispatch, iters: usize) -> f64 {
@@ -66,7 +66,22 @@ fn main() {
         let att = attention::Attention::new(&gpu, 64).unwrap();
         let qkv = gpu.upload("qkv", &rng.vec(m * 2304, 1.0)).unwrap();
         let out = gpu.storage("o", (m * 768 * 4) as u64).unwrap();
-        let d = att.record(&gpu, &qkv, &out, batch, 1029, 12);
+        // ViT-B/16 at 512²: CLS + 4 registers + 32×32 patches, RoPE fused
+        let rs = rope::Shape {
+            batch,
+            tokens: 1029,
+            prefix: 5,
+            hp: 32,
+            wp: 32,
+            heads: 12,
+            head_dim: 64,
+        };
+        let (cos, sin) = rope::tables(32, 32, 64, 100.0);
+        let (cos, sin) = (
+            gpu.upload("cos", &cos).unwrap(),
+            gpu.upload("sin", &sin).unwrap(),
+        );
+        let d = att.record(&gpu, &rs, &qkv, &cos, &sin, &out);
         let s = time(&gpu, &d, iters);
         let flops = 4.0 * (batch * 12 * 1029 * 1029 * 64) as f64;
         println!(

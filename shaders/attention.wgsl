@@ -1,8 +1,18 @@
-// Multi-head attention softmax(q·kᵀ·scale)·v over all tokens of an image, no mask, reading q, k, v
-// from the fused qkv buffer [B·N, 3·D] and writing [B·N, D]. One invocation per query, 64 queries
-// per workgroup; K/V tiles of TK keys are staged in workgroup memory; the softmax is online
-// (running max and sum), so no N×N score matrix exists anywhere.
-// HD (head dim) and TK (keys per tile) are substituted when the pipeline is built.
+// Multi-head attention softmax(rope(q)·rope(k)ᵀ·scale)·v over all tokens of an image, no mask,
+// reading q, k, v from the fused qkv buffer [B·N, 3·D] and writing [B·N, D]. The 2-D RoPE of the
+// patch tokens (rows R1.., never CLS/registers, never v) is applied while q and each K tile are
+// loaded, from the cos/sin tables [Np, HD] that `rope::tables` builds:
+//   out[e] = x[e]·cos[e] + rot[e]·sin[e],  rot[e] = −x[e + HD/2] (e < HD/2), x[e − HD/2] otherwise.
+// One invocation per query, 64 queries per workgroup; K/V tiles of TK keys are staged in workgroup
+// memory; the softmax is online (running max and sum), so no N×N score matrix exists anywhere.
+// q and the accumulator are vec4 lanes (scalar private arrays of head-dim length were miscompiled
+// by lavapipe past 16 key tiles).
+//
+// HD (head dim, a multiple of 4) and TK (keys per tile) are substituted when the pipeline is
+// built, and one of the two access sections below is kept: `vec4` (HD % 8 == 0, so every row,
+// head and rotate_half partner starts on a vec4 boundary: 16-byte loads) or `scalar` (any HD % 4
+// == 0). Both define ld (4 consecutive floats of qkv from a float index), rot (the rotate_half
+// partners of those 4 floats), cs/sn (4 table entries) and st (4 output floats).
 
 struct Params {
     B: u32,
@@ -10,27 +20,100 @@ struct Params {
     heads: u32,
     D: u32,
     scale: f32,
+    // prefix tokens (CLS + registers): rows below R1 are not rotated
+    R1: u32,
     _pad0: u32,
     _pad1: u32,
-    _pad2: u32,
 }
 
 const HD: u32 = {{HD}}u;
 const HD4: u32 = HD / 4u;
+const HALF: u32 = HD / 2u;
 const TK: u32 = {{TK}}u;
 const WG: u32 = 64u;
 
 @group(0) @binding(0) var<uniform> p: Params;
+
+//#vec4
+@group(0) @binding(1) var<storage, read> qkv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> cos_t: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> sin_t: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
+
+fn ld(i: u32) -> vec4<f32> {
+    return qkv[i / 4u];
+}
+
+// i = head start + e0 with e0 a multiple of 4: the partners are 4 consecutive floats too
+fn rot(head: u32, e0: u32) -> vec4<f32> {
+    if (e0 < HALF) {
+        return -qkv[(head + e0 + HALF) / 4u];
+    }
+    return qkv[(head + e0 - HALF) / 4u];
+}
+
+fn cs(i: u32) -> vec4<f32> {
+    return cos_t[i / 4u];
+}
+
+fn sn(i: u32) -> vec4<f32> {
+    return sin_t[i / 4u];
+}
+
+fn st(i: u32, v: vec4<f32>) {
+    out[i / 4u] = v;
+}
+//#scalar
 @group(0) @binding(1) var<storage, read> qkv: array<f32>;
-@group(0) @binding(2) var<storage, read_write> out: array<f32>;
+@group(0) @binding(2) var<storage, read> cos_t: array<f32>;
+@group(0) @binding(3) var<storage, read> sin_t: array<f32>;
+@group(0) @binding(4) var<storage, read_write> out: array<f32>;
+
+fn ld(i: u32) -> vec4<f32> {
+    return vec4<f32>(qkv[i], qkv[i + 1u], qkv[i + 2u], qkv[i + 3u]);
+}
+
+fn rot1(head: u32, e: u32) -> f32 {
+    if (e < HALF) {
+        return -qkv[head + e + HALF];
+    }
+    return qkv[head + e - HALF];
+}
+
+fn rot(head: u32, e0: u32) -> vec4<f32> {
+    return vec4<f32>(rot1(head, e0), rot1(head, e0 + 1u), rot1(head, e0 + 2u), rot1(head, e0 + 3u));
+}
+
+fn cs(i: u32) -> vec4<f32> {
+    return vec4<f32>(cos_t[i], cos_t[i + 1u], cos_t[i + 2u], cos_t[i + 3u]);
+}
+
+fn sn(i: u32) -> vec4<f32> {
+    return vec4<f32>(sin_t[i], sin_t[i + 1u], sin_t[i + 2u], sin_t[i + 3u]);
+}
+
+fn st(i: u32, v: vec4<f32>) {
+    out[i] = v.x;
+    out[i + 1u] = v.y;
+    out[i + 2u] = v.z;
+    out[i + 3u] = v.w;
+}
+//#end
+
+// Lanes e0..e0+3 of the q or k head starting at float `head` of token `tok`, rotated when `tok`
+// is a patch token.
+fn load_rope(head: u32, tok: u32, e0: u32) -> vec4<f32> {
+    let x = ld(head + e0);
+    if (tok < p.R1) {
+        return x;
+    }
+    let t = (tok - p.R1) * HD + e0;
+    return x * cs(t) + rot(head, e0) * sn(t);
+}
 
 // K and V tiles, four head-dim lanes per vec4
 var<workgroup> Ks: array<vec4<f32>, TK * HD4>;
 var<workgroup> Vs: array<vec4<f32>, TK * HD4>;
-
-fn load4(i: u32) -> vec4<f32> {
-    return vec4<f32>(qkv[i], qkv[i + 1u], qkv[i + 2u], qkv[i + 3u]);
-}
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
@@ -51,7 +134,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
     if (valid) {
         let qb = (img + qi) * stride + h * HD;
         for (var c = 0u; c < HD4; c++) {
-            q[c] = load4(qb + 4u * c) * p.scale;
+            q[c] = load_rope(qb, qi, 4u * c) * p.scale;
         }
     }
     var m = -3.0e38;
@@ -64,9 +147,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
             var kv = vec4<f32>(0.0);
             var vv = vec4<f32>(0.0);
             if (kj < p.N) {
-                let kb = (img + kj) * stride + h * HD + 4u * (e % HD4);
-                kv = load4(kb + p.D);
-                vv = load4(kb + 2u * p.D);
+                let kb = (img + kj) * stride + p.D + h * HD;
+                let e0 = 4u * (e % HD4);
+                kv = load_rope(kb, kj, e0);
+                vv = ld(kb + p.D + e0);
             }
             Ks[e] = kv;
             Vs[e] = vv;
@@ -105,11 +189,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
         let ob = (img + qi) * p.D + h * HD;
         let inv = 1.0 / l;
         for (var c = 0u; c < HD4; c++) {
-            let o = acc[c] * inv;
-            out[ob + 4u * c] = o.x;
-            out[ob + 4u * c + 1u] = o.y;
-            out[ob + 4u * c + 2u] = o.z;
-            out[ob + 4u * c + 3u] = o.w;
+            st(ob + 4u * c, acc[c] * inv);
         }
     }
 }

@@ -1,10 +1,11 @@
 //! Every GPU op against its plain CPU reference on random inputs with odd sizes
 //! (llama.cpp `test-backend-ops` style). Runs on whatever adapter the environment selects
-//! (lavapipe in CI); a missing adapter fails the test.
+//! (lavapipe in CI); a missing adapter fails the test. Attention (with its fused RoPE) is in
+//! tests/attention.rs.
 
 use std::sync::{Arc, OnceLock};
 use travpro::gpu::Gpu;
-use travpro::ops::{self, attention, embed, glu, heads, layernorm, linear, pool, rope, teacher};
+use travpro::ops::{self, embed, glu, heads, layernorm, linear, pool, rope, teacher};
 use travpro::seed::Rng;
 
 fn gpu() -> Arc<Gpu> {
@@ -239,33 +240,6 @@ fn rope_tables_match_formula() {
         let a = 2.0 * std::f64::consts::PI * ang[k % 4];
         assert!((cos[t * 8 + k] as f64 - a.cos()).abs() < 1e-6);
         assert!((sin[t * 8 + k] as f64 - a.sin()).abs() < 1e-6);
-    }
-}
-
-#[test]
-fn attention_head_dims_and_lengths() {
-    // 1029 tokens = ViT-B/16 at 512²: more than 16 key tiles, where an earlier kernel with
-    // scalar private arrays was miscompiled by lavapipe (outputs zero beyond lane 0).
-    let g = gpu();
-    let mut rng = Rng::new(6);
-    for &(hd, heads, tokens, batch) in &[
-        (48, 2, 37, 2),
-        (64, 3, 130, 1),
-        (24, 1, 5, 3),
-        (64, 1, 1, 1),
-        (64, 2, 1029, 1),
-    ] {
-        let att = attention::Attention::new(&g, hd).unwrap();
-        let qkv = rng.vec(batch * tokens * 3 * heads * hd, 2.0);
-        let bq = g.upload("qkv", &qkv).unwrap();
-        let bo = g
-            .storage("o", (batch * tokens * heads * hd * 4) as u64)
-            .unwrap();
-        ops::run(&g, &[att.record(&g, &bq, &bo, batch, tokens, heads)]);
-        let got = g.download(&bo, batch * tokens * heads * hd).unwrap();
-        let want = attention::cpu(&qkv, batch, tokens, heads, hd);
-        let e = rel_err(&got, &want);
-        assert!(e < 1e-5, "attention hd {hd} n {tokens}: {e}");
     }
 }
 

@@ -33,7 +33,6 @@ struct Kernels {
     linear: linear::Linear,
     layernorm: layernorm::LayerNorm,
     embed: embed::Embed,
-    rope: rope::Rope,
     attention: attention::Attention,
     glu: Option<glu::Glu>,
     pool: pool::Pool,
@@ -131,7 +130,6 @@ impl Student {
             linear: linear::Linear::new(&gpu)?,
             layernorm: layernorm::LayerNorm::new(&gpu)?,
             embed: embed::Embed::new(&gpu)?,
-            rope: rope::Rope::new(&gpu)?,
             attention: attention::Attention::new(&gpu, hd)?,
             glu: if b.use_gated_mlp {
                 Some(glu::Glu::new(&gpu, act)?)
@@ -370,8 +368,8 @@ impl Student {
                 (m, 3 * d, d),
                 all,
             ));
-            ds.push(k.rope.record(g, &rs, &w.cos, &w.sin, &qkv));
-            ds.push(k.attention.record(g, &qkv, &att, batch, n, heads));
+            // RoPE on the patch tokens' q and k is applied inside the attention kernel
+            ds.push(k.attention.record(g, &rs, &qkv, &w.cos, &w.sin, &att));
             ds.push(k.linear.record(
                 g,
                 Epilogue::Residual,
