@@ -68,6 +68,21 @@ fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
     })
 }
 
+/// Whether to open the device with cooperative matrices: the adapter offers them with a
+/// 16×16×16 f16 × f16 → f32 configuration, and `TRAVPRO_COOP_MATRIX` is not `0`.
+fn coop_matrix_wanted(adapter: &wgpu::Adapter) -> bool {
+    if std::env::var("TRAVPRO_COOP_MATRIX").as_deref() == Ok("0") {
+        return false;
+    }
+    let feature = wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
+    adapter.features().contains(feature)
+        && adapter.cooperative_matrix_properties().iter().any(|p| {
+            (p.m_size, p.n_size, p.k_size) == (16, 16, 16)
+                && p.ab_type == wgpu::CooperativeScalarType::F16
+                && p.cr_type == wgpu::CooperativeScalarType::F32
+        })
+}
+
 impl Gpu {
     /// Opens the adapter chosen by the environment and requests a device with the adapter's own
     /// limits (not wgpu's small defaults).
@@ -101,12 +116,22 @@ impl Gpu {
         if unified {
             wanted |= mappable;
         }
+        let coop = coop_matrix_wanted(&adapter);
+        if coop {
+            wanted |= wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
+        }
         let features = adapter.features() & wanted;
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("travpro"),
             required_features: features,
             required_limits: limits.clone(),
-            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            experimental_features: if coop {
+                // SAFETY: the only experimental feature requested is cooperative matrices, used
+                // only by `ops::coop` (its own kernels, validated by naga in tests/coop.rs).
+                unsafe { wgpu::ExperimentalFeatures::enabled() }
+            } else {
+                wgpu::ExperimentalFeatures::disabled()
+            },
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
@@ -144,6 +169,13 @@ impl Gpu {
         self.limits
             .max_storage_buffer_binding_size
             .min(self.limits.max_buffer_size)
+    }
+
+    /// The device has cooperative matrices (16×16×16 f16 × f16 → f32): `ops::coop` can run.
+    pub fn coop_matrix(&self) -> bool {
+        self.device
+            .features()
+            .contains(wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX)
     }
 
     /// A storage buffer of `bytes` bytes (rounded up to 4), zero-initialised.
@@ -259,6 +291,17 @@ pub fn info_report() -> String {
         );
         let _ = writeln!(s, "  driver: {} {}", info.driver, info.driver_info);
         let _ = writeln!(s, "  features: {:?}", a.features());
+        let coop: Vec<String> = a
+            .cooperative_matrix_properties()
+            .iter()
+            .map(|p| {
+                format!(
+                    "{}x{}x{} {:?}->{:?}",
+                    p.m_size, p.n_size, p.k_size, p.ab_type, p.cr_type
+                )
+            })
+            .collect();
+        let _ = writeln!(s, "  cooperative matrix: [{}]", coop.join(", "));
         let _ = writeln!(
             s,
             "  limits: max_storage_buffer_binding_size={} max_buffer_size={} \
