@@ -7,6 +7,7 @@
 //! dispatches once and replays them for every batch.
 
 pub mod attention;
+pub mod coop;
 pub mod embed;
 pub mod frame;
 pub mod glu;

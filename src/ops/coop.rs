@@ -1,0 +1,230 @@
+//! `y = epilogue(x · wᵀ + bias)` on cooperative matrices (tensor cores; `wgpu_cooperative_matrix`,
+//! Vulkan `VK_KHR_cooperative_matrix` or Metal simdgroup matrices): the interface and semantics of
+//! [`linear::Linear::record`](super::linear::Linear::record) with f16 weights. Kernel:
+//! `shaders/linear_coop.wgsl` (64×64 output tile per workgroup, four subgroups of 32×32, 16×16×16
+//! f16 × f16 → f32 matrices).
+//!
+//! Buffers: `x` [m, k] f32 row-major (converted to f16 as it is staged, so |x| must stay below
+//! 65504), `w` [n, k] **f16** row-major with its byte size rounded up to 16 and zero padded
+//! (`Gpu::upload_f16`'s format), `bias` [n] f32, `gamma` [n] f32 (read by `Residual` only), `y`
+//! the f32 output holding every scattered row. The CPU reference is [`cpu`] (f16-rounded x and w,
+//! f64 accumulation).
+
+use super::linear::{Epilogue, Scatter};
+use super::{Access, Dispatch, Kernel};
+use crate::gpu::Gpu;
+use anyhow::{bail, Result};
+
+const SRC: &str = include_str!("../../shaders/linear_coop.wgsl");
+const TILE: usize = 64;
+/// workgroup memory: As, Bs (64 × 40 f16 each) and Cs (64 × 68 f32)
+const WORKGROUP_BYTES: u32 = 2 * 64 * 40 * 2 + 64 * 68 * 4;
+
+const EPILOGUES: [Epilogue; 4] = [
+    Epilogue::Bias,
+    Epilogue::Gelu,
+    Epilogue::Residual,
+    Epilogue::Silu,
+];
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
+pub struct Params {
+    pub m: u32,
+    pub n: u32,
+    pub k: u32,
+    pub rows_per_group: u32,
+    pub group_stride: u32,
+    pub group_offset: u32,
+    pub _pad: [u32; 2],
+}
+
+fn epi_code(e: Epilogue) -> u32 {
+    match e {
+        Epilogue::Bias => 0,
+        Epilogue::Gelu => 1,
+        Epilogue::Residual => 2,
+        Epilogue::Silu => 3,
+    }
+}
+
+/// Keeps the `//#coop` or the `//#emul` sections of the kernel (each up to `//#end`).
+fn select_section(src: &str, emulated: bool) -> String {
+    let mut out = String::with_capacity(src.len());
+    let mut keep = true;
+    for line in src.lines() {
+        match line.trim() {
+            "//#coop" => keep = !emulated,
+            "//#emul" => keep = emulated,
+            "//#end" => keep = true,
+            _ if keep => {
+                out.push_str(line);
+                out.push('\n');
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+/// The kernel source for one epilogue and workgroup size, before the shared math is added
+/// (what [`Kernel::new`] compiles). `emulated`: the matrix steps as scalar loops (see
+/// [`CoopLinear::emulated`]).
+pub fn wgsl(epi: Epilogue, workgroup: u32, emulated: bool) -> String {
+    select_section(SRC, emulated)
+        .replace("{{EPI}}", &epi_code(epi).to_string())
+        .replace("{{WG}}", &workgroup.to_string())
+}
+
+/// The complete module as the device receives it (directives, shared math, kernel): for
+/// validating the WGSL without a device that can run it.
+pub fn full_wgsl(epi: Epilogue, workgroup: u32, emulated: bool) -> String {
+    super::with_common(&wgsl(epi, workgroup, emulated))
+}
+
+/// The cooperative-matrix GEMM kernels, one pipeline per epilogue.
+pub struct CoopLinear {
+    kernels: Vec<(Epilogue, Kernel)>,
+    workgroup: u32,
+}
+
+impl CoopLinear {
+    /// Builds the kernels; an error (not a panic) where the device was not opened with
+    /// cooperative matrices ([`Gpu::coop_matrix`]), `SHADER_F16` and `SUBGROUP`, or lacks the
+    /// workgroup memory.
+    pub fn new(gpu: &Gpu) -> Result<CoopLinear> {
+        if !gpu.coop_matrix() {
+            bail!(
+                "cooperative-matrix GEMM: adapter {:?} offers no 16×16×16 f16×f16→f32 cooperative \
+                 matrix (or TRAVPRO_COOP_MATRIX=0)",
+                gpu.info.name
+            );
+        }
+        let need = wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP;
+        if !gpu.device.features().contains(need) {
+            bail!("cooperative-matrix GEMM: the device lacks SHADER_F16 or SUBGROUP");
+        }
+        // four subgroups at the largest subgroup size the driver may pick
+        let sg = gpu.info.subgroup_max_size;
+        if sg == 0 {
+            bail!("cooperative-matrix GEMM: the adapter reports no subgroup size");
+        }
+        CoopLinear::build(gpu, 4 * sg, false)
+    }
+
+    /// The same kernel with the three matrix steps (zeroed accumulators, multiply-add, store to
+    /// the workgroup tile) replaced by scalar loops over the same workgroup tiles: for testing
+    /// the staging (f32 → f16, the f16 unpacking of w), the epilogues and the scatter on any
+    /// adapter with `SHADER_F16` and `SUBGROUP`. Not a fast path.
+    pub fn emulated(gpu: &Gpu) -> Result<CoopLinear> {
+        let need = wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP;
+        if !gpu.device.features().contains(need) {
+            bail!("emulated cooperative-matrix GEMM: the device lacks SHADER_F16 or SUBGROUP");
+        }
+        CoopLinear::build(gpu, 64, true)
+    }
+
+    fn build(gpu: &Gpu, workgroup: u32, emulated: bool) -> Result<CoopLinear> {
+        if gpu.limits.max_compute_workgroup_storage_size < WORKGROUP_BYTES {
+            bail!(
+                "cooperative-matrix GEMM: needs {WORKGROUP_BYTES} bytes of workgroup memory, the \
+                 adapter has {}",
+                gpu.limits.max_compute_workgroup_storage_size
+            );
+        }
+        if workgroup > gpu.limits.max_compute_invocations_per_workgroup {
+            bail!("cooperative-matrix GEMM: {workgroup} invocations per workgroup not allowed");
+        }
+        let access = [
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+        ];
+        let mut kernels = Vec::new();
+        for e in EPILOGUES {
+            let name = format!("linear_coop_{e:?}").to_lowercase();
+            let src = wgsl(e, workgroup, emulated);
+            let k = Kernel::new(gpu, &name, &src, "main", &[], &access)?;
+            kernels.push((e, k));
+        }
+        Ok(CoopLinear { kernels, workgroup })
+    }
+
+    /// Invocations per workgroup (4 × the adapter's largest subgroup size).
+    pub fn workgroup_size(&self) -> u32 {
+        self.workgroup
+    }
+
+    /// Records `y[scatter(r), :] = epi(x[r, :] · wᵀ + bias)` for `r < m`; `w` is [n, k] f16.
+    /// `gamma` is read only by [`Epilogue::Residual`] (pass any buffer otherwise). Panics when a
+    /// buffer is smaller than the shape needs.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        gpu: &Gpu,
+        epi: Epilogue,
+        x: &wgpu::Buffer,
+        w: &wgpu::Buffer,
+        bias: &wgpu::Buffer,
+        gamma: &wgpu::Buffer,
+        y: &wgpu::Buffer,
+        (m, n, k): (usize, usize, usize),
+        scatter: Scatter,
+    ) -> Dispatch {
+        let kernel = &self
+            .kernels
+            .iter()
+            .find(|(e, _)| *e == epi)
+            .expect("every epilogue is built")
+            .1;
+        let f = 4u64;
+        let w_bytes = ((n * k * 2) as u64).max(1).div_ceil(16) * 16;
+        assert!(x.size() >= (m * k) as u64 * f, "coop linear: x buffer");
+        assert!(
+            w.size() >= w_bytes,
+            "coop linear: w buffer (f16, 16-byte padded)"
+        );
+        assert!(bias.size() >= n as u64 * f, "coop linear: bias buffer");
+        if epi == Epilogue::Residual {
+            assert!(gamma.size() >= n as u64 * f, "coop linear: gamma buffer");
+        }
+        if m > 0 {
+            let last = scatter.row(m - 1).max(scatter.row(0));
+            assert!(
+                y.size() >= ((last + 1) * n) as u64 * f,
+                "coop linear: y buffer"
+            );
+        }
+        let params = Params {
+            m: m as u32,
+            n: n as u32,
+            k: k as u32,
+            rows_per_group: scatter.rows_per_group as u32,
+            group_stride: scatter.group_stride as u32,
+            group_offset: scatter.group_offset as u32,
+            _pad: [0; 2],
+        };
+        let grid = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1];
+        kernel.dispatch(gpu, &params, &[x, w, bias, gamma, y], grid)
+    }
+}
+
+/// CPU reference: [`linear::cpu`](super::linear::cpu) on x and w rounded to f16 (what the kernel
+/// multiplies), f64 accumulation.
+#[allow(clippy::too_many_arguments)]
+pub fn cpu(
+    epi: Epilogue,
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    gamma: &[f32],
+    y: &mut [f32],
+    mnk: (usize, usize, usize),
+    scatter: Scatter,
+) {
+    let h =
+        |v: &[f32]| -> Vec<f32> { v.iter().map(|&a| half::f16::from_f32(a).to_f32()).collect() };
+    super::linear::cpu(epi, &h(x), &h(w), bias, gamma, y, mnk, scatter);
+}
