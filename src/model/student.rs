@@ -35,7 +35,6 @@ struct Kernels {
     linear: linear::Linear,
     layernorm: layernorm::LayerNorm,
     embed: embed::Embed,
-    rope: rope::Rope,
     attention: attention::Attention,
     glu: Option<glu::Glu>,
     pool: pool::Pool,
@@ -139,7 +138,6 @@ impl Student {
             linear: linear::Linear::new(&gpu)?,
             layernorm: layernorm::LayerNorm::new(&gpu)?,
             embed: embed::Embed::new(&gpu)?,
-            rope: rope::Rope::new(&gpu)?,
             attention: attention::Attention::new(&gpu, hd)?,
             glu: if b.use_gated_mlp {
                 Some(glu::Glu::new(&gpu, act)?)
@@ -412,18 +410,14 @@ impl Student {
                     )
                     .tagged(Family::Qkv, Cost::gemm(m, 3 * d, d, wb, false)),
             );
-            ds.push(
-                k.rope
-                    .record(g, &rs, &w.cos, &w.sin, &qkv)
-                    .tagged(Family::Rope, Cost::pass(batch * np * 2 * d, 3.0)),
-            );
+            // RoPE on the patch tokens' q and k is applied inside the attention kernel
             let att_cost = Cost {
                 flops: 4.0 * (batch * heads * n * n * hd) as f64,
                 bytes: 4.0 * (m * 4 * d) as f64,
             };
             ds.push(
                 k.attention
-                    .record(g, &qkv, &att, batch, n, heads)
+                    .record(g, &rs, &qkv, &w.cos, &w.sin, &att)
                     .tagged(Family::Attention, att_cost),
             );
             ds.push(
