@@ -48,13 +48,35 @@ impl Kernel {
         constants: &[(&str, f64)],
         storage: &[Access],
     ) -> Result<Kernel> {
+        Kernel::build(gpu, name, source, entry, constants, storage, false)
+    }
+
+    /// As [`Kernel::new`], compiled without runtime bounds checks: only for kernels that guard
+    /// every buffer access themselves (and whose callers check the buffer sizes).
+    pub fn new_trusted(
+        gpu: &Gpu,
+        name: &str,
+        source: &str,
+        entry: &str,
+        constants: &[(&str, f64)],
+        storage: &[Access],
+    ) -> Result<Kernel> {
+        Kernel::build(gpu, name, source, entry, constants, storage, true)
+    }
+
+    fn build(
+        gpu: &Gpu,
+        name: &str,
+        source: &str,
+        entry: &str,
+        constants: &[(&str, f64)],
+        storage: &[Access],
+        trusted: bool,
+    ) -> Result<Kernel> {
         let device = &gpu.device;
-        let full = format!("{COMMON_WGSL}\n{source}");
+        let full = with_common(source);
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-            label: Some(name),
-            source: wgpu::ShaderSource::Wgsl(full.into()),
-        });
+        let module = shader_module(device, name, full, trusted);
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
             binding: 0,
             visibility: wgpu::ShaderStages::COMPUTE,
@@ -154,6 +176,44 @@ impl Kernel {
             grid,
             uniform,
         }
+    }
+}
+
+/// `source` with the shared math prepended, behind its leading `enable …;` directives (which
+/// WGSL wants before any declaration).
+fn with_common(source: &str) -> String {
+    let mut directives = String::new();
+    let mut rest = source;
+    loop {
+        let t = rest.trim_start();
+        match t.strip_prefix("enable ").and_then(|s| s.split_once(';')) {
+            Some((features, tail)) => {
+                directives.push_str(&format!("enable {features};\n"));
+                rest = tail;
+            }
+            None => break,
+        }
+    }
+    format!("{directives}{COMMON_WGSL}\n{rest}")
+}
+
+/// A WGSL module: checked (naga's runtime bounds checks) or trusted (none).
+fn shader_module(
+    device: &wgpu::Device,
+    name: &str,
+    wgsl: String,
+    trusted: bool,
+) -> wgpu::ShaderModule {
+    let desc = wgpu::ShaderModuleDescriptor {
+        label: Some(name),
+        source: wgpu::ShaderSource::Wgsl(wgsl.into()),
+    };
+    if trusted {
+        // SAFETY: only kernels that bound every index by the launch's shape (and whose callers
+        // check each buffer against that shape) are built trusted; see `Kernel::new_trusted`.
+        unsafe { device.create_shader_module_trusted(desc, wgpu::ShaderRuntimeChecks::unchecked()) }
+    } else {
+        device.create_shader_module(desc)
     }
 }
 
