@@ -192,6 +192,17 @@ impl Gpu {
         Ok(buf)
     }
 
+    /// A storage buffer holding `data` as IEEE f16 (round to nearest even), its byte size
+    /// rounded up to a multiple of 16 and zero padded: the f16 GEMM weight format
+    /// (row-major, read as `array<f16>` or `array<vec4<f16>>`).
+    pub fn upload_f16(&self, label: &str, data: &[f32]) -> Result<wgpu::Buffer> {
+        let mut h: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
+        h.resize(data.len().max(1).div_ceil(8) * 8, half::f16::ZERO);
+        let buf = self.storage(label, std::mem::size_of_val(&h[..]) as u64)?;
+        self.queue.write_buffer(&buf, 0, bytemuck::cast_slice(&h));
+        Ok(buf)
+    }
+
     /// A buffer the CPU maps for reading.
     pub fn readback(&self, label: &str, bytes: u64) -> wgpu::Buffer {
         self.device.create_buffer(&wgpu::BufferDescriptor {

@@ -11,6 +11,7 @@ pub mod synthetic;
 pub mod teacher;
 pub mod weights;
 
+pub use crate::ops::linear::{Precision, PrecisionChoice};
 pub use config::{BackboneConfig, HeadsConfig, ModelConfig};
 pub use site::Site;
 pub use student::{Maps, Student};

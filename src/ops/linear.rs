@@ -1,12 +1,21 @@
 //! `y = epilogue(x · wᵀ + bias)`: the GEMM behind every projection (QKV, out-proj, MLP, patch
-//! embedding, head projection). Kernel: `shaders/linear.wgsl`.
+//! embedding, head projection).
+//!
+//! Kernels: `shaders/linear_tiled.wgsl`, a template expanded here for each tile shape
+//! ([`Tile`]), precision ([`Precision`]) and load path (vec4 when K % 4 == 0 and N % 4 == 0,
+//! scalar otherwise), compiled on first use without runtime bounds checks (every access is
+//! guarded in the kernel, buffer sizes are checked here); `shaders/linear.wgsl`, the previous
+//! 64 × 64 kernel ([`Tile::Legacy64`], f32 only), kept for comparison.
 
 use super::{Access, Dispatch, Kernel};
 use crate::gpu::Gpu;
-use anyhow::Result;
+use anyhow::{anyhow, bail, Result};
+use std::collections::HashMap;
+use std::fmt::Write as _;
+use std::sync::Mutex;
 
-const SRC: &str = include_str!("../../shaders/linear.wgsl");
-const TILE: usize = 64;
+const LEGACY_SRC: &str = include_str!("../../shaders/linear.wgsl");
+const TILED_SRC: &str = include_str!("../../shaders/linear_tiled.wgsl");
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
@@ -21,7 +30,7 @@ pub struct Params {
 }
 
 /// What happens to `acc + bias` before it is stored.
-#[derive(Clone, Copy, PartialEq, Eq, Debug)]
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug)]
 pub enum Epilogue {
     /// `y = acc + bias`
     Bias,
@@ -34,6 +43,13 @@ pub enum Epilogue {
 }
 
 impl Epilogue {
+    pub const ALL: [Epilogue; 4] = [
+        Epilogue::Bias,
+        Epilogue::Gelu,
+        Epilogue::Residual,
+        Epilogue::Silu,
+    ];
+
     fn code(self) -> u32 {
         match self {
             Epilogue::Bias => 0,
@@ -42,6 +58,386 @@ impl Epilogue {
             Epilogue::Silu => 3,
         }
     }
+}
+
+/// The GEMM weights' precision. Activations, biases, LayerScale and accumulation stay f32.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default)]
+pub enum Precision {
+    /// f32 weights, f32 tiles.
+    #[default]
+    F32,
+    /// IEEE f16 weights (half the memory and bandwidth), f16 workgroup tiles (activations
+    /// rounded to f16 when staged), products of the f16 values summed in f32. Needs
+    /// `SHADER_F16`.
+    F16,
+}
+
+impl Precision {
+    /// F16 where the device has `SHADER_F16`, else F32.
+    pub fn auto(gpu: &Gpu) -> Precision {
+        if Precision::F16.supported(gpu) {
+            Precision::F16
+        } else {
+            Precision::F32
+        }
+    }
+
+    /// Whether `gpu`'s device can run this precision.
+    pub fn supported(self, gpu: &Gpu) -> bool {
+        match self {
+            Precision::F32 => true,
+            Precision::F16 => gpu.device.features().contains(wgpu::Features::SHADER_F16),
+        }
+    }
+
+    /// An error unless `gpu` can run this precision.
+    pub fn check(self, gpu: &Gpu) -> Result<()> {
+        if !self.supported(gpu) {
+            bail!(
+                "precision f16 needs the SHADER_F16 feature, which adapter {} does not offer \
+                 (use f32, or auto to fall back to f32)",
+                gpu.describe()
+            );
+        }
+        Ok(())
+    }
+
+    /// Parses "f32", "f16" or "auto" (auto resolved against `gpu`).
+    pub fn parse(s: &str, gpu: &Gpu) -> Result<Precision> {
+        match PrecisionChoice::parse(s)? {
+            PrecisionChoice::Auto => Ok(Precision::auto(gpu)),
+            PrecisionChoice::Fixed(p) => Ok(p),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F16 => "f16",
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A precision as asked for ("f32", "f16", "auto"), before an adapter resolves `auto`.
+#[derive(Clone, Copy, PartialEq, Eq, Debug, Default)]
+pub enum PrecisionChoice {
+    #[default]
+    Auto,
+    Fixed(Precision),
+}
+
+impl PrecisionChoice {
+    pub fn parse(s: &str) -> Result<PrecisionChoice> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "auto" => Ok(PrecisionChoice::Auto),
+            "f32" | "fp32" => Ok(PrecisionChoice::Fixed(Precision::F32)),
+            "f16" | "fp16" => Ok(PrecisionChoice::Fixed(Precision::F16)),
+            _ => bail!("unknown precision {s:?}: expected f32, f16 or auto"),
+        }
+    }
+
+    pub fn resolve(self, gpu: &Gpu) -> Precision {
+        match self {
+            PrecisionChoice::Auto => Precision::auto(gpu),
+            PrecisionChoice::Fixed(p) => p,
+        }
+    }
+}
+
+impl std::str::FromStr for PrecisionChoice {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        PrecisionChoice::parse(s)
+    }
+}
+
+/// The GEMM's tile shape (outputs per workgroup × per thread). All use 256 threads.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Debug, Default)]
+pub enum Tile {
+    /// The previous kernel, `shaders/linear.wgsl`: 64 × 64, 4 × 4 per thread, BK 16, scalar
+    /// loads, runtime bounds checks on; f32 only. For benchmarks.
+    Legacy64,
+    /// 64 × 64, 4 × 4 per thread, BK 16 (workgroup memory 8 KiB f32 / 4 KiB f16).
+    T64x64,
+    /// 128 × 64, 8 × 4 per thread, BK 16 (12 KiB f32 / 6 KiB f16).
+    T128x64,
+    /// 128 × 128, 8 × 8 per thread, BK 8 (8 KiB f32 / 4 KiB f16).
+    T128x128,
+    /// Per launch: the largest of 128 × 128, 128 × 64 whose grid has at least
+    /// [`AUTO_MIN_GROUPS`] workgroups, else 64 × 64 (a big tile on a small GEMM idles most of a
+    /// large GPU).
+    #[default]
+    Auto,
+}
+
+/// [`Tile::Auto`] picks a bigger tile only while its grid has at least this many workgroups
+/// (two per SM of a 132-SM GPU). A starting point for GPU benchmarks, not a measured optimum.
+pub const AUTO_MIN_GROUPS: usize = 264;
+
+struct Shape {
+    bm: usize,
+    bn: usize,
+    bk: usize,
+    tm: usize,
+    tn: usize,
+}
+
+impl Tile {
+    /// The fixed tiles the template expands (every [`Tile`] but `Legacy64` and `Auto`).
+    pub const TILED: [Tile; 3] = [Tile::T64x64, Tile::T128x64, Tile::T128x128];
+
+    fn shape(self) -> Shape {
+        let (bm, bn, bk, tm, tn) = match self {
+            Tile::Legacy64 | Tile::T64x64 => (64, 64, 16, 4, 4),
+            Tile::T128x64 => (128, 64, 16, 8, 4),
+            Tile::T128x128 | Tile::Auto => (128, 128, 8, 8, 8),
+        };
+        Shape { bm, bn, bk, tm, tn }
+    }
+
+    /// (BM, BN): outputs per workgroup.
+    pub fn block(self, m: usize, n: usize) -> (usize, usize) {
+        let s = self.resolve(m, n).shape();
+        (s.bm, s.bn)
+    }
+
+    /// The concrete tile for an `m × n` output (`Auto` decided, others unchanged).
+    pub fn resolve(self, m: usize, n: usize) -> Tile {
+        if self != Tile::Auto {
+            return self;
+        }
+        for t in [Tile::T128x128, Tile::T128x64] {
+            let s = t.shape();
+            if m.div_ceil(s.bm) * n.div_ceil(s.bn) >= AUTO_MIN_GROUPS {
+                return t;
+            }
+        }
+        Tile::T64x64
+    }
+
+    /// Bytes of workgroup memory per workgroup.
+    pub fn workgroup_bytes(self, precision: Precision) -> usize {
+        let s = self.shape();
+        let elem = match (self, precision) {
+            (Tile::Legacy64, _) | (_, Precision::F32) => 4,
+            (_, Precision::F16) => 2,
+        };
+        (s.bm + s.bn) * s.bk * elem
+    }
+}
+
+/// Whether a launch takes the vec4 path (x, w, bias, gamma, y as vec4 arrays).
+pub fn vec4_path(n: usize, k: usize) -> bool {
+    n.is_multiple_of(4) && k.is_multiple_of(4)
+}
+
+/// Expands `shaders/linear_tiled.wgsl` for one tile, precision and load path.
+pub fn tiled_source(tile: Tile, precision: Precision, vec4: bool) -> String {
+    assert!(
+        Tile::TILED.contains(&tile),
+        "{tile:?} is not a template tile"
+    );
+    let Shape { bm, bn, bk, tm, tn } = tile.shape();
+    let (tx, ty) = (bn / tn, bm / tm);
+    assert_eq!(tx * ty, 256, "256 threads per workgroup");
+    assert!(tm % 4 == 0 && tn % 4 == 0 && bk % 4 == 0);
+    let (rb, cb) = (tm / 4, tn / 4);
+    let f16 = precision == Precision::F16;
+    let st = if f16 { "vec4<f16>" } else { "vec4<f32>" };
+    let (xt, wt, yt) = match (vec4, f16) {
+        (true, false) => ("vec4<f32>", "vec4<f32>", "vec4<f32>"),
+        (true, true) => ("vec4<f32>", "vec4<f16>", "vec4<f32>"),
+        (false, false) => ("f32", "f32", "f32"),
+        (false, true) => ("f32", "f16", "f32"),
+    };
+    const LANES: [&str; 4] = ["x", "y", "z", "w"];
+
+    let mut acc = String::new();
+    for r in 0..tm {
+        for c in 0..cb {
+            let _ = writeln!(acc, "    var acc_{r}_{c} = vec4<f32>(0.0);");
+        }
+    }
+
+    // staging: A from x (rows of the output tile), B from w (columns)
+    let mut load = String::new();
+    for (tile_name, src, len, first, limit, stage) in [
+        ("As", "x", bm, "row0", "p.M", true),
+        ("Bs", "w", bn, "col0", "p.N", false),
+    ] {
+        // activations are f32 in memory: converted (clamped to the f16 range) when staged
+        let conv = |v: &str, scalar: bool| -> String {
+            match (f16, stage, scalar) {
+                (true, true, false) => {
+                    format!("vec4<f16>(clamp({v}, vec4<f32>(-65504.0), vec4<f32>(65504.0)))")
+                }
+                (true, true, true) => format!("f16(clamp({v}, -65504.0, 65504.0))"),
+                _ => v.to_string(),
+            }
+        };
+        let zero = match (vec4, f16 && !stage) {
+            (true, false) => "vec4<f32>(0.0)",
+            (true, true) => "vec4<f16>(0.0)",
+            (false, false) => "0.0",
+            (false, true) => "f16(0.0)",
+        };
+        let count = if vec4 { len * bk / 4 } else { len * bk };
+        for i in 0..count.div_ceil(256) {
+            let guarded = (i + 1) * 256 > count;
+            let _ = writeln!(load, "        {{");
+            let _ = writeln!(load, "            let idx = li + {}u;", i * 256);
+            if guarded {
+                let _ = writeln!(load, "            if (idx < {count}u) {{");
+            }
+            if vec4 {
+                let per = bk / 4;
+                let _ = writeln!(
+                    load,
+                    "            let row = idx / {per}u;\n            let kq = idx % {per}u;\n            let g = {first} + row;\n            let gk = kt + kq * 4u;\n            var v = {zero};\n            if (g < {limit} && gk < p.K) {{\n                v = {src}[g * (p.K / 4u) + gk / 4u];\n            }}\n            let h = {};\n            let base = kq * {}u + row / 4u;",
+                    conv("v", false),
+                    4 * len / 4
+                );
+                for (j, lane) in LANES.iter().enumerate() {
+                    let _ = writeln!(
+                        load,
+                        "            {tile_name}[base + {}u][row % 4u] = h.{lane};",
+                        j * len / 4
+                    );
+                }
+            } else {
+                let _ = writeln!(
+                    load,
+                    "            let row = idx / {bk}u;\n            let kk = idx % {bk}u;\n            let g = {first} + row;\n            let gk = kt + kk;\n            var v = {zero};\n            if (g < {limit} && gk < p.K) {{\n                v = {src}[g * p.K + gk];\n            }}\n            {tile_name}[kk * {}u + row / 4u][row % 4u] = {};",
+                    len / 4,
+                    conv("v", true)
+                );
+            }
+            if guarded {
+                let _ = writeln!(load, "            }}");
+            }
+            let _ = writeln!(load, "        }}");
+        }
+    }
+
+    // the product, unrolled over BK
+    let widen = |e: String| {
+        if f16 {
+            format!("vec4<f32>({e})")
+        } else {
+            e
+        }
+    };
+    let mut mma = String::new();
+    for kk in 0..bk {
+        let _ = writeln!(mma, "        {{");
+        for j in 0..rb {
+            let a = widen(format!("As[{}u + lid.y]", kk * bm / 4 + j * ty));
+            let _ = writeln!(mma, "            let a{j} = {a};");
+        }
+        for c in 0..cb {
+            let b = widen(format!("Bs[{}u + lid.x]", kk * bn / 4 + c * tx));
+            let _ = writeln!(mma, "            let b{c} = {b};");
+        }
+        for r in 0..tm {
+            for c in 0..cb {
+                let _ = writeln!(
+                    mma,
+                    "            acc_{r}_{c} += a{}.{} * b{c};",
+                    r / 4,
+                    LANES[r % 4]
+                );
+            }
+        }
+        let _ = writeln!(mma, "        }}");
+    }
+
+    let mut store = String::new();
+    for c in 0..cb {
+        let _ = writeln!(store, "    let c{c} = col0 + ({}u + lid.x) * 4u;", c * tx);
+    }
+    for r in 0..tm {
+        let _ = writeln!(
+            store,
+            "    let r{r} = row0 + ({}u + lid.y) * 4u + {}u;",
+            (r / 4) * ty,
+            r % 4
+        );
+        for c in 0..cb {
+            let _ = writeln!(store, "    store(r{r}, c{c}, acc_{r}_{c});");
+        }
+    }
+
+    let store_fn = if vec4 {
+        "fn store(r: u32, c: u32, acc: vec4<f32>) {
+    if (r >= p.M || c >= p.N) {
+        return;
+    }
+    let t = acc + bias[c / 4u];
+    let idx = (out_row(r) * p.N + c) / 4u;
+    if (idx >= arrayLength(&y)) {
+        return;
+    }
+    if (EPI == 1u) {
+        y[idx] = gelu4(t);
+    } else if (EPI == 2u) {
+        y[idx] = y[idx] + gamma[c / 4u] * t;
+    } else if (EPI == 3u) {
+        y[idx] = silu4(t);
+    } else {
+        y[idx] = t;
+    }
+}"
+    } else {
+        "fn store(r: u32, c0: u32, v: vec4<f32>) {
+    if (r >= p.M) {
+        return;
+    }
+    let base = out_row(r) * p.N;
+    for (var j = 0u; j < 4u; j++) {
+        let c = c0 + j;
+        let idx = base + c;
+        if (c < p.N && idx < arrayLength(&y)) {
+            let t = v[j] + bias[c];
+            if (EPI == 1u) {
+                y[idx] = gelu(t);
+            } else if (EPI == 2u) {
+                y[idx] = y[idx] + gamma[c] * t;
+            } else if (EPI == 3u) {
+                y[idx] = silu(t);
+            } else {
+                y[idx] = t;
+            }
+        }
+    }
+}"
+    };
+
+    let out = TILED_SRC
+        .replace("{{ENABLE}}", if f16 { "enable f16;" } else { "" })
+        .replace("{{XT}}", xt)
+        .replace("{{WT}}", wt)
+        .replace("{{YT}}", yt)
+        .replace("{{ST}}", st)
+        .replace("{{BM}}", &bm.to_string())
+        .replace("{{BN}}", &bn.to_string())
+        .replace("{{BK}}", &bk.to_string())
+        .replace("{{AS_LEN}}", &(bk * bm / 4).to_string())
+        .replace("{{BS_LEN}}", &(bk * bn / 4).to_string())
+        .replace("{{TX}}", &tx.to_string())
+        .replace("{{TY}}", &ty.to_string())
+        .replace("{{STORE_FN}}", store_fn)
+        .replace("{{ACC}}", acc.trim_end())
+        .replace("{{LOAD}}", load.trim_end())
+        .replace("{{MMA}}", mma.trim_end())
+        .replace("{{STORE}}", store.trim_end());
+    debug_assert!(!out.contains("{{"), "unexpanded template placeholder");
+    out
 }
 
 /// Where output row `r` lands: `(r / rows_per_group) * group_stride + group_offset + r % rows_per_group`.
@@ -63,15 +459,66 @@ impl Scatter {
     pub fn row(&self, r: usize) -> usize {
         (r / self.rows_per_group) * self.group_stride + self.group_offset + r % self.rows_per_group
     }
+
+    /// The highest output row that rows `0..m` land on (`m > 0`).
+    pub fn max_row(&self, m: usize) -> usize {
+        let last = self.row(m - 1);
+        let group = (m - 1) / self.rows_per_group;
+        if group == 0 {
+            last
+        } else {
+            last.max(self.row(group * self.rows_per_group - 1))
+        }
+    }
 }
 
-/// The GEMM kernels, one pipeline per epilogue.
+type Key = (Tile, Epilogue, bool);
+
+/// The GEMM kernels of one precision and tile choice, compiled on first use (one pipeline per
+/// concrete tile × epilogue × load path).
 pub struct Linear {
-    kernels: Vec<(Epilogue, Kernel)>,
+    precision: Precision,
+    tile: Tile,
+    kernels: Mutex<HashMap<Key, Kernel>>,
 }
 
 impl Linear {
+    /// f32, [`Tile::Auto`].
     pub fn new(gpu: &Gpu) -> Result<Linear> {
+        Linear::with_config(gpu, Precision::F32, Tile::Auto)
+    }
+
+    /// Errors when `precision` needs a feature the device lacks, or for `Legacy64` in f16.
+    pub fn with_config(gpu: &Gpu, precision: Precision, tile: Tile) -> Result<Linear> {
+        precision.check(gpu)?;
+        if tile == Tile::Legacy64 && precision != Precision::F32 {
+            bail!("the legacy 64×64 GEMM kernel is f32 only");
+        }
+        Ok(Linear {
+            precision,
+            tile,
+            kernels: Mutex::new(HashMap::new()),
+        })
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    pub fn tile(&self) -> Tile {
+        self.tile
+    }
+
+    /// The kernel for one concrete tile, epilogue and load path (compiled once).
+    fn kernel(&self, gpu: &Gpu, key: Key) -> Result<Kernel> {
+        let mut map = self
+            .kernels
+            .lock()
+            .map_err(|_| anyhow!("GEMM kernel cache poisoned"))?;
+        if let Some(k) = map.get(&key) {
+            return Ok(k.clone());
+        }
+        let (tile, epi, vec4) = key;
         let access = [
             Access::Read,
             Access::Read,
@@ -79,29 +526,28 @@ impl Linear {
             Access::Read,
             Access::ReadWrite,
         ];
-        let mut kernels = Vec::new();
-        for e in [
-            Epilogue::Bias,
-            Epilogue::Gelu,
-            Epilogue::Residual,
-            Epilogue::Silu,
-        ] {
-            let name = format!("linear_{e:?}").to_lowercase();
-            let k = Kernel::new(
-                gpu,
-                &name,
-                SRC,
-                "main",
-                &[("EPI", e.code() as f64)],
-                &access,
-            )?;
-            kernels.push((e, k));
-        }
-        Ok(Linear { kernels })
+        let constants = [("EPI", epi.code() as f64)];
+        let kernel = if tile == Tile::Legacy64 {
+            let name = format!("linear_legacy_{epi:?}").to_lowercase();
+            Kernel::new(gpu, &name, LEGACY_SRC, "main", &constants, &access)?
+        } else {
+            let name = format!(
+                "linear_{tile:?}_{}_{}_{epi:?}",
+                self.precision,
+                if vec4 { "vec4" } else { "scalar" }
+            )
+            .to_lowercase();
+            let src = tiled_source(tile, self.precision, vec4);
+            Kernel::new_trusted(gpu, &name, &src, "main", &constants, &access)?
+        };
+        map.insert(key, kernel.clone());
+        Ok(kernel)
     }
 
-    /// Records `y[scatter(r), :] = epi(x[r, :] · wᵀ + bias)` for `r < m`; `w` is [n, k].
-    /// `gamma` is read only by [`Epilogue::Residual`] (pass any buffer otherwise).
+    /// Records `y[scatter(r), :] = epi(x[r, :] · wᵀ + bias)` for `r < m`; `w` is [n, k] (f32,
+    /// or f16 as written by [`Gpu::upload_f16`] when this is an f16 `Linear`). `gamma` is read
+    /// only by [`Epilogue::Residual`] (pass any buffer otherwise). Panics where
+    /// [`Linear::try_record`] errors.
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
@@ -112,15 +558,53 @@ impl Linear {
         bias: &wgpu::Buffer,
         gamma: &wgpu::Buffer,
         y: &wgpu::Buffer,
-        (m, n, k): (usize, usize, usize),
+        mnk: (usize, usize, usize),
         scatter: Scatter,
     ) -> Dispatch {
-        let kernel = &self
-            .kernels
-            .iter()
-            .find(|(e, _)| *e == epi)
-            .expect("every epilogue is built")
-            .1;
+        self.try_record(gpu, epi, x, w, bias, gamma, y, mnk, scatter)
+            .unwrap_or_else(|e| panic!("{e:#}"))
+    }
+
+    /// As [`Linear::record`]; errors when a buffer is too small for the shape or the kernel
+    /// does not compile.
+    #[allow(clippy::too_many_arguments)]
+    pub fn try_record(
+        &self,
+        gpu: &Gpu,
+        epi: Epilogue,
+        x: &wgpu::Buffer,
+        w: &wgpu::Buffer,
+        bias: &wgpu::Buffer,
+        gamma: &wgpu::Buffer,
+        y: &wgpu::Buffer,
+        (m, n, k): (usize, usize, usize),
+        scatter: Scatter,
+    ) -> Result<Dispatch> {
+        let wb = match self.precision {
+            Precision::F32 => 4,
+            Precision::F16 => 2,
+        };
+        let rows = if m == 0 { 0 } else { scatter.max_row(m) + 1 };
+        let mut need = vec![
+            ("x", x, m * k * 4),
+            ("w", w, n * k * wb),
+            ("bias", bias, n * 4),
+            ("y", y, rows * n * 4),
+        ];
+        if epi == Epilogue::Residual {
+            need.push(("gamma", gamma, n * 4));
+        }
+        for (what, buf, bytes) in need {
+            if buf.size() < bytes as u64 {
+                bail!(
+                    "GEMM {m}×{n}×{k}: buffer {what} holds {} bytes, the shape needs {bytes}",
+                    buf.size()
+                );
+            }
+        }
+        let tile = self.tile.resolve(m, n);
+        let vec4 = tile != Tile::Legacy64 && vec4_path(n, k);
+        let kernel = self.kernel(gpu, (tile, epi, vec4))?;
         let params = Params {
             m: m as u32,
             n: n as u32,
@@ -130,9 +614,18 @@ impl Linear {
             group_offset: scatter.group_offset as u32,
             _pad: [0; 2],
         };
-        let grid = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1];
-        kernel.dispatch(gpu, &params, &[x, w, bias, gamma, y], grid)
+        let s = tile.shape();
+        let grid = [n.div_ceil(s.bn) as u32, m.div_ceil(s.bm) as u32, 1];
+        Ok(kernel.dispatch(gpu, &params, &[x, w, bias, gamma, y], grid))
     }
+}
+
+/// `v` rounded to f16 and back (round to nearest even), clamped to ±65504 as the f16 kernels
+/// stage activations: with it, [`cpu`] is the f16 GEMM's reference.
+pub fn round_f16(v: &[f32]) -> Vec<f32> {
+    v.iter()
+        .map(|&x| half::f16::from_f32(x.clamp(-65504.0, 65504.0)).to_f32())
+        .collect()
 }
 
 /// CPU reference (f64 accumulation). `y` must hold the scattered rows; for `Residual` it holds the
