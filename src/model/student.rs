@@ -9,7 +9,7 @@ use super::site::Site;
 use super::weights::StudentWeights;
 use crate::gpu::Gpu;
 use crate::ops::frame::{self, Frame, FrameOp};
-use crate::ops::linear::{Epilogue, Scatter};
+use crate::ops::linear::{Epilogue, Precision, Scatter, Tile};
 use crate::ops::{attention, embed, glu, heads, layernorm, linear, pool, rope, Dispatch};
 use anyhow::{anyhow, bail, Result};
 use std::collections::HashMap;
@@ -108,6 +108,7 @@ impl Pending {
 pub struct Student {
     gpu: Arc<Gpu>,
     pub config: ModelConfig,
+    precision: Precision,
     kernels: Kernels,
     w: WeightBuffers,
     head_rows: (Vec<f32>, [f32; 2]),
@@ -120,15 +121,26 @@ fn concat(parts: &[&[f32]]) -> Vec<f32> {
 }
 
 impl Student {
-    /// Uploads the weights and compiles the kernels.
+    /// Uploads the weights and compiles the kernels (f32 GEMMs).
     pub fn new(gpu: Arc<Gpu>, weights: &StudentWeights) -> Result<Student> {
+        Student::with_precision(gpu, weights, Precision::F32)
+    }
+
+    /// As [`Student::new`], with the GEMM weights (qkv, o, up/gate_up, down, patch embedding,
+    /// proj) stored and multiplied at `precision`; everything else stays f32. F16 on an adapter
+    /// without `SHADER_F16` is an error ([`Precision::auto`] falls back to F32).
+    pub fn with_precision(
+        gpu: Arc<Gpu>,
+        weights: &StudentWeights,
+        precision: Precision,
+    ) -> Result<Student> {
         weights.validate_shapes()?;
         let c = weights.config.clone();
         let b = &c.backbone;
         let (d, inter, hd) = (b.hidden_size, b.intermediate_size, b.head_dim());
         let act = b.activation()?;
         let kernels = Kernels {
-            linear: linear::Linear::new(&gpu)?,
+            linear: linear::Linear::with_config(&gpu, precision, Tile::Auto)?,
             layernorm: layernorm::LayerNorm::new(&gpu)?,
             embed: embed::Embed::new(&gpu)?,
             rope: rope::Rope::new(&gpu)?,
@@ -143,11 +155,23 @@ impl Student {
             frame: FrameOp::new(&gpu)?,
         };
         let up = |name: &str| gpu.upload(name, &weights.get(name).data);
+        // GEMM weights: f32, or f16 (the format `linear` reads at Precision::F16)
+        let gemm_w = |name: &str, data: &[f32]| match precision {
+            Precision::F32 => gpu.upload(name, data),
+            Precision::F16 => gpu.upload_f16(name, data),
+        };
         let up_or_zeros =
             |name: &str, len: usize| gpu.upload(name, &weights.get_or_zeros(name, len));
         let pair = |prefix: &str, len: usize| -> Result<(wgpu::Buffer, wgpu::Buffer)> {
             Ok((
                 up(&format!("{prefix}.weight"))?,
+                up_or_zeros(&format!("{prefix}.bias"), len)?,
+            ))
+        };
+        let gemm_pair = |prefix: &str, len: usize| -> Result<(wgpu::Buffer, wgpu::Buffer)> {
+            let name = format!("{prefix}.weight");
+            Ok((
+                gemm_w(&name, &weights.get(&name).data)?,
                 up_or_zeros(&format!("{prefix}.bias"), len)?,
             ))
         };
@@ -173,18 +197,18 @@ impl Student {
                     &weights.get_or_zeros(&n("mlp.gate_proj.bias"), inter),
                     &weights.get_or_zeros(&n("mlp.up_proj.bias"), inter),
                 ]);
-                (gpu.upload("gate_up", &w)?, gpu.upload("gate_up.bias", &bb)?)
+                (gemm_w("gate_up", &w)?, gpu.upload("gate_up.bias", &bb)?)
             } else {
-                pair(&n("mlp.up_proj"), inter)?
+                gemm_pair(&n("mlp.up_proj"), inter)?
             };
             layers.push(LayerBuffers {
                 norm1: pair(&n("norm1"), d)?,
-                qkv: (gpu.upload("qkv", &qkv_w)?, gpu.upload("qkv.bias", &qkv_b)?),
-                o: pair(&n("attention.o_proj"), d)?,
+                qkv: (gemm_w("qkv", &qkv_w)?, gpu.upload("qkv.bias", &qkv_b)?),
+                o: gemm_pair(&n("attention.o_proj"), d)?,
                 ls1: up(&n("layer_scale1.lambda1"))?,
                 norm2: pair(&n("norm2"), d)?,
                 up: up_pair,
-                down: pair(&n("mlp.down_proj"), d)?,
+                down: gemm_pair(&n("mlp.down_proj"), d)?,
                 ls2: up(&n("layer_scale2.lambda1"))?,
             });
         }
@@ -207,10 +231,10 @@ impl Student {
         );
         let w = WeightBuffers {
             prefix: gpu.upload("prefix", &prefix)?,
-            patch: pair("embeddings.patch_embeddings", d)?,
+            patch: gemm_pair("embeddings.patch_embeddings", d)?,
             layers,
             norm: pair("norm", d)?,
-            proj: pair("proj", cp)?,
+            proj: gemm_pair("proj", cp)?,
             head_w: gpu.storage("head_w", (3 * cp * 4) as u64)?,
             head_b: gpu.storage("head_b", 16)?,
             cos: gpu.upload("rope.cos", &cos)?,
@@ -219,6 +243,7 @@ impl Student {
         let mut s = Student {
             gpu,
             config: c,
+            precision,
             kernels,
             w,
             head_rows,
@@ -230,6 +255,11 @@ impl Student {
 
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
+    }
+
+    /// The GEMMs' precision.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// Activates a site adapter (`Some`) or none: d′ = d + residual(φ). No reload, no rebuild.
@@ -330,7 +360,7 @@ impl Student {
             group_stride: n,
             group_offset: r1,
         };
-        ds.push(k.linear.record(
+        ds.push(k.linear.try_record(
             g,
             Epilogue::Bias,
             &patches,
@@ -340,7 +370,7 @@ impl Student {
             &x,
             (batch * np, d, b.num_channels * p * p),
             into_seq,
-        ));
+        )?);
         ds.push(k.embed.record_prefix(g, &es, &w.prefix, &x));
 
         let rs = rope::Shape {
@@ -359,7 +389,7 @@ impl Student {
                 k.layernorm
                     .record(g, &x, &l.norm1.0, &l.norm1.1, &xn, m, d, eps),
             );
-            ds.push(k.linear.record(
+            ds.push(k.linear.try_record(
                 g,
                 Epilogue::Bias,
                 &xn,
@@ -369,10 +399,10 @@ impl Student {
                 &qkv,
                 (m, 3 * d, d),
                 all,
-            ));
+            )?);
             ds.push(k.rope.record(g, &rs, &w.cos, &w.sin, &qkv));
             ds.push(k.attention.record(g, &qkv, &att, batch, n, heads));
-            ds.push(k.linear.record(
+            ds.push(k.linear.try_record(
                 g,
                 Epilogue::Residual,
                 &att,
@@ -382,7 +412,7 @@ impl Student {
                 &x,
                 (m, d, d),
                 all,
-            ));
+            )?);
             // x += γ₂ ⊙ down(act(up(LN₂ x)))   (or down(act(gate)·up) when gated)
             ds.push(
                 k.layernorm
@@ -390,7 +420,7 @@ impl Student {
             );
             match (&k.glu, &gated) {
                 (Some(glu), Some(gu)) => {
-                    ds.push(k.linear.record(
+                    ds.push(k.linear.try_record(
                         g,
                         Epilogue::Bias,
                         &xn,
@@ -400,7 +430,7 @@ impl Student {
                         gu,
                         (m, 2 * inter, d),
                         all,
-                    ));
+                    )?);
                     ds.push(glu.record(g, gu, &hidden, m, inter));
                 }
                 _ => {
@@ -408,7 +438,7 @@ impl Student {
                         glu::Act::Gelu => Epilogue::Gelu,
                         glu::Act::Silu => Epilogue::Silu,
                     };
-                    ds.push(k.linear.record(
+                    ds.push(k.linear.try_record(
                         g,
                         epi,
                         &xn,
@@ -418,10 +448,10 @@ impl Student {
                         &hidden,
                         (m, inter, d),
                         all,
-                    ));
+                    )?);
                 }
             }
-            ds.push(k.linear.record(
+            ds.push(k.linear.try_record(
                 g,
                 Epilogue::Residual,
                 &hidden,
@@ -431,7 +461,7 @@ impl Student {
                 &x,
                 (m, d, inter),
                 all,
-            ));
+            )?);
         }
         // final LayerNorm, patch tokens pooled to the grid, φ = GELU(proj), heads
         ds.push(
@@ -449,7 +479,7 @@ impl Student {
             d,
         };
         ds.push(k.pool.record(g, &ps, &xn, &pooled));
-        ds.push(k.linear.record(
+        ds.push(k.linear.try_record(
             g,
             Epilogue::Gelu,
             &pooled,
@@ -459,7 +489,7 @@ impl Student {
             &phi,
             (cells, cp, d),
             Scatter::contiguous(cells),
-        ));
+        )?);
         ds.push(
             k.heads
                 .record(g, &phi, &w.head_w, &w.head_b, &pi, &dd, cells, cp),
