@@ -7,7 +7,8 @@
 //   scalar path (anything else): as arrays of scalars.
 // The A (activation) and B (weight) tiles are staged in workgroup memory as [BK][BM / 4] and
 // [BK][BN / 4] vec4s (four consecutive rows / columns per vec4): f32, or f16 in the f16 variant
-// (activations converted on staging, clamped to ±65504). The product runs on the staged values
+// (activations converted on staging, clamped to ±65504); the next tile is fetched into
+// registers while the current one is multiplied. The product runs on the staged values
 // widened to f32 (f16 × f16 is exact in f32) into TM × TN / 4 named vec4<f32> accumulators
 // (arrays would spill). Thread (tx, ty) owns rows (j·TY + ty)·4 + 0..3 and columns
 // (c·TX + tx)·4 + 0..3 of the tile: consecutive threads read consecutive vec4s of a staged row.
@@ -70,11 +71,16 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     let row0 = wg.y * BM;
     let col0 = wg.x * BN;
 {{ACC}}
+    // this thread's staging slots and their prefetch registers
+{{DECL}}
     let tiles = (p.K + BK - 1u) / BK;
+{{FETCH0}}
     for (var t = 0u; t < tiles; t++) {
-        let kt = t * BK;
-{{LOAD}}
+        // registers → workgroup memory (tile t)
+{{STASH}}
         workgroupBarrier();
+        // global → registers (tile t + 1; zeros past K), in flight during the product
+{{FETCH}}
 {{MMA}}
         workgroupBarrier();
     }

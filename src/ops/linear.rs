@@ -265,65 +265,95 @@ pub fn tiled_source(tile: Tile, precision: Precision, vec4: bool) -> String {
         }
     }
 
-    // staging: A from x (rows of the output tile), B from w (columns)
-    let mut load = String::new();
-    for (tile_name, src, len, first, limit, stage) in [
-        ("As", "x", bm, "row0", "p.M", true),
-        ("Bs", "w", bn, "col0", "p.N", false),
+    // staging: A from x (rows of the output tile), B from w (columns). Each thread owns fixed
+    // slots of both tiles; the next tile's values are fetched into registers before the
+    // product over the current one (its global latency hidden behind the arithmetic) and
+    // stashed in workgroup memory after it.
+    let (mut decl, mut fetch, mut stash) = (String::new(), String::new(), String::new());
+    for (pre, tile_name, src, len, first, limit, act) in [
+        ("sa", "As", "x", bm, "row0", "p.M", true),
+        ("sb", "Bs", "w", bn, "col0", "p.N", false),
     ] {
         // activations are f32 in memory: converted (clamped to the f16 range) when staged
-        let conv = |v: &str, scalar: bool| -> String {
-            match (f16, stage, scalar) {
-                (true, true, false) => {
+        let conv = |v: &str| -> String {
+            match (f16 && act, vec4) {
+                (true, true) => {
                     format!("vec4<f16>(clamp({v}, vec4<f32>(-65504.0), vec4<f32>(65504.0)))")
                 }
-                (true, true, true) => format!("f16(clamp({v}, -65504.0, 65504.0))"),
+                (true, false) => format!("f16(clamp({v}, -65504.0, 65504.0))"),
                 _ => v.to_string(),
             }
         };
-        let zero = match (vec4, f16 && !stage) {
+        let zero = match (vec4, f16 && !act) {
             (true, false) => "vec4<f32>(0.0)",
             (true, true) => "vec4<f16>(0.0)",
-            (false, false) => "0.0",
+            (false, false) => "f32(0.0)",
             (false, true) => "f16(0.0)",
         };
-        let count = if vec4 { len * bk / 4 } else { len * bk };
+        // vec4 path: a slot is 4 consecutive k of one row; scalar path: one k
+        let per_row = if vec4 { bk / 4 } else { bk };
+        let count = len * per_row;
         for i in 0..count.div_ceil(256) {
-            let guarded = (i + 1) * 256 > count;
-            let _ = writeln!(load, "        {{");
-            let _ = writeln!(load, "            let idx = li + {}u;", i * 256);
-            if guarded {
-                let _ = writeln!(load, "            if (idx < {count}u) {{");
-            }
+            let v = format!("{pre}{i}");
+            let _ = writeln!(
+                decl,
+                "    let {v}_row = (li + {o}u) / {per_row}u;\n    let {v}_k = (li + {o}u) % {per_row}u;\n    var {v} = {zero};",
+                o = i * 256
+            );
+            // the last slot of a tile smaller than 256 × slots is not every thread's
+            let ok = if (i + 1) * 256 > count {
+                format!("li + {}u < {count}u && ", i * 256)
+            } else {
+                String::new()
+            };
+            let (gk, at) = if vec4 {
+                ("KT + {v}_k * 4u", "g * (p.K / 4u) + gk / 4u")
+            } else {
+                ("KT + {v}_k", "g * p.K + gk")
+            };
+            let gk = gk.replace("{v}", &v);
+            let _ = writeln!(
+                fetch,
+                "    {{\n        let g = {first} + {v}_row;\n        let gk = {gk};\n        {v} = {zero};\n        if ({ok}g < {limit} && gk < p.K) {{\n            {v} = {src}[{at}];\n        }}\n    }}"
+            );
+            let mut body = String::new();
             if vec4 {
-                let per = bk / 4;
                 let _ = writeln!(
-                    load,
-                    "            let row = idx / {per}u;\n            let kq = idx % {per}u;\n            let g = {first} + row;\n            let gk = kt + kq * 4u;\n            var v = {zero};\n            if (g < {limit} && gk < p.K) {{\n                v = {src}[g * (p.K / 4u) + gk / 4u];\n            }}\n            let h = {};\n            let base = kq * {}u + row / 4u;",
-                    conv("v", false),
-                    4 * len / 4
+                    body,
+                    "            let h = {};\n            let base = {v}_k * {len}u + {v}_row / 4u;",
+                    conv(&v)
                 );
                 for (j, lane) in LANES.iter().enumerate() {
                     let _ = writeln!(
-                        load,
-                        "            {tile_name}[base + {}u][row % 4u] = h.{lane};",
+                        body,
+                        "            {tile_name}[base + {}u][{v}_row % 4u] = h.{lane};",
                         j * len / 4
                     );
                 }
             } else {
                 let _ = writeln!(
-                    load,
-                    "            let row = idx / {bk}u;\n            let kk = idx % {bk}u;\n            let g = {first} + row;\n            let gk = kt + kk;\n            var v = {zero};\n            if (g < {limit} && gk < p.K) {{\n                v = {src}[g * p.K + gk];\n            }}\n            {tile_name}[kk * {}u + row / 4u][row % 4u] = {};",
+                    body,
+                    "            {tile_name}[{v}_k * {}u + {v}_row / 4u][{v}_row % 4u] = {};",
                     len / 4,
-                    conv("v", true)
+                    conv(&v)
                 );
             }
-            if guarded {
-                let _ = writeln!(load, "            }}");
+            if ok.is_empty() {
+                let _ = write!(stash, "        {{\n{body}        }}\n");
+            } else {
+                let _ = write!(
+                    stash,
+                    "        if (li + {}u < {count}u) {{\n{body}        }}\n",
+                    i * 256
+                );
             }
-            let _ = writeln!(load, "        }}");
         }
     }
+    let indent = |s: &str, by: &str| -> String {
+        s.lines().map(|l| format!("{by}{l}\n")).collect::<String>()
+    };
+    let fetch0 = fetch.replace("KT", "0u");
+    let fetch_next = indent(&fetch.replace("KT", "(t + 1u) * BK"), "    ");
 
     // the product, unrolled over BK
     let widen = |e: String| {
@@ -433,7 +463,10 @@ pub fn tiled_source(tile: Tile, precision: Precision, vec4: bool) -> String {
         .replace("{{TY}}", &ty.to_string())
         .replace("{{STORE_FN}}", store_fn)
         .replace("{{ACC}}", acc.trim_end())
-        .replace("{{LOAD}}", load.trim_end())
+        .replace("{{DECL}}", decl.trim_end())
+        .replace("{{FETCH0}}", fetch0.trim_end())
+        .replace("{{STASH}}", stash.trim_end())
+        .replace("{{FETCH}}", fetch_next.trim_end())
         .replace("{{MMA}}", mma.trim_end())
         .replace("{{STORE}}", store.trim_end());
     debug_assert!(!out.contains("{{"), "unexpanded template placeholder");
