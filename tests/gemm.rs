@@ -65,7 +65,7 @@ fn precisions(g: &Gpu) -> Vec<Precision> {
 }
 
 fn tiles(p: Precision) -> Vec<Tile> {
-    let mut t = Tile::TILED.to_vec();
+    let mut t = Tile::tiled().to_vec();
     if p == Precision::F32 {
         t.push(Tile::Legacy64);
     }
@@ -153,7 +153,7 @@ fn every_variant_every_epilogue_ragged() {
             {
                 for &(m, n, k) in shapes {
                     assert_eq!(linear::vec4_path(n, k), path == "vec4");
-                    for epi in Epilogue::ALL {
+                    for epi in Epilogue::all() {
                         let what = format!("{p} {tile:?} {path} {epi:?} {m}x{n}x{k}");
                         let (e, q) = check_one(
                             &g,
@@ -256,7 +256,7 @@ fn auto_tile_fills_the_grid() {
     assert_eq!(Tile::Auto.resolve(1029, 768), Tile::T64x64);
     assert_eq!(Tile::Auto.resolve(1, 1), Tile::T64x64);
     assert_eq!(Tile::T128x128.resolve(1, 1), Tile::T128x128);
-    for t in Tile::TILED {
+    for t in Tile::tiled() {
         for p in [Precision::F32, Precision::F16] {
             assert!(t.workgroup_bytes(p) <= 16 * 1024, "{t:?} {p}");
         }

@@ -43,12 +43,15 @@ pub enum Epilogue {
 }
 
 impl Epilogue {
-    pub const ALL: [Epilogue; 4] = [
-        Epilogue::Bias,
-        Epilogue::Gelu,
-        Epilogue::Residual,
-        Epilogue::Silu,
-    ];
+    /// Every epilogue (a function, not an associated const: cbindgen would export that).
+    pub fn all() -> [Epilogue; 4] {
+        [
+            Epilogue::Bias,
+            Epilogue::Gelu,
+            Epilogue::Residual,
+            Epilogue::Silu,
+        ]
+    }
 
     fn code(self) -> u32 {
         match self {
@@ -169,8 +172,8 @@ pub enum Tile {
     T128x64,
     /// 128 × 128, 8 × 8 per thread, BK 8 (8 KiB f32 / 4 KiB f16).
     T128x128,
-    /// Per launch: the largest of 128 × 128, 128 × 64 whose grid has at least
-    /// [`AUTO_MIN_GROUPS`] workgroups, else 64 × 64 (a big tile on a small GEMM idles most of a
+    /// Per launch: the largest of 128 × 128, 128 × 64 whose grid has at least 264
+    /// workgroups (two per SM of a 132-SM GPU), else 64 × 64 (a big tile on a small GEMM idles most of a
     /// large GPU).
     #[default]
     Auto,
@@ -178,7 +181,8 @@ pub enum Tile {
 
 /// [`Tile::Auto`] picks a bigger tile only while its grid has at least this many workgroups
 /// (two per SM of a 132-SM GPU). A starting point for GPU benchmarks, not a measured optimum.
-pub const AUTO_MIN_GROUPS: usize = 264;
+/// (Private, like every constant here: cbindgen would put a public one in the C header.)
+const AUTO_MIN_GROUPS: usize = 264;
 
 struct Shape {
     bm: usize,
@@ -190,7 +194,9 @@ struct Shape {
 
 impl Tile {
     /// The fixed tiles the template expands (every [`Tile`] but `Legacy64` and `Auto`).
-    pub const TILED: [Tile; 3] = [Tile::T64x64, Tile::T128x64, Tile::T128x128];
+    pub fn tiled() -> [Tile; 3] {
+        [Tile::T64x64, Tile::T128x64, Tile::T128x128]
+    }
 
     fn shape(self) -> Shape {
         let (bm, bn, bk, tm, tn) = match self {
@@ -240,7 +246,7 @@ pub fn vec4_path(n: usize, k: usize) -> bool {
 /// Expands `shaders/linear_tiled.wgsl` for one tile, precision and load path.
 pub fn tiled_source(tile: Tile, precision: Precision, vec4: bool) -> String {
     assert!(
-        Tile::TILED.contains(&tile),
+        Tile::tiled().contains(&tile),
         "{tile:?} is not a template tile"
     );
     let Shape { bm, bn, bk, tm, tn } = tile.shape();
