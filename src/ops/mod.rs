@@ -179,22 +179,16 @@ impl Kernel {
     }
 }
 
-/// `source` with the shared math prepended, behind its leading `enable …;` directives (which
-/// WGSL wants before any declaration).
+/// `source` with the shared math prepended, behind its `enable …;` / `requires …;` directive
+/// lines (which WGSL wants before any declaration).
 fn with_common(source: &str) -> String {
-    let mut directives = String::new();
-    let mut rest = source;
-    loop {
-        let t = rest.trim_start();
-        match t.strip_prefix("enable ").and_then(|s| s.split_once(';')) {
-            Some((features, tail)) => {
-                directives.push_str(&format!("enable {features};\n"));
-                rest = tail;
-            }
-            None => break,
-        }
-    }
-    format!("{directives}{COMMON_WGSL}\n{rest}")
+    let directive = |l: &&str| {
+        let t = l.trim();
+        (t.starts_with("enable ") || t.starts_with("requires ")) && t.ends_with(';')
+    };
+    let head: Vec<&str> = source.lines().filter(directive).collect();
+    let body: Vec<&str> = source.lines().filter(|l| !directive(l)).collect();
+    format!("{}\n{COMMON_WGSL}\n{}", head.join("\n"), body.join("\n"))
 }
 
 /// A WGSL module: checked (naga's runtime bounds checks) or trusted (none).
