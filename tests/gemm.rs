@@ -43,9 +43,10 @@ const VEC4_SHAPES: &[(usize, usize, usize)] = &[
     (129, 196, 16),
 ];
 
-/// k % 4 != 0 or n % 4 != 0: the scalar path.
+/// k % 4 != 0 or n % 4 != 0 (or k = 0: y = epi(bias)): the scalar path.
 const SCALAR_SHAPES: &[(usize, usize, usize)] = &[
     (1, 1, 1),
+    (3, 8, 0),
     (3, 5, 17),
     (5, 129, 3),
     (17, 65, 63),

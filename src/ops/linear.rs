@@ -238,9 +238,10 @@ impl Tile {
     }
 }
 
-/// Whether a launch takes the vec4 path (x, w, bias, gamma, y as vec4 arrays).
+/// Whether a launch takes the vec4 path (x, w, bias, gamma, y as vec4 arrays): n and k
+/// multiples of 4 and not 0 (an empty x or bias is a 4-byte buffer, too small to bind as vec4).
 pub fn vec4_path(n: usize, k: usize) -> bool {
-    n.is_multiple_of(4) && k.is_multiple_of(4)
+    n > 0 && k > 0 && n.is_multiple_of(4) && k.is_multiple_of(4)
 }
 
 /// Expands `shaders/linear_tiled.wgsl` for one tile, precision and load path.
