@@ -195,6 +195,29 @@ impl Gpu {
         }))
     }
 
+    /// Wraps a device the caller opened (an application that already uses wgpu shares its
+    /// device): its own features and limits apply; no pipeline cache, no unified-memory staging.
+    pub fn from_device(
+        adapter: wgpu::Adapter,
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+    ) -> Arc<Gpu> {
+        let info = adapter.get_info();
+        let limits = device.limits();
+        Arc::new(Gpu {
+            adapter,
+            device,
+            queue,
+            info,
+            limits,
+            unified_memory: false,
+            cache: None,
+            cache_file: None,
+            cache_loaded: 0,
+            bytes: AtomicU64::new(0),
+        })
+    }
+
     /// The pipeline cache every kernel is compiled through, if any.
     pub fn pipeline_cache(&self) -> Option<&wgpu::PipelineCache> {
         self.cache.as_ref()
@@ -310,6 +333,17 @@ impl Gpu {
         if !data.is_empty() {
             self.queue.write_buffer(&buf, 0, bytemuck::cast_slice(data));
         }
+        Ok(buf)
+    }
+
+    /// A storage buffer holding `data` as IEEE f16 (round to nearest even), its byte size
+    /// rounded up to a multiple of 16 and zero padded: the f16 GEMM weight format
+    /// (row-major, read as `array<f16>` or `array<vec4<f16>>`).
+    pub fn upload_f16(&self, label: &str, data: &[f32]) -> Result<wgpu::Buffer> {
+        let mut h: Vec<half::f16> = data.iter().map(|&v| half::f16::from_f32(v)).collect();
+        h.resize(data.len().max(1).div_ceil(8) * 8, half::f16::ZERO);
+        let buf = self.storage(label, std::mem::size_of_val(&h[..]) as u64)?;
+        self.queue.write_buffer(&buf, 0, bytemuck::cast_slice(&h));
         Ok(buf)
     }
 

@@ -9,7 +9,7 @@ use super::site::Site;
 use super::weights::StudentWeights;
 use crate::gpu::Gpu;
 use crate::ops::frame::{self, Frame, FrameOp};
-use crate::ops::linear::{Epilogue, Scatter};
+use crate::ops::linear::{Epilogue, Precision, Scatter, Tile};
 use crate::ops::{
     attention, embed, glu, heads, layernorm, linear, pool, rope, Cost, Dispatch, Family,
 };
@@ -109,6 +109,7 @@ impl Pending {
 pub struct Student {
     gpu: Arc<Gpu>,
     pub config: ModelConfig,
+    precision: Precision,
     kernels: Kernels,
     w: WeightBuffers,
     head_rows: (Vec<f32>, [f32; 2]),
@@ -125,8 +126,19 @@ fn concat(parts: &[&[f32]]) -> Vec<f32> {
 }
 
 impl Student {
-    /// Uploads the weights and compiles the kernels.
+    /// Uploads the weights and compiles the kernels (f32 GEMMs).
     pub fn new(gpu: Arc<Gpu>, weights: &StudentWeights) -> Result<Student> {
+        Student::with_precision(gpu, weights, Precision::F32)
+    }
+
+    /// As [`Student::new`], with the GEMM weights (qkv, o, up/gate_up, down, patch embedding,
+    /// proj) stored and multiplied at `precision`; everything else stays f32. F16 on an adapter
+    /// without `SHADER_F16` is an error ([`Precision::auto`] falls back to F32).
+    pub fn with_precision(
+        gpu: Arc<Gpu>,
+        weights: &StudentWeights,
+        precision: Precision,
+    ) -> Result<Student> {
         weights.validate_shapes()?;
         let c = weights.config.clone();
         let b = &c.backbone;
@@ -135,7 +147,7 @@ impl Student {
         let bytes_before = gpu.buffer_bytes();
         let t = std::time::Instant::now();
         let kernels = Kernels {
-            linear: linear::Linear::new(&gpu)?,
+            linear: linear::Linear::with_config(&gpu, precision, Tile::Auto)?,
             layernorm: layernorm::LayerNorm::new(&gpu)?,
             embed: embed::Embed::new(&gpu)?,
             attention: attention::Attention::new(&gpu, hd)?,
@@ -150,11 +162,23 @@ impl Student {
         };
         let compile_s = t.elapsed().as_secs_f64();
         let up = |name: &str| gpu.upload(name, &weights.get(name).data);
+        // GEMM weights: f32, or f16 (the format `linear` reads at Precision::F16)
+        let gemm_w = |name: &str, data: &[f32]| match precision {
+            Precision::F32 => gpu.upload(name, data),
+            Precision::F16 => gpu.upload_f16(name, data),
+        };
         let up_or_zeros =
             |name: &str, len: usize| gpu.upload(name, &weights.get_or_zeros(name, len));
         let pair = |prefix: &str, len: usize| -> Result<(wgpu::Buffer, wgpu::Buffer)> {
             Ok((
                 up(&format!("{prefix}.weight"))?,
+                up_or_zeros(&format!("{prefix}.bias"), len)?,
+            ))
+        };
+        let gemm_pair = |prefix: &str, len: usize| -> Result<(wgpu::Buffer, wgpu::Buffer)> {
+            let name = format!("{prefix}.weight");
+            Ok((
+                gemm_w(&name, &weights.get(&name).data)?,
                 up_or_zeros(&format!("{prefix}.bias"), len)?,
             ))
         };
@@ -180,18 +204,18 @@ impl Student {
                     &weights.get_or_zeros(&n("mlp.gate_proj.bias"), inter),
                     &weights.get_or_zeros(&n("mlp.up_proj.bias"), inter),
                 ]);
-                (gpu.upload("gate_up", &w)?, gpu.upload("gate_up.bias", &bb)?)
+                (gemm_w("gate_up", &w)?, gpu.upload("gate_up.bias", &bb)?)
             } else {
-                pair(&n("mlp.up_proj"), inter)?
+                gemm_pair(&n("mlp.up_proj"), inter)?
             };
             layers.push(LayerBuffers {
                 norm1: pair(&n("norm1"), d)?,
-                qkv: (gpu.upload("qkv", &qkv_w)?, gpu.upload("qkv.bias", &qkv_b)?),
-                o: pair(&n("attention.o_proj"), d)?,
+                qkv: (gemm_w("qkv", &qkv_w)?, gpu.upload("qkv.bias", &qkv_b)?),
+                o: gemm_pair(&n("attention.o_proj"), d)?,
                 ls1: up(&n("layer_scale1.lambda1"))?,
                 norm2: pair(&n("norm2"), d)?,
                 up: up_pair,
-                down: pair(&n("mlp.down_proj"), d)?,
+                down: gemm_pair(&n("mlp.down_proj"), d)?,
                 ls2: up(&n("layer_scale2.lambda1"))?,
             });
         }
@@ -214,10 +238,10 @@ impl Student {
         );
         let w = WeightBuffers {
             prefix: gpu.upload("prefix", &prefix)?,
-            patch: pair("embeddings.patch_embeddings", d)?,
+            patch: gemm_pair("embeddings.patch_embeddings", d)?,
             layers,
             norm: pair("norm", d)?,
-            proj: pair("proj", cp)?,
+            proj: gemm_pair("proj", cp)?,
             head_w: gpu.storage("head_w", (3 * cp * 4) as u64)?,
             head_b: gpu.storage("head_b", 16)?,
             cos: gpu.upload("rope.cos", &cos)?,
@@ -226,6 +250,7 @@ impl Student {
         let mut s = Student {
             gpu,
             config: c,
+            precision,
             kernels,
             w,
             head_rows,
@@ -243,6 +268,11 @@ impl Student {
 
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
+    }
+
+    /// The GEMMs' precision.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// Activates a site adapter (`Some`) or none: d′ = d + residual(φ). No reload, no rebuild.
@@ -326,7 +356,10 @@ impl Student {
         let eps = b.layer_norm_eps as f32;
         let w = &self.w;
         // bytes per weight element, for the counted memory traffic
-        let wb = 4;
+        let wb = match self.precision {
+            Precision::F32 => 4,
+            Precision::F16 => 2,
+        };
         let hd = b.head_dim();
         let mlp_width = if b.use_gated_mlp { 2 * inter } else { inter };
         let (f_pe, f_ln, f_h) = (Family::PatchEmbed, Family::LayerNorm, Family::Heads);
@@ -356,7 +389,7 @@ impl Student {
         };
         ds.push(
             k.linear
-                .record(
+                .try_record(
                     g,
                     Epilogue::Bias,
                     &patches,
@@ -366,7 +399,7 @@ impl Student {
                     &x,
                     (batch * np, d, b.num_channels * p * p),
                     into_seq,
-                )
+                )?
                 .tagged(
                     f_pe,
                     Cost::gemm(batch * np, d, b.num_channels * p * p, wb, false),
@@ -397,7 +430,7 @@ impl Student {
             );
             ds.push(
                 k.linear
-                    .record(
+                    .try_record(
                         g,
                         Epilogue::Bias,
                         &xn,
@@ -407,7 +440,7 @@ impl Student {
                         &qkv,
                         (m, 3 * d, d),
                         all,
-                    )
+                    )?
                     .tagged(Family::Qkv, Cost::gemm(m, 3 * d, d, wb, false)),
             );
             // RoPE on the patch tokens' q and k is applied inside the attention kernel
@@ -422,7 +455,7 @@ impl Student {
             );
             ds.push(
                 k.linear
-                    .record(
+                    .try_record(
                         g,
                         Epilogue::Residual,
                         &att,
@@ -432,7 +465,7 @@ impl Student {
                         &x,
                         (m, d, d),
                         all,
-                    )
+                    )?
                     .tagged(Family::OutProj, Cost::gemm(m, d, d, wb, true)),
             );
             // x += γ₂ ⊙ down(act(up(LN₂ x)))   (or down(act(gate)·up) when gated)
@@ -446,7 +479,7 @@ impl Student {
                 (Some(glu), Some(gu)) => {
                     ds.push(
                         k.linear
-                            .record(
+                            .try_record(
                                 g,
                                 Epilogue::Bias,
                                 &xn,
@@ -456,7 +489,7 @@ impl Student {
                                 gu,
                                 (m, 2 * inter, d),
                                 all,
-                            )
+                            )?
                             .tagged(Family::Mlp, up_cost),
                     );
                     ds.push(
@@ -471,7 +504,7 @@ impl Student {
                     };
                     ds.push(
                         k.linear
-                            .record(
+                            .try_record(
                                 g,
                                 epi,
                                 &xn,
@@ -481,14 +514,14 @@ impl Student {
                                 &hidden,
                                 (m, inter, d),
                                 all,
-                            )
+                            )?
                             .tagged(Family::Mlp, up_cost),
                     );
                 }
             }
             ds.push(
                 k.linear
-                    .record(
+                    .try_record(
                         g,
                         Epilogue::Residual,
                         &hidden,
@@ -498,7 +531,7 @@ impl Student {
                         &x,
                         (m, d, inter),
                         all,
-                    )
+                    )?
                     .tagged(Family::Mlp, Cost::gemm(m, d, inter, wb, true)),
             );
         }
@@ -525,7 +558,7 @@ impl Student {
         );
         ds.push(
             k.linear
-                .record(
+                .try_record(
                     g,
                     Epilogue::Gelu,
                     &pooled,
@@ -535,7 +568,7 @@ impl Student {
                     &phi,
                     (cells, cp, d),
                     Scatter::contiguous(cells),
-                )
+                )?
                 .tagged(f_h, Cost::gemm(cells, cp, d, wb, false)),
         );
         ds.push(
