@@ -62,6 +62,7 @@ extern "C" {
 /**
  * Loads a packed model file (`model_path`), or the embedded demo model when it is null, on the
  * adapter the environment selects (WGPU_BACKEND, WGPU_ADAPTER_NAME). Writes the handle to `out`.
+ * GEMM precision from TRAVPRO_PRECISION: f32 (default), f16 or auto (f16 where offered).
  *
  * # Safety
  * `model_path` is null or a NUL-terminated string; `out` points to writable storage.

@@ -194,6 +194,7 @@ fn engine_mut<'a>(h: *mut TravproEngine) -> Result<&'a mut Engine, Failure> {
 
 /// Loads a packed model file (`model_path`), or the embedded demo model when it is null, on the
 /// adapter the environment selects (WGPU_BACKEND, WGPU_ADAPTER_NAME). Writes the handle to `out`.
+/// GEMM precision from TRAVPRO_PRECISION: f32 (default), f16 or auto (f16 where offered).
 ///
 /// # Safety
 /// `model_path` is null or a NUL-terminated string; `out` points to writable storage.
@@ -213,7 +214,12 @@ pub unsafe extern "C" fn travpro_engine_new(
         } else {
             Some(path_arg(model_path, "model_path")?)
         };
-        let engine = Engine::from_file(path.as_deref(), EngineOptions::default())
+        let mut options = EngineOptions::default();
+        if let Ok(p) = std::env::var("TRAVPRO_PRECISION") {
+            options.precision = crate::model::PrecisionChoice::parse(&p)
+                .map_err(|e| (TRAVPRO_ERR_ARGUMENT, format!("TRAVPRO_PRECISION: {e:#}")))?;
+        }
+        let engine = Engine::from_file(path.as_deref(), options)
             .map_err(|e| (TRAVPRO_ERR_MODEL, format!("{e:#}")))?;
         let h = Box::into_raw(Box::new(TravproEngine { engine }));
         // SAFETY: checked non-null

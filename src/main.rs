@@ -8,7 +8,9 @@ use travpro::gpu::{self, Gpu};
 use travpro::model::adapt::{self, AdaptOptions};
 use travpro::model::teacher::DEFAULT_CHUNK_TOKENS;
 use travpro::model::weights::Load;
-use travpro::model::{Bank, Site, Student, StudentWeights, Teacher};
+use travpro::model::{
+    Bank, GemmPath, PrecisionChoice, Site, Student, StudentOptions, StudentWeights, Teacher, Tile,
+};
 use travpro::pipeline::evaluate::{self, Request};
 use travpro::pipeline::pairs;
 use travpro::pipeline::{bench, inputs, output::SaveSet, score, teacher, tokens};
@@ -33,9 +35,18 @@ struct ModelArg {
     /// skip the NaN/Inf scan of the weights at load (shapes and bounds are always checked)
     #[arg(long)]
     no_check_finite: bool,
+    /// GEMM precision: f32, f16 (f16 weights, f32 accumulation; needs SHADER_F16) or auto
+    #[arg(long, default_value = "f32")]
+    precision: PrecisionChoice,
 }
 
 impl ModelArg {
+    /// The student on `gpu` at the asked precision.
+    fn student(&self, gpu: std::sync::Arc<Gpu>, weights: &StudentWeights) -> Result<Student> {
+        let precision = self.precision.resolve(&gpu);
+        Student::with_precision(gpu, weights, precision).context("loading the model onto the GPU")
+    }
+
     fn load(&self) -> Result<StudentWeights> {
         let opts = Load {
             check_finite: !self.no_check_finite,
@@ -129,7 +140,14 @@ enum Command {
         batch: Vec<usize>,
         /// f32, f16 (needs SHADER_F16) or auto (f16 where the adapter has it)
         #[arg(long, default_value = "auto")]
-        precision: String,
+        precision: PrecisionChoice,
+        /// GEMM kernels: portable, coop (cooperative matrices, f16) or auto (coop where offered
+        /// and the precision is f16)
+        #[arg(long, default_value = "auto")]
+        gemm: GemmPath,
+        /// portable GEMM tile: auto, legacy64, 64x64, 128x64 or 128x128
+        #[arg(long, default_value = "auto", value_parser = parse_tile)]
+        tile: Tile,
         /// timed batches per batch size
         #[arg(long, default_value_t = 10)]
         iters: usize,
@@ -441,6 +459,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             model,
             batch,
             precision,
+            gemm,
+            tile,
             iters,
             warmup,
             profile_reps,
@@ -448,8 +468,14 @@ fn run(cli: Cli) -> Result<(), Failure> {
             json,
         } => {
             let weights = bench_weights(&model)?;
-            let precision = parse_precision(&precision)?;
-            let build = |gpu: std::sync::Arc<Gpu>| build_student(gpu, &weights, precision);
+            let build = |gpu: std::sync::Arc<Gpu>| {
+                let options = StudentOptions {
+                    precision: precision.resolve(&gpu),
+                    gemm,
+                    tile,
+                };
+                Student::with_options(gpu, &weights, options)
+            };
             let opts = bench::BenchOptions {
                 batches: batch,
                 iters,
@@ -472,7 +498,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let report = bench::BenchReport {
                 adapter: gpu.describe(),
                 model,
-                precision: precision_name(&student),
+                precision: student.precision().name().to_string(),
+                gemm: student.gemm_path(),
                 startup,
                 weight_bytes: student.weight_bytes(),
                 runs,
@@ -554,8 +581,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 .map(|p| load_site(p, &weights))
                 .transpose()?;
             let gpu = Gpu::new()?;
-            let mut student =
-                Student::new(gpu.clone(), &weights).context("loading the model onto the GPU")?;
+            let mut student = model.student(gpu.clone(), &weights)?;
             student.set_site(site.as_ref())?;
             std::fs::create_dir_all(&output).with_context(|| {
                 format!("{}: cannot create the output directory", output.display())
@@ -626,8 +652,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 None => (vec![], vec![]),
             };
             errors.extend(ng_errors);
-            let mut student =
-                Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;
+            let mut student = model.student(Gpu::new()?, &weights)?;
             student.set_site(site.as_ref())?;
             let req = Request {
                 sets: vec![&pair_list],
@@ -729,8 +754,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let (train, mut errors) = pairs::read_pairs_in(&train_file, root.as_deref())?;
             let (valp, val_errors) = pairs::read_pairs_in(&val, root.as_deref())?;
             errors.extend(val_errors);
-            let mut student =
-                Student::new(Gpu::new()?, &weights).context("loading the model onto the GPU")?;
+            let mut student = model.student(Gpu::new()?, &weights)?;
             let req = Request {
                 sets: vec![&train, &valp],
                 nonground: &[],
@@ -995,23 +1019,17 @@ fn bench_weights(model: &str) -> Result<StudentWeights> {
     }
 }
 
-/// Placeholder until the f16 path lands: f32 only.
-#[derive(Clone, Copy)]
-struct Precision;
-
-fn parse_precision(s: &str) -> Result<Precision> {
-    match s {
-        "f32" | "auto" => Ok(Precision),
-        other => anyhow::bail!("--precision {other:?}: this build offers f32 only"),
+fn parse_tile(s: &str) -> Result<Tile, String> {
+    match s.to_ascii_lowercase().as_str() {
+        "auto" => Ok(Tile::Auto),
+        "legacy64" | "legacy" => Ok(Tile::Legacy64),
+        "64x64" => Ok(Tile::T64x64),
+        "128x64" => Ok(Tile::T128x64),
+        "128x128" => Ok(Tile::T128x128),
+        _ => Err(format!(
+            "unknown tile {s:?}: auto, legacy64, 64x64, 128x64 or 128x128"
+        )),
     }
-}
-
-fn build_student(gpu: std::sync::Arc<Gpu>, w: &StudentWeights, _p: Precision) -> Result<Student> {
-    Student::new(gpu, w)
-}
-
-fn precision_name(_s: &Student) -> String {
-    "f32".into()
 }
 
 fn main() -> ExitCode {

@@ -204,6 +204,7 @@ fn streaming_returns_the_synchronous_maps_one_frame_later() {
         &w,
         EngineOptions {
             want_features: true,
+            ..Default::default()
         },
     )
     .unwrap();

@@ -140,3 +140,122 @@ fn default_precision_is_f32_and_f16_needs_shader_f16() {
     let s = Student::with_precision(plain.clone(), &w, Precision::auto(&plain)).unwrap();
     assert_eq!(s.precision(), Precision::F32);
 }
+
+/// `--precision` on the commands: `score --precision f16` writes maps that keep the f32 order,
+/// the Engine takes the option, and `bench` reports the precision and GEMM path it ran.
+#[test]
+fn precision_reaches_score_engine_and_bench() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (model, w) = packed_a(tmp.path());
+    let input = fixture("a_hd48_reg4").join("img0.png");
+    let mut maps = Vec::new();
+    for p in ["f32", "f16"] {
+        let out = tmp.path().join(p);
+        let o = travpro(&[
+            "score",
+            "-q",
+            "--model",
+            model.to_str().unwrap(),
+            "--precision",
+            p,
+            "--save",
+            "preference,nonground",
+            "-o",
+            out.to_str().unwrap(),
+            input.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", text(&o));
+        maps.push((
+            npy(&out.join("img0.preference.npy")).1,
+            npy(&out.join("img0.nonground.npy")).1,
+        ));
+    }
+    assert_ne!(maps[0].0, maps[1].0, "f16 ran a different GEMM");
+    let d = |i: usize, a: usize, b: usize| (maps[i].0[a] - maps[i].0[b]).signum();
+    let n = maps[0].0.len();
+    for a in 0..n {
+        for b in a + 1..n {
+            assert_eq!(d(0, a, b), d(1, a, b), "cells {a}, {b}");
+        }
+        assert!((maps[0].1[a] - maps[1].1[a]).abs() <= 1e-2);
+    }
+    let o = travpro(&["score", "--precision", "f8", "-o", "x", "y.png"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+
+    let opts = travpro::EngineOptions {
+        precision: travpro::model::PrecisionChoice::Fixed(Precision::F16),
+        ..Default::default()
+    };
+    let e = travpro::Engine::with_gpu(gpu(), &w, opts).unwrap();
+    assert_eq!(e.student().precision(), Precision::F16);
+    let e = travpro::Engine::with_gpu(gpu(), &w, Default::default()).unwrap();
+    assert_eq!(
+        e.student().precision(),
+        Precision::F32,
+        "the Engine defaults to f32"
+    );
+
+    let o = travpro(&[
+        "bench",
+        "--model",
+        "demo",
+        "--precision",
+        "f16",
+        "--tile",
+        "128x64",
+        "--iters",
+        "1",
+        "--warmup",
+        "0",
+        "--no-startup",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["precision"], "f16");
+    assert!(v["gemm"].as_str().unwrap().contains("T128x64"), "{v}");
+    // f16 weights are half the GEMM bytes
+    let o32 = travpro(&[
+        "bench",
+        "--model",
+        "demo",
+        "--precision",
+        "f32",
+        "--iters",
+        "1",
+        "--warmup",
+        "0",
+        "--no-startup",
+        "--json",
+    ]);
+    let v32: serde_json::Value = serde_json::from_slice(&o32.stdout).unwrap();
+    assert!(v["weight_bytes"].as_u64().unwrap() < v32["weight_bytes"].as_u64().unwrap() * 2 / 3);
+    // the cooperative-matrix path is refused cleanly where the adapter has none, and needs f16
+    let gpu_has_coop = gpu().coop_matrix();
+    let o = travpro(&[
+        "bench",
+        "--model",
+        "demo",
+        "--gemm",
+        "coop",
+        "--precision",
+        "f32",
+        "--no-startup",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("f16"), "{}", text(&o));
+    if !gpu_has_coop {
+        let o = travpro(&[
+            "bench",
+            "--model",
+            "demo",
+            "--gemm",
+            "coop",
+            "--precision",
+            "f16",
+            "--no-startup",
+        ]);
+        assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+        assert!(text(&o).contains("cooperative"), "{}", text(&o));
+    }
+}

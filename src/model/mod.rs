@@ -11,9 +11,10 @@ pub mod synthetic;
 pub mod teacher;
 pub mod weights;
 
+pub use crate::ops::linear::Tile;
 pub use crate::ops::linear::{Precision, PrecisionChoice};
 pub use config::{BackboneConfig, HeadsConfig, ModelConfig};
 pub use site::Site;
-pub use student::{Maps, Student};
+pub use student::{GemmPath, Maps, Student, StudentOptions};
 pub use teacher::{Bank, Teacher};
 pub use weights::StudentWeights;

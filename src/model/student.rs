@@ -11,7 +11,7 @@ use crate::gpu::Gpu;
 use crate::ops::frame::{self, Frame, FrameOp};
 use crate::ops::linear::{Epilogue, Precision, Scatter, Tile};
 use crate::ops::{
-    attention, embed, glu, heads, layernorm, linear, pool, rope, Cost, Dispatch, Family,
+    attention, coop, embed, glu, heads, layernorm, linear, pool, rope, Cost, Dispatch, Family,
 };
 use anyhow::{anyhow, bail, Result};
 use std::collections::HashMap;
@@ -31,8 +31,68 @@ pub struct Maps {
     pub features: Option<Vec<f32>>,
 }
 
+/// Which GEMM kernels the student runs.
+#[derive(Clone, Copy, PartialEq, Eq, Debug, Default)]
+pub enum GemmPath {
+    /// `ops::linear`: register-blocked tiles on any adapter
+    #[default]
+    Portable,
+    /// `ops::coop`: cooperative matrices (tensor cores), f16 weights; an error where the adapter
+    /// offers no 16×16×16 f16→f32 configuration
+    Coop,
+    /// Coop where the adapter offers it and the precision is f16, else Portable
+    Auto,
+}
+
+impl std::str::FromStr for GemmPath {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<GemmPath> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "portable" => Ok(GemmPath::Portable),
+            "coop" => Ok(GemmPath::Coop),
+            "auto" => Ok(GemmPath::Auto),
+            _ => bail!("unknown GEMM path {s:?}: expected portable, coop or auto"),
+        }
+    }
+}
+
+/// How the student is built: GEMM precision, GEMM kernels and (portable) tile.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StudentOptions {
+    pub precision: Precision,
+    pub gemm: GemmPath,
+    pub tile: Tile,
+}
+
+/// The GEMM behind every projection: portable tiles or cooperative matrices.
+enum Gemm {
+    Portable(linear::Linear),
+    Coop(coop::CoopLinear),
+}
+
+impl Gemm {
+    #[allow(clippy::too_many_arguments)]
+    fn try_record(
+        &self,
+        gpu: &Gpu,
+        epi: Epilogue,
+        x: &wgpu::Buffer,
+        w: &wgpu::Buffer,
+        bias: &wgpu::Buffer,
+        gamma: &wgpu::Buffer,
+        y: &wgpu::Buffer,
+        shape: (usize, usize, usize),
+        scatter: Scatter,
+    ) -> Result<Dispatch> {
+        match self {
+            Gemm::Portable(l) => l.try_record(gpu, epi, x, w, bias, gamma, y, shape, scatter),
+            Gemm::Coop(c) => Ok(c.record(gpu, epi, x, w, bias, gamma, y, shape, scatter)),
+        }
+    }
+}
+
 struct Kernels {
-    linear: linear::Linear,
+    linear: Gemm,
     layernorm: layernorm::LayerNorm,
     embed: embed::Embed,
     attention: attention::Attention,
@@ -139,6 +199,31 @@ impl Student {
         weights: &StudentWeights,
         precision: Precision,
     ) -> Result<Student> {
+        let options = StudentOptions {
+            precision,
+            ..Default::default()
+        };
+        Student::with_options(gpu, weights, options)
+    }
+
+    /// As [`Student::new`], built as `options` says. The cooperative-matrix GEMM reads f16
+    /// weights: [`GemmPath::Coop`] needs [`Precision::F16`].
+    pub fn with_options(
+        gpu: Arc<Gpu>,
+        weights: &StudentWeights,
+        options: StudentOptions,
+    ) -> Result<Student> {
+        let precision = options.precision;
+        let coop = match options.gemm {
+            GemmPath::Portable => false,
+            GemmPath::Auto => precision == Precision::F16 && gpu.coop_matrix(),
+            GemmPath::Coop => {
+                if precision != Precision::F16 {
+                    bail!("the cooperative-matrix GEMM reads f16 weights: use precision f16");
+                }
+                true
+            }
+        };
         weights.validate_shapes()?;
         let c = weights.config.clone();
         let b = &c.backbone;
@@ -147,7 +232,12 @@ impl Student {
         let bytes_before = gpu.buffer_bytes();
         let t = std::time::Instant::now();
         let kernels = Kernels {
-            linear: linear::Linear::with_config(&gpu, precision, Tile::Auto)?,
+            linear: if coop {
+                precision.check(&gpu)?;
+                Gemm::Coop(coop::CoopLinear::new(&gpu)?)
+            } else {
+                Gemm::Portable(linear::Linear::with_config(&gpu, precision, options.tile)?)
+            },
             layernorm: layernorm::LayerNorm::new(&gpu)?,
             embed: embed::Embed::new(&gpu)?,
             attention: attention::Attention::new(&gpu, hd)?,
@@ -268,6 +358,14 @@ impl Student {
 
     pub fn gpu(&self) -> &Arc<Gpu> {
         &self.gpu
+    }
+
+    /// Which GEMM kernels run: `portable (tile …)` or `coop`.
+    pub fn gemm_path(&self) -> String {
+        match &self.kernels.linear {
+            Gemm::Portable(l) => format!("portable ({:?} tiles)", l.tile()),
+            Gemm::Coop(_) => "coop".into(),
+        }
     }
 
     /// The GEMMs' precision.

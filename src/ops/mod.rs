@@ -205,18 +205,21 @@ pub enum Family {
 }
 
 impl Family {
-    pub const ALL: [Family; 10] = [
-        Family::Preprocess,
-        Family::PatchEmbed,
-        Family::LayerNorm,
-        Family::Qkv,
-        Family::Rope,
-        Family::Attention,
-        Family::OutProj,
-        Family::Mlp,
-        Family::Heads,
-        Family::Other,
-    ];
+    /// Every family, in report order (a function, not a const: cbindgen would export a const).
+    pub fn all() -> [Family; 10] {
+        [
+            Family::Preprocess,
+            Family::PatchEmbed,
+            Family::LayerNorm,
+            Family::Qkv,
+            Family::Rope,
+            Family::Attention,
+            Family::OutProj,
+            Family::Mlp,
+            Family::Heads,
+            Family::Other,
+        ]
+    }
 
     pub fn name(self) -> &'static str {
         match self {

@@ -79,6 +79,8 @@ pub struct BenchReport {
     pub adapter: String,
     pub model: String,
     pub precision: String,
+    /// the GEMM kernels: portable (tile) or coop
+    pub gemm: String,
     pub startup: Option<Startup>,
     pub weight_bytes: u64,
     pub runs: Vec<BatchReport>,
@@ -184,7 +186,7 @@ pub fn run(student: &mut Student, opts: &BenchOptions) -> Result<Vec<BatchReport
         let total_gpu: f64 = per.iter().map(|p| p.1).sum();
         let gflop = student_flops(student, batch) / 1e9;
         let mut families = Vec::new();
-        for f in Family::ALL {
+        for f in Family::all() {
             let items: Vec<_> = per.iter().filter(|p| p.0 == f).collect();
             if items.is_empty() {
                 continue;
@@ -232,7 +234,11 @@ pub fn format(r: &BenchReport) -> String {
     let mut s = String::new();
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
     let _ = writeln!(s, "adapter:   {}", r.adapter);
-    let _ = writeln!(s, "model:     {}  precision {}", r.model, r.precision);
+    let _ = writeln!(
+        s,
+        "model:     {}  precision {}  GEMM {}",
+        r.model, r.precision, r.gemm
+    );
     let _ = writeln!(s, "weights:   {:.1} MiB on the GPU", mib(r.weight_bytes));
     if let Some(st) = &r.startup {
         let _ = writeln!(

@@ -24,7 +24,7 @@
 
 use crate::gpu::Gpu;
 use crate::model::student::Pending;
-use crate::model::{Maps, Site, Student, StudentWeights};
+use crate::model::{Maps, Precision, PrecisionChoice, Site, Student, StudentWeights};
 use crate::ops::frame::Frame;
 use anyhow::{anyhow, Result};
 use std::collections::VecDeque;
@@ -34,10 +34,22 @@ use std::sync::Arc;
 /// A loaded site adapter, by the order of [`Engine::load_site`] calls.
 pub type SiteId = usize;
 
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct EngineOptions {
     /// Also read back φ [grid_h, grid_w, C′] for every frame.
     pub want_features: bool,
+    /// GEMM precision: f32 (the default, what `travpro score` computes), f16, or auto (f16
+    /// where the adapter has SHADER_F16). The C API reads `TRAVPRO_PRECISION`.
+    pub precision: PrecisionChoice,
+}
+
+impl Default for EngineOptions {
+    fn default() -> EngineOptions {
+        EngineOptions {
+            want_features: false,
+            precision: PrecisionChoice::Fixed(Precision::F32),
+        }
+    }
 }
 
 const STREAM_SLOTS: usize = 2;
@@ -66,7 +78,11 @@ impl Engine {
         options: EngineOptions,
     ) -> Result<Engine> {
         Ok(Engine {
-            student: Student::new(gpu, weights)?,
+            student: Student::with_precision(
+                gpu.clone(),
+                weights,
+                options.precision.resolve(&gpu),
+            )?,
             options,
             sites: Vec::new(),
             active: None,
