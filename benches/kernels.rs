@@ -6,7 +6,7 @@
 
 use std::time::Instant;
 use travpro::gpu::Gpu;
-use travpro::ops::{self, attention, linear, rope, teacher};
+use travpro::ops::{self, attention, coop, linear, rope, teacher};
 use travpro::seed::Rng;
 
 /// Seconds per launch: the fastest of `iters` timestamp-query measurements where the adapter
@@ -43,9 +43,32 @@ fn main() {
         .unwrap_or(3);
     let gpu = Gpu::new().expect("no GPU adapter");
     println!("adapter: {}; {iters} iterations each", gpu.describe());
-    let lin = linear::Linear::new(&gpu).unwrap();
+    // GEMM variants: the old 64×64 kernel, the tiled template (auto tile and 128×128) at f32 and
+    // at f16 weights, and the cooperative-matrix kernel where the adapter offers it
+    use linear::{Precision, Tile};
+    let mut variants: Vec<(String, Option<linear::Linear>)> = Vec::new();
+    for (p, t) in [
+        (Precision::F32, Tile::Legacy64),
+        (Precision::F32, Tile::Auto),
+        (Precision::F32, Tile::T128x128),
+        (Precision::F16, Tile::Auto),
+    ] {
+        if p.supported(&gpu) {
+            let l = linear::Linear::with_config(&gpu, p, t).unwrap();
+            variants.push((format!("{p} {t:?}"), Some(l)));
+        }
+    }
+    let coop = coop::CoopLinear::new(&gpu).ok();
+    if coop.is_some() {
+        variants.push(("f16 coop".into(), None));
+    }
+    let batches: Vec<usize> = std::env::var("BENCH_BATCHES")
+        .unwrap_or_else(|_| "1,8".into())
+        .split(',')
+        .filter_map(|b| b.parse().ok())
+        .collect();
     let mut rng = Rng::new(1);
-    for batch in [1usize, 8] {
+    for &batch in &batches {
         let m = 1029 * batch;
         for (name, n, k) in [
             ("qkv", 2304, 768),
@@ -53,27 +76,37 @@ fn main() {
             ("mlp_up", 3072, 768),
             ("mlp_down", 768, 3072),
         ] {
+            let wv = rng.vec(n * k, 0.05);
             let x = gpu.upload("x", &rng.vec(m * k, 1.0)).unwrap();
-            let w = gpu.upload("w", &rng.vec(n * k, 0.05)).unwrap();
+            let w32 = gpu.upload("w", &wv).unwrap();
+            let w16 = gpu.upload_f16("w16", &wv).unwrap();
             let b = gpu.upload("b", &rng.vec(n, 0.1)).unwrap();
             let y = gpu.storage("y", (m * n * 4) as u64).unwrap();
-            let d = lin.record(
-                &gpu,
-                linear::Epilogue::Bias,
-                &x,
-                &w,
-                &b,
-                &b,
-                &y,
-                (m, n, k),
-                linear::Scatter::contiguous(m),
-            );
-            let s = time(&gpu, &d, iters);
-            println!(
-                "gemm {name:9} batch {batch}: {m}x{k}->{n}  {:8.3} ms  {:8.1} GFLOP/s",
-                s * 1e3,
-                2.0 * (m * n * k) as f64 / s / 1e9
-            );
+            let shape = (m, n, k);
+            let all = linear::Scatter::contiguous(m);
+            let epi = linear::Epilogue::Bias;
+            for (vname, lin) in &variants {
+                let d = match lin {
+                    Some(l) => {
+                        let w = if l.precision() == Precision::F16 {
+                            &w16
+                        } else {
+                            &w32
+                        };
+                        l.record(&gpu, epi, &x, w, &b, &b, &y, shape, all)
+                    }
+                    None => coop
+                        .as_ref()
+                        .unwrap()
+                        .record(&gpu, epi, &x, &w16, &b, &b, &y, shape, all),
+                };
+                let s = time(&gpu, &d, iters);
+                println!(
+                    "gemm {name:9} batch {batch}: {m}x{k}->{n} {vname:18} {:8.3} ms  {:8.1} GFLOP/s",
+                    s * 1e3,
+                    2.0 * (m * n * k) as f64 / s / 1e9
+                );
+            }
         }
         let att = attention::Attention::new(&gpu, 64).unwrap();
         let qkv = gpu.upload("qkv", &rng.vec(m * 2304, 1.0)).unwrap();
