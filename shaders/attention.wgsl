@@ -22,8 +22,11 @@ struct Params {
     scale: f32,
     // prefix tokens (CLS + registers): rows below R1 are not rotated
     R1: u32,
-    _pad0: u32,
-    _pad1: u32,
+    // the key tiles are split into `splits` ranges of `tps` tiles, one per workgroup (z = image
+    // · splits + split); with splits > 1 each writes its partial (m, l, acc) to `part`, and
+    // `merge` combines them (flash-decoding: more workgroups when batch · heads is small)
+    splits: u32,
+    tps: u32,
 }
 
 const HD: u32 = {{HD}}u;
@@ -111,6 +114,13 @@ fn load_rope(head: u32, tok: u32, e0: u32) -> vec4<f32> {
     return x * cs(t) + rot(head, e0) * sn(t);
 }
 
+// partial softmax states [B, heads, N, splits, HD + 2]: m, l, acc
+@group(0) @binding(5) var<storage, read_write> part: array<f32>;
+
+fn part_base(b: u32, h: u32, qi: u32, sp: u32) -> u32 {
+    return (((b * p.heads + h) * p.N + qi) * p.splits + sp) * (HD + 2u);
+}
+
 // K and V tiles, four head-dim lanes per vec4
 var<workgroup> Ks: array<vec4<f32>, TK * HD4>;
 var<workgroup> Vs: array<vec4<f32>, TK * HD4>;
@@ -118,7 +128,8 @@ var<workgroup> Vs: array<vec4<f32>, TK * HD4>;
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) li: u32) {
     let h = wg.y;
-    let b = wg.z;
+    let b = wg.z / p.splits;
+    let sp = wg.z % p.splits;
     let qi = wg.x * WG + li;
     let valid = qi < p.N;
     let stride = 3u * p.D;
@@ -141,7 +152,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
     var l = 0.0;
 
     let tiles = (p.N + TK - 1u) / TK;
-    for (var t = 0u; t < tiles; t++) {
+    let t_end = min(tiles, (sp + 1u) * p.tps);
+    for (var t = sp * p.tps; t < t_end; t++) {
         for (var e = li; e < TK * HD4; e += WG) {
             let kj = t * TK + e / HD4;
             var kv = vec4<f32>(0.0);
@@ -185,11 +197,56 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
         workgroupBarrier();
     }
 
-    if (valid) {
+    if (valid && p.splits == 1u) {
         let ob = (img + qi) * p.D + h * HD;
         let inv = 1.0 / l;
         for (var c = 0u; c < HD4; c++) {
             st(ob + 4u * c, acc[c] * inv);
         }
+    } else if (valid) {
+        let pb = part_base(b, h, qi, sp);
+        part[pb] = m;
+        part[pb + 1u] = l;
+        for (var c = 0u; c < HD4; c++) {
+            let a = acc[c];
+            part[pb + 2u + 4u * c] = a.x;
+            part[pb + 3u + 4u * c] = a.y;
+            part[pb + 4u + 4u * c] = a.z;
+            part[pb + 5u + 4u * c] = a.w;
+        }
+    }
+}
+
+// One invocation per (image, head, query): out = Σ_s acc_s·e^(m_s − M) / Σ_s l_s·e^(m_s − M),
+// M = max_s m_s (an empty split has m = −3e38, l = 0 and adds nothing).
+@compute @workgroup_size(64)
+fn merge(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let idx = linear_id(gid, nwg, 64u);
+    if (idx >= p.B * p.heads * p.N) {
+        return;
+    }
+    let qi = idx % p.N;
+    let h = (idx / p.N) % p.heads;
+    let b = idx / (p.N * p.heads);
+    var mx = -3.0e38;
+    for (var sp = 0u; sp < p.splits; sp++) {
+        mx = max(mx, part[part_base(b, h, qi, sp)]);
+    }
+    var l = 0.0;
+    for (var sp = 0u; sp < p.splits; sp++) {
+        let pb = part_base(b, h, qi, sp);
+        l += part[pb + 1u] * exp(part[pb] - mx);
+    }
+    let inv = 1.0 / l;
+    let ob = (b * p.N + qi) * p.D + h * HD;
+    for (var c = 0u; c < HD4; c++) {
+        var o = vec4<f32>(0.0);
+        for (var sp = 0u; sp < p.splits; sp++) {
+            let pb = part_base(b, h, qi, sp);
+            let w = exp(part[pb] - mx) * inv;
+            let a = pb + 2u + 4u * c;
+            o += w * vec4<f32>(part[a], part[a + 1u], part[a + 2u], part[a + 3u]);
+        }
+        st(ob + 4u * c, o);
     }
 }

@@ -15,6 +15,11 @@ use travpro::seed::Rng;
 /// absolute error). Inputs are uniform in [-2, 2); averaging over many keys shrinks the output's
 /// spread (std ≈ 0.07 at 1029 tokens), so the bound is on both: [`ok`].
 fn check(g: &Gpu, rng: &mut Rng, s: rope::Shape) -> (f64, f64) {
+    check_split(g, rng, s, 1)
+}
+
+/// As [`check`], with the key range split into `splits` (partials, then the merge launch).
+fn check_split(g: &Gpu, rng: &mut Rng, s: rope::Shape, splits: usize) -> (f64, f64) {
     let att = attention::Attention::new(g, s.head_dim).unwrap();
     assert_eq!(att.vec4_loads(), s.head_dim.is_multiple_of(8));
     let d = s.heads * s.head_dim;
@@ -31,7 +36,13 @@ fn check(g: &Gpu, rng: &mut Rng, s: rope::Shape) -> (f64, f64) {
     let bc = g.upload("cos", &cos).unwrap();
     let bs = g.upload("sin", &sin).unwrap();
     let bo = g.storage("o", (rows * d * 4) as u64).unwrap();
-    ops::run(g, &[att.record(g, &s, &bq, &bc, &bs, &bo)]);
+    let scratch = g
+        .storage("partials", att.scratch_bytes(&s, splits).max(4))
+        .unwrap();
+    ops::run(
+        g,
+        &att.record_split(g, &s, &bq, &bc, &bs, &bo, Some(&scratch), splits),
+    );
     let got = g.download(&bo, rows * d).unwrap();
     let mut rotated = qkv.clone();
     rope::cpu(&s, &cos, &sin, &mut rotated);
@@ -165,4 +176,39 @@ fn head_dim_must_be_a_multiple_of_four() {
     for hd in [0, 18, 22, 516] {
         assert!(attention::Attention::new(&g, hd).is_err(), "hd {hd}");
     }
+}
+
+#[test]
+fn split_key_ranges_are_merged_exactly() {
+    // flash-decoding: the key tiles split over workgroups, partial (m, l, acc) merged after
+    let g = common::gpu();
+    let mut rng = Rng::new(15);
+    for (s, splits) in [
+        (shape(1, 5, 7, 9, 2, 64), 2),   // 68 tokens: 3 tiles
+        (shape(1, 5, 7, 9, 2, 64), 3),   // one tile per split
+        (shape(1, 5, 7, 9, 2, 64), 40),  // more splits than tiles: clamped
+        (shape(3, 1, 5, 13, 3, 24), 2),  // batch 3, head dim 24 (vec4 loads), 66 tokens
+        (shape(2, 4, 9, 11, 2, 20), 3),  // scalar loads
+        (shape(1, 0, 10, 10, 1, 48), 4), // no prefix, 100 tokens: 4 tiles
+        (shape(1, 5, 32, 32, 3, 64), 3), // the ViT-B length, 33 tiles in 3 ranges
+        (shape(1, 5, 32, 32, 2, 64), 8),
+    ] {
+        let (e, abs) = check_split(&g, &mut rng, s, splits);
+        eprintln!(
+            "tokens {} hd {} splits {splits}: rel {e:.2e} abs {abs:.2e}",
+            s.tokens, s.head_dim
+        );
+        assert!(ok((e, abs)), "{s:?} splits {splits}: {e} {abs}");
+    }
+    // the split chosen for the ViT-B shapes: batch 1 splits, batch 8 already fills the GPU
+    let att = attention::Attention::new(&g, 64).unwrap();
+    let one = att.splits_for(&shape(1, 5, 32, 32, 12, 64));
+    let eight = att.splits_for(&shape(8, 5, 32, 32, 12, 64));
+    assert!(one > 1 && one <= attention::MAX_SPLITS, "{one}");
+    assert_eq!(eight, 1);
+    assert_eq!(
+        att.splits_for(&shape(1, 1, 2, 2, 1, 64)),
+        1,
+        "one tile: no split"
+    );
 }

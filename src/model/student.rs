@@ -518,6 +518,16 @@ impl Student {
             heads,
             head_dim: b.head_dim(),
         };
+        // batch 1 gives too few attention workgroups for a big GPU: split the key range
+        let mut splits = k.attention.splits_for(&rs);
+        while splits > 1 && k.attention.scratch_bytes(&rs, splits) > g.max_binding() {
+            splits -= 1;
+        }
+        let partials = match k.attention.scratch_bytes(&rs, splits) {
+            0 => None,
+            bytes => Some(g.storage("attention.partials", bytes)?),
+        };
+        let partial_len = (k.attention.scratch_bytes(&rs, splits) / 4) as usize;
         let all = Scatter::contiguous(m);
         for l in &w.layers {
             // x += γ₁ ⊙ o_proj(attn(LN₁ x))
@@ -546,11 +556,19 @@ impl Student {
                 flops: 4.0 * (batch * heads * n * n * hd) as f64,
                 bytes: 4.0 * (m * 4 * d) as f64,
             };
-            ds.push(
-                k.attention
-                    .record(g, &rs, &qkv, &w.cos, &w.sin, &att)
-                    .tagged(Family::Attention, att_cost),
-            );
+            let part = partials.as_ref();
+            let launches = k
+                .attention
+                .record_split(g, &rs, &qkv, &w.cos, &w.sin, &att, part, splits);
+            for (i, a) in launches.into_iter().enumerate() {
+                // the partial launch carries the work; the merge reads and writes the partials
+                let cost = if i == 0 {
+                    att_cost
+                } else {
+                    Cost::pass(partial_len, 4.0)
+                };
+                ds.push(a.tagged(Family::Attention, cost));
+            }
             ds.push(
                 k.linear
                     .try_record(
@@ -677,6 +695,7 @@ impl Student {
 
         let mut keep = vec![patches, x, xn, qkv, att, hidden, pooled];
         keep.extend(gated);
+        keep.extend(partials);
         Ok(Plan {
             image,
             pi,

@@ -20,8 +20,16 @@ pub struct Params {
     pub scale: f32,
     /// prefix tokens (CLS + registers), never rotated
     pub r1: u32,
-    pub _pad: [u32; 2],
+    pub splits: u32,
+    pub tps: u32,
 }
+
+/// Split the key range until a launch has about this many workgroups (4 per SM of a 132-SM
+/// GPU), so that batch 1 fills the device; never below [`MIN_TILES_PER_SPLIT`] key tiles a split.
+pub const TARGET_WORKGROUPS: usize = 528;
+pub const MIN_TILES_PER_SPLIT: usize = 4;
+/// At most this many splits.
+pub const MAX_SPLITS: usize = 8;
 
 /// Keeps the `//#vec4` or the `//#scalar` section of the kernel (up to `//#end`).
 fn select_section(src: &str, vec4: bool) -> String {
@@ -44,9 +52,14 @@ fn select_section(src: &str, vec4: bool) -> String {
 
 pub struct Attention {
     kernel: Kernel,
+    merge: Kernel,
     head_dim: usize,
     /// 16-byte loads (head_dim % 8 == 0) rather than scalar ones
     vec4: bool,
+    /// keys per workgroup-memory tile
+    tk: usize,
+    /// bound as the partials when the key range is not split
+    no_scratch: wgpu::Buffer,
 }
 
 impl Attention {
@@ -69,19 +82,24 @@ impl Attention {
         let src = select_section(SRC, vec4)
             .replace("{{HD}}", &head_dim.to_string())
             .replace("{{TK}}", &tk.to_string());
-        let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite];
-        let kernel = Kernel::new_trusted(
-            gpu,
-            &format!("attention_hd{head_dim}"),
-            &src,
-            "main",
-            &[],
-            &access,
-        )?;
+        let access = [
+            Access::Read,
+            Access::Read,
+            Access::Read,
+            Access::ReadWrite,
+            Access::ReadWrite,
+        ];
+        let name = format!("attention_hd{head_dim}");
+        let kernel = Kernel::new_trusted(gpu, &name, &src, "main", &[], &access)?;
+        let merge =
+            Kernel::new_trusted(gpu, &format!("{name}_merge"), &src, "merge", &[], &access)?;
         Ok(Attention {
             kernel,
+            merge,
             head_dim,
             vec4,
+            tk,
+            no_scratch: gpu.storage("attention.no_partials", 16)?,
         })
     }
 
@@ -95,6 +113,32 @@ impl Attention {
     /// [hp·wp, head_dim] tables of [`rope::tables`] (any buffer when there are no patch tokens).
     /// Panics when the shape does not add up or a buffer is too small (the kernel has no bounds
     /// checks).
+    /// Keys per workgroup-memory tile.
+    pub fn key_tile(&self) -> usize {
+        self.tk
+    }
+
+    /// How many key ranges `record_split` uses for shape `s`: enough for about
+    /// [`TARGET_WORKGROUPS`] workgroups, each range at least [`MIN_TILES_PER_SPLIT`] tiles.
+    pub fn splits_for(&self, s: &rope::Shape) -> usize {
+        let groups = s.tokens.div_ceil(QUERIES_PER_GROUP) * s.heads * s.batch;
+        let tiles = s.tokens.div_ceil(self.tk);
+        let by_len = (tiles / MIN_TILES_PER_SPLIT).max(1);
+        TARGET_WORKGROUPS
+            .div_ceil(groups.max(1))
+            .clamp(1, MAX_SPLITS)
+            .min(by_len)
+    }
+
+    /// Bytes of the partials buffer for `splits` key ranges (0 for one range).
+    pub fn scratch_bytes(&self, s: &rope::Shape, splits: usize) -> u64 {
+        if splits <= 1 {
+            return 0;
+        }
+        (s.batch * s.heads * s.tokens * splits * (self.head_dim + 2) * 4) as u64
+    }
+
+    /// One launch, the key range not split: `qkv` [B·N, 3·D] → `out` [B·N, D].
     pub fn record(
         &self,
         gpu: &Gpu,
@@ -104,12 +148,33 @@ impl Attention {
         sin: &wgpu::Buffer,
         out: &wgpu::Buffer,
     ) -> Dispatch {
+        let mut v = self.record_split(gpu, s, qkv, cos, sin, out, None, 1);
+        v.pop().expect("one launch")
+    }
+
+    /// `splits` key ranges (1: one launch, like [`Attention::record`]; more: the partial launch
+    /// then the merge, with `scratch` holding [`Attention::scratch_bytes`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_split(
+        &self,
+        gpu: &Gpu,
+        s: &rope::Shape,
+        qkv: &wgpu::Buffer,
+        cos: &wgpu::Buffer,
+        sin: &wgpu::Buffer,
+        out: &wgpu::Buffer,
+        scratch: Option<&wgpu::Buffer>,
+        splits: usize,
+    ) -> Vec<Dispatch> {
         assert_eq!(s.head_dim, self.head_dim, "attention: head_dim");
         assert_eq!(
             s.tokens,
             s.prefix + s.hp * s.wp,
             "attention: tokens = prefix + hp·wp"
         );
+        let tiles = s.tokens.div_ceil(self.tk);
+        let splits = splits.clamp(1, tiles.max(1));
+        let tps = tiles.div_ceil(splits);
         let d = s.heads * s.head_dim;
         let f = 4u64;
         let rows = (s.batch * s.tokens) as u64;
@@ -123,6 +188,16 @@ impl Attention {
             cos.size() >= table && sin.size() >= table,
             "attention: rope tables"
         );
+        let part = if splits > 1 {
+            let p = scratch.expect("attention: split key ranges need a partials buffer");
+            assert!(
+                p.size() >= self.scratch_bytes(s, splits),
+                "attention: partials buffer"
+            );
+            p
+        } else {
+            &self.no_scratch
+        };
         let params = Params {
             b: s.batch as u32,
             n: s.tokens as u32,
@@ -130,19 +205,24 @@ impl Attention {
             d: d as u32,
             scale: (self.head_dim as f32).powf(-0.5),
             r1: s.prefix as u32,
-            _pad: [0; 2],
+            splits: splits as u32,
+            tps: tps as u32,
         };
         let grid = [
             s.tokens.div_ceil(QUERIES_PER_GROUP) as u32,
             s.heads as u32,
-            s.batch as u32,
+            (s.batch * splits) as u32,
         ];
-        self.kernel
-            .dispatch(gpu, &params, &[qkv, cos, sin, out], grid)
+        let bufs = [qkv, cos, sin, out, part];
+        let mut v = vec![self.kernel.dispatch(gpu, &params, &bufs, grid)];
+        if splits > 1 {
+            let g = super::grid_1d(s.batch * s.heads * s.tokens, 64);
+            v.push(self.merge.dispatch(gpu, &params, &bufs, g));
+        }
+        v
     }
 }
 
-/// CPU reference (f64 softmax).
 pub fn cpu(qkv: &[f32], batch: usize, tokens: usize, heads: usize, head_dim: usize) -> Vec<f32> {
     let d = heads * head_dim;
     let scale = (head_dim as f64).powf(-0.5);
