@@ -58,6 +58,15 @@ export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
 # only travpro's own pipeline cache may make a start "cached": driver disk caches off
 export __GL_SHADER_DISK_CACHE=0 MESA_SHADER_CACHE_DISABLE=true
 
+# the test binaries were built in this checkout's first home: give them its paths (fixtures,
+# the CLI) wherever the copy landed
+here=$(pwd)
+built=$(grep -ao '/[a-zA-Z0-9_/.-]*/target/release/travpro' .bench/f16 2>/dev/null | head -1 | sed 's#/target/release/travpro##')
+if [ -n "$built" ] && [ "$built" != "$here" ] && [ ! -e "$built" ]; then
+  mkdir -p "$(dirname "$built")" && ln -s "$here" "$built"
+fi
+[ -x target/release/travpro ] || { mkdir -p target/release && cp "$BIN" target/release/travpro; }
+
 log adapter
 nvidia-smi --query-gpu=name,clocks.max.sm,memory.total --format=csv 2>/dev/null | tee "$OUT/gpu.txt"
 "$BIN" info | tee "$OUT/info.txt" | head -4
