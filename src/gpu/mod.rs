@@ -21,6 +21,8 @@ pub struct Gpu {
     cache: Option<wgpu::PipelineCache>,
     cache_file: Option<PathBuf>,
     cache_loaded: usize,
+    /// bytes of pipeline cache on disk (loaded or last saved)
+    cache_saved: std::sync::atomic::AtomicUsize,
     /// bytes of every buffer created through these helpers (buffers live as long as the model
     /// and its batch plans, so this is the peak)
     bytes: AtomicU64,
@@ -190,7 +192,8 @@ impl Gpu {
             unified_memory: unified,
             cache,
             cache_file,
-            cache_loaded: data.map_or(0, |d| d.len()),
+            cache_loaded: data.as_ref().map_or(0, |d| d.len()),
+            cache_saved: data.as_ref().map_or(0, |d| d.len()).into(),
             bytes: AtomicU64::new(0),
         }))
     }
@@ -214,6 +217,7 @@ impl Gpu {
             cache: None,
             cache_file: None,
             cache_loaded: 0,
+            cache_saved: 0.into(),
             bytes: AtomicU64::new(0),
         })
     }
@@ -228,7 +232,8 @@ impl Gpu {
         self.cache_loaded
     }
 
-    /// Writes the pipeline cache to disk (atomically) when it holds more than was loaded.
+    /// Writes the pipeline cache to disk (atomically) when it holds more than was loaded or last
+    /// saved.
     /// Failing to write is not an error for the caller's work: it returns the reason.
     pub fn save_pipeline_cache(&self) -> Result<()> {
         let (Some(cache), Some(file)) = (&self.cache, &self.cache_file) else {
@@ -237,7 +242,7 @@ impl Gpu {
         let Some(data) = cache.get_data() else {
             return Ok(());
         };
-        if data.len() <= self.cache_loaded {
+        if data.len() <= self.cache_saved.load(Ordering::Relaxed) {
             return Ok(());
         }
         if let Some(dir) = file.parent() {
@@ -247,7 +252,9 @@ impl Gpu {
         let tmp = file.with_extension(format!("tmp{}", std::process::id()));
         std::fs::write(&tmp, &data)
             .and_then(|_| std::fs::rename(&tmp, file))
-            .with_context(|| format!("writing the pipeline cache {}", file.display()))
+            .with_context(|| format!("writing the pipeline cache {}", file.display()))?;
+        self.cache_saved.store(data.len(), Ordering::Relaxed);
+        Ok(())
     }
 
     /// Bytes of all buffers created so far (weights, activations, staging, readback).

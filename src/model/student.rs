@@ -250,6 +250,31 @@ impl Student {
             heads: heads::Heads::new(&gpu)?,
             frame: FrameOp::new(&gpu)?,
         };
+        if let Gemm::Portable(l) = &kernels.linear {
+            // every GEMM pipeline the plans will use, compiled now (start-up, pipeline cache)
+            let (cp, pk) = (
+                c.heads.channels,
+                b.num_channels * b.patch_size * b.patch_size,
+            );
+            let up = if b.use_gated_mlp {
+                (Epilogue::Bias, 2 * inter)
+            } else {
+                match act {
+                    glu::Act::Gelu => (Epilogue::Gelu, inter),
+                    glu::Act::Silu => (Epilogue::Silu, inter),
+                }
+            };
+            for (epi, n, k) in [
+                (Epilogue::Bias, d, pk),
+                (Epilogue::Bias, 3 * d, d),
+                (Epilogue::Residual, d, d),
+                (up.0, up.1, d),
+                (Epilogue::Residual, d, inter),
+                (Epilogue::Gelu, cp, d),
+            ] {
+                l.prepare(&gpu, epi, n, k)?;
+            }
+        }
         let compile_s = t.elapsed().as_secs_f64();
         let up = |name: &str| gpu.upload(name, &weights.get(name).data);
         // GEMM weights: f32, or f16 (the format `linear` reads at Precision::F16)
@@ -726,6 +751,9 @@ impl Student {
             );
         }
         self.plans.insert(key, plan?);
+        if let Err(e) = self.gpu.save_pipeline_cache() {
+            eprintln!("travpro: warning: {e:#}");
+        }
         Ok(())
     }
 

@@ -584,6 +584,21 @@ impl Linear {
         Ok(kernel)
     }
 
+    /// Compiles now every pipeline a launch with this epilogue and `n`, `k` may need (each tile
+    /// `Auto` can pick), so that start-up, not the first batch, pays for it and the pipeline
+    /// cache holds it.
+    pub fn prepare(&self, gpu: &Gpu, epi: Epilogue, n: usize, k: usize) -> Result<()> {
+        let tiles: Vec<Tile> = match self.tile {
+            Tile::Auto => Tile::tiled().to_vec(),
+            t => vec![t],
+        };
+        for tile in tiles {
+            let vec4 = tile != Tile::Legacy64 && vec4_path(n, k);
+            self.kernel(gpu, (tile, epi, vec4))?;
+        }
+        Ok(())
+    }
+
     /// Records `y[scatter(r), :] = epi(x[r, :] · wᵀ + bias)` for `r < m`; `w` is [n, k] (f32,
     /// or f16 as written by [`Gpu::upload_f16`] when this is an f16 `Linear`). `gamma` is read
     /// only by [`Epilogue::Residual`] (pass any buffer otherwise). Panics where

@@ -249,8 +249,8 @@ pub fn format(r: &BenchReport) -> String {
             st.pipelines_cold_s,
             match (st.model_cached_s, st.pipelines_cached_s) {
                 (Some(m), Some(p)) => format!(
-                    "; with pipeline cache ({} KiB) {m:.3} s (pipelines {p:.3} s)",
-                    st.cache_bytes / 1024
+                    "; with the pipeline cache ({} bytes) {m:.3} s (pipelines {p:.3} s)",
+                    st.cache_bytes
                 ),
                 _ => "; no pipeline cache on this backend".to_string(),
             }
