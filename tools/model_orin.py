@@ -17,7 +17,9 @@ import argparse
 import json
 
 ORIN = {"fp32": 5.3e12, "fp16_tensor": 42.5e12, "bw": 204.8e9, "launch_s": 5e-6}
-ASSUMED = {"gemm": 0.5, "gemm_tensor": 0.3, "attention": 0.3, "attention_tensor": 0.15, "mem": 0.7}
+# the targets for the GEMMs (50 % of FP32, 30 % of the tensor peak); attention runs on
+# the CUDA cores in f32 in every path (no cooperative-matrix attention yet)
+ASSUMED = {"gemm": 0.5, "gemm_tensor": 0.3, "attention": 0.3, "mem": 0.7}
 GEMM = {"qkv gemm", "out-proj", "mlp", "patch embed", "heads"}
 
 
@@ -58,12 +60,11 @@ def main():
                     ec = ASSUMED["gemm_tensor" if tensor else "gemm"]
                     p = peak
                 elif kind == "attention":
-                    ec = ASSUMED["attention_tensor" if tensor else "attention"]
-                    p = peak
+                    ec, p = ASSUMED["attention"], ORIN["fp32"]
                 else:
                     ec, p = 1.0, ORIN["fp32"]
                 em = ASSUMED["mem"]
-                if (b["batch"], fam) in eff and not tensor:
+                if (b["batch"], fam) in eff and not (tensor and kind == "gemm"):
                     ec, em = max(eff[(b["batch"], fam)][0], 1e-3), max(eff[(b["batch"], fam)][1], 0.05)
                 t = max(flops / (ec * p), byts / (em * ORIN["bw"])) + f["launches"] * ORIN["launch_s"]
                 tot[kind] += t
