@@ -101,7 +101,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             if (row0 + r < p.M && k0 + k < p.K) {
                 v = x[(row0 + r) * p.K + k0 + k];
             }
-            As[r * AS + k] = f16(v);
+            // clamped to f16's range, as the portable f16 GEMM stages activations
+            As[r * AS + k] = f16(clamp(v, -65504.0, 65504.0));
         }
         // B: 64 rows of w × 32 k
         if (w_vec) {

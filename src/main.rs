@@ -142,8 +142,8 @@ enum Command {
         #[arg(long, default_value = "auto")]
         precision: PrecisionChoice,
         /// GEMM kernels: portable, coop (cooperative matrices, f16) or auto (coop where offered
-        /// and the precision is f16)
-        #[arg(long, default_value = "auto")]
+        /// and the precision is f16, else portable)
+        #[arg(long, default_value = "portable")]
         gemm: GemmPath,
         /// portable GEMM tile: auto, legacy64, 64x64, 128x64 or 128x128
         #[arg(long, default_value = "auto", value_parser = parse_tile)]
@@ -468,6 +468,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             json,
         } => {
             let weights = bench_weights(&model)?;
+            if gemm != GemmPath::Portable {
+                gpu::request_coop_matrix(true);
+            }
             let build = |gpu: std::sync::Arc<Gpu>| {
                 let options = StudentOptions {
                     precision: precision.resolve(&gpu),

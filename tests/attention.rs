@@ -204,7 +204,7 @@ fn split_key_ranges_are_merged_exactly() {
     let att = attention::Attention::new(&g, 64).unwrap();
     let one = att.splits_for(&shape(1, 5, 32, 32, 12, 64));
     let eight = att.splits_for(&shape(8, 5, 32, 32, 12, 64));
-    assert!(one > 1 && one <= attention::MAX_SPLITS, "{one}");
+    assert!(one > 1 && one <= attention::max_splits(), "{one}");
     assert_eq!(eight, 1);
     assert_eq!(
         att.splits_for(&shape(1, 1, 2, 2, 1, 64)),

@@ -493,6 +493,39 @@ fn fail_fast_stops_at_the_first_failure() {
 }
 
 #[test]
+fn fail_fast_writes_nothing_after_a_failed_write() {
+    // the failure is found when batch 0's outputs are written: batch 1 must not be written
+    // (score would otherwise already have it on the GPU, one batch ahead)
+    let tmp = tempfile::tempdir().unwrap();
+    let input = tmp.path().join("in");
+    std::fs::create_dir_all(&input).unwrap();
+    for i in 0..4 {
+        good_image(&input, &format!("b{i}.png"));
+    }
+    let out = tmp.path().join("out");
+    std::fs::create_dir_all(out.join("b0.preference.npy")).unwrap();
+    let o = travpro(&[
+        "score",
+        "-q",
+        "--fail-fast",
+        "--batch",
+        "1",
+        "-o",
+        out.to_str().unwrap(),
+        input.to_str().unwrap(),
+    ]);
+    no_panic(&o);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    for i in 1..4 {
+        assert!(
+            !out.join(format!("b{i}.preference.npy")).exists(),
+            "b{i} was written after the failure: {}",
+            text(&o)
+        );
+    }
+}
+
+#[test]
 fn output_problems() {
     let tmp = tempfile::tempdir().unwrap();
     let input = tmp.path().join("in");

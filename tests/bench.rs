@@ -181,6 +181,10 @@ fn bench_reports_latency_families_and_startup() {
         st["model_cached_s"].as_f64().is_some(),
         "lavapipe has PIPELINE_CACHE: {st}"
     );
+    assert!(
+        st["cache_bytes"].as_u64().unwrap() > 0,
+        "the cached start read the cold start's file: {st}"
+    );
     assert!(v["weight_bytes"].as_u64().unwrap() > 0);
 }
 
@@ -223,9 +227,19 @@ fn pipeline_cache_written_reused_and_survives_garbage() {
     assert_eq!(files.len(), 1, "one cache file per adapter");
     let file = files[0].path();
     assert!(std::fs::metadata(&file).unwrap().len() > 0);
-    // a corrupt cache is ignored (wgpu validates its header), and the run still works
-    std::fs::write(&file, b"garbage, not a pipeline cache").unwrap();
-    bench_json(&args, &[("TRAVPRO_PIPELINE_CACHE", &dir)]);
+    // a corrupt cache is ignored (wgpu validates its header), the run still works, and the
+    // file is replaced by a good one (also when the garbage is larger than a real cache)
+    let good = std::fs::read(&file).unwrap();
+    for garbage in [
+        b"garbage, not a pipeline cache".to_vec(),
+        vec![0xA5; 2 << 20],
+    ] {
+        std::fs::write(&file, &garbage).unwrap();
+        bench_json(&args, &[("TRAVPRO_PIPELINE_CACHE", &dir)]);
+        let now = std::fs::read(&file).unwrap();
+        assert_ne!(now, garbage, "a rejected cache file was kept");
+        assert_eq!(now.len(), good.len());
+    }
     // off: nothing is written, not even under XDG_CACHE_HOME
     let xdg = tmpdir("pcache-xdg");
     let mut c = Command::new(env!("CARGO_BIN_EXE_travpro"));

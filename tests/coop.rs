@@ -191,11 +191,11 @@ fn coop_emulated_matches_cpu_ragged_all_epilogues() {
 #[test]
 #[ignore = "needs an adapter with cooperative matrix (not lavapipe); run: cargo test --release --test coop -- --ignored"]
 fn coop_matches_cpu_ragged_all_epilogues() {
-    let g = common::gpu();
+    travpro::gpu::request_coop_matrix(true);
+    let g = Gpu::new().unwrap();
     assert!(
         g.coop_matrix(),
-        "{} was not opened with cooperative matrices (16×16×16 f16→f32); \
-         is TRAVPRO_COOP_MATRIX=0 set?",
+        "{} offers no cooperative matrices (16×16×16 f16→f32), or TRAVPRO_COOP_MATRIX=0 is set",
         g.describe()
     );
     let op = CoopLinear::new(&g).unwrap();

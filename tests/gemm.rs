@@ -352,6 +352,35 @@ fn undersized_buffers_are_refused() {
         .expect("a gamma shorter than n must be refused for Residual")
         .to_string();
     assert!(e.contains("buffer gamma"), "{e}");
+    // on the vec4 path (n, k % 4 == 0) even an unread gamma is bound as a vec4 array
+    let e = lin
+        .try_record(
+            &g,
+            Epilogue::Bias,
+            &x,
+            &w,
+            &b,
+            &tiny,
+            &y,
+            (m, n, k),
+            Scatter::contiguous(m),
+        )
+        .err()
+        .expect("a 4-byte gamma cannot bind as vec4")
+        .to_string();
+    assert!(e.contains("buffer gamma"), "{e}");
+    // a scatter of 0 rows per group is an error, not a division by zero
+    let zero = Scatter {
+        rows_per_group: 0,
+        group_stride: 1,
+        group_offset: 0,
+    };
+    let e = lin
+        .try_record(&g, Epilogue::Bias, &x, &w, &b, &b, &y, (m, n, k), zero)
+        .err()
+        .expect("0 rows per group")
+        .to_string();
+    assert!(e.contains("0 rows per group"), "{e}");
 }
 
 #[test]

@@ -21,8 +21,9 @@ pub struct Gpu {
     cache: Option<wgpu::PipelineCache>,
     cache_file: Option<PathBuf>,
     cache_loaded: usize,
-    /// bytes of pipeline cache on disk (loaded or last saved)
-    cache_saved: std::sync::atomic::AtomicUsize,
+    /// hash of the pipeline cache on disk as this process knows it (loaded, if the driver took
+    /// it, or last saved); saves are serialised by the lock
+    cache_saved: std::sync::Mutex<u64>,
     /// bytes of every buffer created through these helpers (buffers live as long as the model
     /// and its batch plans, so this is the peak)
     bytes: AtomicU64,
@@ -94,8 +95,22 @@ fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
 
 /// Whether to open the device with cooperative matrices: the adapter offers them with a
 /// 16×16×16 f16 × f16 → f32 configuration, and `TRAVPRO_COOP_MATRIX` is not `0`.
+static COOP_REQUESTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Devices opened after this call ask for cooperative matrices where the adapter offers them
+/// (wgpu's `EXPERIMENTAL_COOPERATIVE_MATRIX`: experimental, so off unless asked for; also
+/// `TRAVPRO_COOP_MATRIX=1`; `=0` keeps it off whatever is asked).
+pub fn request_coop_matrix(on: bool) {
+    COOP_REQUESTED.store(on, Ordering::Relaxed);
+}
+
 fn coop_matrix_wanted(adapter: &wgpu::Adapter) -> bool {
-    if std::env::var("TRAVPRO_COOP_MATRIX").as_deref() == Ok("0") {
+    let asked = match std::env::var("TRAVPRO_COOP_MATRIX").as_deref() {
+        Ok("0") => false,
+        Ok("1") => true,
+        _ => COOP_REQUESTED.load(Ordering::Relaxed),
+    };
+    if !asked {
         return false;
     }
     let feature = wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
@@ -183,6 +198,14 @@ impl Gpu {
                 })
             }
         });
+        // a file the driver rejected (stale, corrupt) reads back as another (empty) cache: then
+        // the disk copy is not what we hold, and the next save replaces it
+        let on_disk = match (&cache, &data) {
+            (Some(c), Some(d)) if c.get_data().as_deref() == Some(&d[..]) => {
+                crate::seed::fnv1a64_bytes(d)
+            }
+            _ => 0,
+        };
         Ok(Arc::new(Gpu {
             adapter,
             device,
@@ -193,7 +216,7 @@ impl Gpu {
             cache,
             cache_file,
             cache_loaded: data.as_ref().map_or(0, |d| d.len()),
-            cache_saved: data.as_ref().map_or(0, |d| d.len()).into(),
+            cache_saved: std::sync::Mutex::new(on_disk),
             bytes: AtomicU64::new(0),
         }))
     }
@@ -217,7 +240,7 @@ impl Gpu {
             cache: None,
             cache_file: None,
             cache_loaded: 0,
-            cache_saved: 0.into(),
+            cache_saved: std::sync::Mutex::new(0),
             bytes: AtomicU64::new(0),
         })
     }
@@ -232,28 +255,31 @@ impl Gpu {
         self.cache_loaded
     }
 
-    /// Writes the pipeline cache to disk (atomically) when it holds more than was loaded or last
-    /// saved.
+    /// Writes the pipeline cache to disk (atomically: a temporary file renamed) when it differs
+    /// from what is there. Saves from several threads are serialised.
     /// Failing to write is not an error for the caller's work: it returns the reason.
     pub fn save_pipeline_cache(&self) -> Result<()> {
         let (Some(cache), Some(file)) = (&self.cache, &self.cache_file) else {
             return Ok(());
         };
+        // one save at a time in the process (every Gpu writes the same temporary name)
+        static SAVING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _one = SAVING.lock().unwrap_or_else(|e| e.into_inner());
+        let mut saved = self.cache_saved.lock().unwrap_or_else(|e| e.into_inner());
         let Some(data) = cache.get_data() else {
             return Ok(());
         };
-        if data.len() <= self.cache_saved.load(Ordering::Relaxed) {
+        let hash = crate::seed::fnv1a64_bytes(&data);
+        if hash == *saved {
             return Ok(());
         }
         if let Some(dir) = file.parent() {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("creating the pipeline cache folder {}", dir.display()))?;
         }
-        let tmp = file.with_extension(format!("tmp{}", std::process::id()));
-        std::fs::write(&tmp, &data)
-            .and_then(|_| std::fs::rename(&tmp, file))
+        crate::util::write_atomic(file, &data)
             .with_context(|| format!("writing the pipeline cache {}", file.display()))?;
-        self.cache_saved.store(data.len(), Ordering::Relaxed);
+        *saved = hash;
         Ok(())
     }
 

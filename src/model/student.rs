@@ -232,11 +232,21 @@ impl Student {
         let bytes_before = gpu.buffer_bytes();
         let t = std::time::Instant::now();
         let kernels = Kernels {
-            linear: if coop {
-                precision.check(&gpu)?;
-                Gemm::Coop(coop::CoopLinear::new(&gpu)?)
-            } else {
-                Gemm::Portable(linear::Linear::with_config(&gpu, precision, options.tile)?)
+            linear: match coop {
+                true => {
+                    precision.check(&gpu)?;
+                    match coop::CoopLinear::new(&gpu) {
+                        Ok(c) => Gemm::Coop(c),
+                        // Auto: whatever keeps the coop kernel from building falls back
+                        Err(_) if options.gemm == GemmPath::Auto => Gemm::Portable(
+                            linear::Linear::with_config(&gpu, precision, options.tile)?,
+                        ),
+                        Err(e) => return Err(e),
+                    }
+                }
+                false => {
+                    Gemm::Portable(linear::Linear::with_config(&gpu, precision, options.tile)?)
+                }
             },
             layernorm: layernorm::LayerNorm::new(&gpu)?,
             embed: embed::Embed::new(&gpu)?,

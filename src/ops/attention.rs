@@ -26,10 +26,16 @@ pub struct Params {
 
 /// Split the key range until a launch has about this many workgroups (4 per SM of a 132-SM
 /// GPU), so that batch 1 fills the device; never below [`MIN_TILES_PER_SPLIT`] key tiles a split.
-pub const TARGET_WORKGROUPS: usize = 528;
-pub const MIN_TILES_PER_SPLIT: usize = 4;
+/// (Private, like every constant of the crate: cbindgen would put a public one in the C header.)
+const TARGET_WORKGROUPS: usize = 528;
+const MIN_TILES_PER_SPLIT: usize = 4;
 /// At most this many splits.
-pub const MAX_SPLITS: usize = 8;
+const MAX_SPLITS: usize = 8;
+
+/// The most key ranges [`Attention::splits_for`] picks.
+pub fn max_splits() -> usize {
+    MAX_SPLITS
+}
 
 /// Keeps the `//#vec4` or the `//#scalar` section of the kernel (up to `//#end`).
 fn select_section(src: &str, vec4: bool) -> String {
@@ -110,7 +116,8 @@ impl Attention {
 
     /// `qkv` [B·N, 3·D] → `out` [B·N, D], RoPE applied on the fly to the q and k of the
     /// `s.hp`×`s.wp` patch tokens behind the `s.prefix` CLS/register tokens; `cos`, `sin` are the
-    /// [hp·wp, head_dim] tables of [`rope::tables`] (any buffer when there are no patch tokens).
+    /// [hp·wp, head_dim] tables of [`rope::tables`] (when there are no patch tokens, any buffers
+    /// of at least 16 bytes).
     /// Panics when the shape does not add up or a buffer is too small (the kernel has no bounds
     /// checks).
     /// Keys per workgroup-memory tile.
@@ -185,8 +192,8 @@ impl Attention {
         );
         assert!(out.size() >= rows * d as u64 * f, "attention: out buffer");
         assert!(
-            cos.size() >= table && sin.size() >= table,
-            "attention: rope tables"
+            cos.size() >= table.max(16) && sin.size() >= table.max(16),
+            "attention: rope tables (at least 16 bytes: bound as vec4 arrays)"
         );
         let part = if splits > 1 {
             let p = scratch.expect("attention: split key ranges need a partials buffer");

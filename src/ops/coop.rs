@@ -191,7 +191,7 @@ impl CoopLinear {
             assert!(gamma.size() >= n as u64 * f, "coop linear: gamma buffer");
         }
         if m > 0 {
-            let last = scatter.row(m - 1).max(scatter.row(0));
+            let last = scatter.max_row(m);
             assert!(
                 y.size() >= ((last + 1) * n) as u64 * f,
                 "coop linear: y buffer"

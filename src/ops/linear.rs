@@ -601,7 +601,7 @@ impl Linear {
 
     /// Records `y[scatter(r), :] = epi(x[r, :] · wᵀ + bias)` for `r < m`; `w` is [n, k] (f32,
     /// or f16 as written by [`Gpu::upload_f16`] when this is an f16 `Linear`). `gamma` is read
-    /// only by [`Epilogue::Residual`] (pass any buffer otherwise). Panics where
+    /// only by [`Epilogue::Residual`] (otherwise any buffer of at least 16 bytes). Panics where
     /// [`Linear::try_record`] errors.
     #[allow(clippy::too_many_arguments)]
     pub fn record(
@@ -639,6 +639,23 @@ impl Linear {
             Precision::F32 => 4,
             Precision::F16 => 2,
         };
+        if scatter.rows_per_group == 0 {
+            bail!("GEMM {m}×{n}×{k}: a scatter with 0 rows per group");
+        }
+        let fits = |v: usize| u32::try_from(v).is_ok();
+        if ![
+            m,
+            n,
+            k,
+            scatter.rows_per_group,
+            scatter.group_stride,
+            scatter.group_offset,
+        ]
+        .into_iter()
+        .all(fits)
+        {
+            bail!("GEMM {m}×{n}×{k}: sizes or scatter beyond 32 bits");
+        }
         let rows = if m == 0 { 0 } else { scatter.max_row(m) + 1 };
         let mut need = vec![
             ("x", x, m * k * 4),
@@ -648,6 +665,11 @@ impl Linear {
         ];
         if epi == Epilogue::Residual {
             need.push(("gamma", gamma, n * 4));
+        }
+        let vec4 = self.tile.resolve(m, n) != Tile::Legacy64 && vec4_path(n, k);
+        if vec4 {
+            // bound as vec4 arrays: even an unread gamma must hold one vec4
+            need.push(("gamma", gamma, 16));
         }
         for (what, buf, bytes) in need {
             if buf.size() < bytes as u64 {

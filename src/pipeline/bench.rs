@@ -154,7 +154,10 @@ pub fn run(student: &mut Student, opts: &BenchOptions) -> Result<Vec<BatchReport
             lat.push(t.elapsed().as_secs_f64());
         }
         lat.sort_by(f64::total_cmp);
-        // two slots: batch i + 1 is submitted before batch i is read back
+        // two slots: batch i + 1 is submitted before batch i is read back (slot 1 is built and
+        // run once first, untimed)
+        let p = student.submit_frames(1, &frames, false)?;
+        student.finish(p)?;
         let n = opts.iters.max(2);
         let t = Instant::now();
         let mut inflight = Some(student.submit_frames(0, &frames, false)?);

@@ -148,6 +148,7 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
         // and written, so the GPU never waits for the writers
         let mut inflight: Option<(Decoded, Result<Pending>)> = None;
         let mut slot = 0;
+        let mut pipelined = !opts.fail_fast;
         for d in rx {
             if opts.fail_fast && !summary.failed.is_empty() {
                 break; // dropping the receiver stops the decoder
@@ -171,8 +172,9 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                 .map(|o| preprocess::shrink_for_gpu(o, limit, w, h))
                 .collect();
             let frames = preprocess::frames_or_shrunk(&d.originals, &shrunk);
-            if student.frames_per_submit(&frames) < frames.len() {
-                // does not fit one submit: drain, then score it in pieces, synchronously
+            if !pipelined || student.frames_per_submit(&frames) < frames.len() {
+                // fail-fast (nothing may be written after a failure), or too big for one
+                // submit: drain, then score it synchronously (in pieces)
                 if let Some((prev, p)) = inflight.take() {
                     let maps = p.and_then(|p| student.finish(p));
                     deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
@@ -182,6 +184,18 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                 continue;
             }
             let submitted = student.submit_frames(slot, &frames, want_features);
+            if submitted.is_err() && slot == 1 {
+                // the second slot's plan doubles the activation memory: if it does not fit,
+                // drain and go on with one slot, synchronously
+                if let Some((prev, p)) = inflight.take() {
+                    let maps = p.and_then(|p| student.finish(p));
+                    deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
+                }
+                pipelined = false;
+                let maps = student.run_frames(&frames, want_features);
+                deliver(&d, maps, &mut summary, &report, &pb, opts, channels);
+                continue;
+            }
             slot = 1 - slot;
             drop(frames);
             if let Some((prev, p)) = inflight.replace((d, submitted)) {
