@@ -506,6 +506,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 startup,
                 weight_bytes: student.weight_bytes(),
                 runs,
+                note: bench::cpu_adapter_note(&gpu),
             };
             if json {
                 println!(

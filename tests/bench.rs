@@ -203,6 +203,9 @@ fn bench_text_report_and_bad_model() {
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("GFLOP/s") && t.contains("latency p50"), "{t}");
+    if gpu().info.device_type == wgpu::DeviceType::Cpu {
+        assert!(t.contains("not GPU numbers"), "{t}");
+    }
     let o = travpro(&["bench", "--model", "no-such-model", "--no-startup"]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(text(&o).contains("vitb16-512"), "{}", text(&o));

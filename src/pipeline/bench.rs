@@ -84,6 +84,16 @@ pub struct BenchReport {
     pub startup: Option<Startup>,
     pub weight_bytes: u64,
     pub runs: Vec<BatchReport>,
+    /// set when the adapter is a CPU driver (lavapipe, SwiftShader): not GPU numbers
+    pub note: Option<String>,
+}
+
+/// The warning a CPU adapter's report carries.
+pub fn cpu_adapter_note(gpu: &Gpu) -> Option<String> {
+    (gpu.info.device_type == wgpu::DeviceType::Cpu).then(|| {
+        "this adapter is a CPU Vulkan driver (a correctness device): these are not GPU numbers"
+            .to_string()
+    })
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -243,6 +253,9 @@ pub fn format(r: &BenchReport) -> String {
         r.model, r.precision, r.gemm
     );
     let _ = writeln!(s, "weights:   {:.1} MiB on the GPU", mib(r.weight_bytes));
+    if let Some(n) = &r.note {
+        let _ = writeln!(s, "note:      {n}");
+    }
     if let Some(st) = &r.startup {
         let _ = writeln!(
             s,
