@@ -132,4 +132,42 @@ fn c_program_matches_the_rust_api() {
         "π with a site"
     );
     assert_eq!(&got[3 * cells..], &with_site.preference[..], "d′");
+
+    // TRAVPRO_PRECISION: f16 gives the f16 Engine's maps; a bad value is an argument error
+    let run = |precision: &str| {
+        Command::new(&exe)
+            .env("LD_LIBRARY_PATH", &lib)
+            .env("TRAVPRO_PRECISION", precision)
+            .arg(&model)
+            .arg(&raw)
+            .arg(img.width().to_string())
+            .arg(img.height().to_string())
+            .arg(&site)
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let o = run("f16");
+    assert!(o.status.success(), "the C test at f16: {}", text(&o));
+    let bytes = std::fs::read(&out).unwrap();
+    let got16: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    let opts = EngineOptions {
+        precision: travpro::model::PrecisionChoice::Fixed(travpro::model::Precision::F16),
+        ..Default::default()
+    };
+    let mut e16 = Engine::with_gpu(gpu(), &w, opts).unwrap();
+    let plain16 = e16.infer(&frame).unwrap();
+    assert_eq!(&got16[..cells], &plain16.nonground[..], "π at f16");
+    assert_eq!(
+        &got16[cells..2 * cells],
+        &plain16.preference[..],
+        "d at f16"
+    );
+    assert_ne!(got16, got, "f16 is not the f32 path");
+    let o = run("f8");
+    assert!(!o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("TRAVPRO_PRECISION"), "{}", text(&o));
 }
