@@ -9,21 +9,29 @@ use travpro::gpu::Gpu;
 use travpro::ops::{self, attention, coop, linear, rope, teacher};
 use travpro::seed::Rng;
 
-/// Seconds per launch: the fastest of `iters` timestamp-query measurements where the adapter
-/// has timestamps (GPU time only), else wall-clock per submit + wait.
-fn time(gpu: &Gpu, d: &ops::Dispatch, iters: usize) -> f64 {
+/// Seconds for `ds` (launched in order): the fastest of `iters` timestamp-query measurements
+/// (GPU time only, summed over the launches) where the adapter has timestamps, else wall-clock
+/// per submit + wait.
+fn time_all(gpu: &Gpu, ds: &[&ops::Dispatch], iters: usize) -> f64 {
     if gpu
         .device
         .features()
         .contains(wgpu::Features::TIMESTAMP_QUERY)
     {
-        ops::profile(gpu, &[d]).unwrap();
+        ops::profile(gpu, ds).unwrap();
         return (0..iters.max(1))
-            .map(|_| ops::profile(gpu, &[d]).unwrap()[0])
+            .map(|_| ops::profile(gpu, ds).unwrap().iter().sum::<f64>())
             .fold(f64::INFINITY, f64::min);
     }
     let once = || {
-        ops::run(gpu, std::slice::from_ref(d));
+        let mut enc = gpu.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            for d in ds {
+                d.encode(&mut pass);
+            }
+        }
+        gpu.queue.submit([enc.finish()]);
         gpu.device
             .poll(wgpu::PollType::wait_indefinitely())
             .unwrap();
@@ -34,6 +42,10 @@ fn time(gpu: &Gpu, d: &ops::Dispatch, iters: usize) -> f64 {
         once();
     }
     t.elapsed().as_secs_f64() / iters as f64
+}
+
+fn time(gpu: &Gpu, d: &ops::Dispatch, iters: usize) -> f64 {
+    time_all(gpu, &[d], iters)
 }
 
 fn main() {
@@ -126,14 +138,24 @@ fn main() {
             gpu.upload("cos", &cos).unwrap(),
             gpu.upload("sin", &sin).unwrap(),
         );
-        let d = att.record(&gpu, &rs, &qkv, &cos, &sin, &out);
-        let s = time(&gpu, &d, iters);
+        // the key range in 1 (no merge) to 8 ranges (partials + merge): the data to set
+        // `attention::splits_for`'s target from; "(auto)" marks the student's choice
+        let auto = att.splits_for(&rs);
         let flops = 4.0 * (batch * 12 * 1029 * 1029 * 64) as f64;
-        println!(
-            "attention 12 heads x 1029 x 64 batch {batch}:  {:8.3} ms  {:8.1} GFLOP/s",
-            s * 1e3,
-            flops / s / 1e9
-        );
+        for splits in [1usize, 2, 3, 4, 6, 8] {
+            let part = gpu
+                .storage("partials", att.scratch_bytes(&rs, splits).max(4))
+                .unwrap();
+            let ds = att.record_split(&gpu, &rs, &qkv, &cos, &sin, &out, Some(&part), splits);
+            let refs: Vec<&ops::Dispatch> = ds.iter().collect();
+            let s = time_all(&gpu, &refs, iters);
+            println!(
+                "attention 12 heads x 1029 x 64 batch {batch}, {splits} key ranges{}:  {:8.3} ms  {:8.1} GFLOP/s",
+                if splits == auto { " (auto)" } else { "" },
+                s * 1e3,
+                flops / s / 1e9
+            );
+        }
     }
     // the teacher readout at K = 256, C = 2560 on one 8192-token chunk (the default)
     let op = teacher::Teacher::new(&gpu).unwrap();
