@@ -20,10 +20,10 @@ if [ "${1:-}" = prepare ]; then
   grep -qs '^/.gl/$' .git/info/exclude 2>/dev/null || echo /.gl/ >>.git/info/exclude
   cargo build --release --locked
   cargo bench --locked --no-run --bench kernels 2>&1 | tail -1
-  cargo test --release --locked --no-run --test coop --test gemm --test attention --test f16 2>/dev/null | tail -1 || true
+  cargo test --release --locked --no-run --test coop --test coop_attention --test gemm --test attention --test f16 2>/dev/null | tail -1 || true
   mkdir -p .bench
   strip -o .bench/travpro target/release/travpro
-  for t in kernels coop gemm attention f16; do
+  for t in kernels coop coop_attention gemm attention f16; do
     f=$(ls -t target/release/deps/$t-* 2>/dev/null | grep -v '\.d$' | head -1 || true)
     [ -n "$f" ] && strip -o .bench/$t "$f"
   done
@@ -74,7 +74,7 @@ coop=0
 grep -q EXPERIMENTAL_COOPERATIVE_MATRIX "$OUT/info.txt" && coop=1
 
 log "correctness of the GPU-only paths (cooperative matrix is never offered by lavapipe)"
-for t in coop gemm attention f16; do
+for t in coop coop_attention gemm attention f16; do
   [ -x .bench/$t ] || continue
   timeout 120 .bench/$t --include-ignored 2>&1 | grep -E "^test |test result|panicked|rel|agree" | tee -a "$OUT/tests.txt"
 done

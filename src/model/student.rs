@@ -11,7 +11,8 @@ use crate::gpu::Gpu;
 use crate::ops::frame::{self, Frame, FrameOp};
 use crate::ops::linear::{Epilogue, Precision, Scatter, Tile};
 use crate::ops::{
-    attention, coop, embed, glu, heads, layernorm, linear, pool, rope, Cost, Dispatch, Family,
+    attention, coop, coop_attention, embed, glu, heads, layernorm, linear, pool, rope, Cost,
+    Dispatch, Family,
 };
 use anyhow::{anyhow, bail, Result};
 use std::collections::HashMap;
@@ -91,11 +92,66 @@ impl Gemm {
     }
 }
 
+/// The attention kernel: portable, or on cooperative matrices where the GEMM is (opt-in).
+enum AttentionKernel {
+    Portable(attention::Attention),
+    Coop(coop_attention::CoopAttention),
+}
+
+impl AttentionKernel {
+    /// The cooperative-matrix kernel when the GEMM runs on cooperative matrices, the head dim is
+    /// a multiple of 16 and it builds; the portable kernel otherwise.
+    fn new(gpu: &Gpu, head_dim: usize, coop_gemm: bool) -> Result<AttentionKernel> {
+        if coop_gemm && head_dim.is_multiple_of(16) {
+            if let Ok(c) = coop_attention::CoopAttention::new(gpu, head_dim) {
+                return Ok(AttentionKernel::Coop(c));
+            }
+        }
+        Ok(AttentionKernel::Portable(attention::Attention::new(
+            gpu, head_dim,
+        )?))
+    }
+
+    fn splits_for(&self, s: &rope::Shape) -> usize {
+        match self {
+            AttentionKernel::Portable(a) => a.splits_for(s),
+            AttentionKernel::Coop(a) => a.splits_for(s),
+        }
+    }
+
+    fn scratch_bytes(&self, s: &rope::Shape, splits: usize) -> u64 {
+        match self {
+            AttentionKernel::Portable(a) => a.scratch_bytes(s, splits),
+            AttentionKernel::Coop(a) => a.scratch_bytes(s, splits),
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn record_split(
+        &self,
+        gpu: &Gpu,
+        s: &rope::Shape,
+        qkv: &wgpu::Buffer,
+        cos: &wgpu::Buffer,
+        sin: &wgpu::Buffer,
+        out: &wgpu::Buffer,
+        scratch: Option<&wgpu::Buffer>,
+        splits: usize,
+    ) -> Vec<Dispatch> {
+        match self {
+            AttentionKernel::Portable(a) => {
+                a.record_split(gpu, s, qkv, cos, sin, out, scratch, splits)
+            }
+            AttentionKernel::Coop(a) => a.record_split(gpu, s, qkv, cos, sin, out, scratch, splits),
+        }
+    }
+}
+
 struct Kernels {
     linear: Gemm,
     layernorm: layernorm::LayerNorm,
     embed: embed::Embed,
-    attention: attention::Attention,
+    attention: AttentionKernel,
     glu: Option<glu::Glu>,
     pool: pool::Pool,
     heads: heads::Heads,
@@ -231,26 +287,27 @@ impl Student {
         let act = b.activation()?;
         let bytes_before = gpu.buffer_bytes();
         let t = std::time::Instant::now();
-        let kernels = Kernels {
-            linear: match coop {
-                true => {
-                    precision.check(&gpu)?;
-                    match coop::CoopLinear::new(&gpu) {
-                        Ok(c) => Gemm::Coop(c),
-                        // Auto: whatever keeps the coop kernel from building falls back
-                        Err(_) if options.gemm == GemmPath::Auto => Gemm::Portable(
-                            linear::Linear::with_config(&gpu, precision, options.tile)?,
-                        ),
-                        Err(e) => return Err(e),
+        let linear = match coop {
+            true => {
+                precision.check(&gpu)?;
+                match coop::CoopLinear::new(&gpu) {
+                    Ok(c) => Gemm::Coop(c),
+                    // Auto: whatever keeps the coop kernel from building falls back
+                    Err(_) if options.gemm == GemmPath::Auto => {
+                        Gemm::Portable(linear::Linear::with_config(&gpu, precision, options.tile)?)
                     }
+                    Err(e) => return Err(e),
                 }
-                false => {
-                    Gemm::Portable(linear::Linear::with_config(&gpu, precision, options.tile)?)
-                }
-            },
+            }
+            false => Gemm::Portable(linear::Linear::with_config(&gpu, precision, options.tile)?),
+        };
+        // the cooperative-matrix attention only where the GEMM resolved to cooperative matrices
+        let coop_gemm = matches!(linear, Gemm::Coop(_));
+        let kernels = Kernels {
+            linear,
             layernorm: layernorm::LayerNorm::new(&gpu)?,
             embed: embed::Embed::new(&gpu)?,
-            attention: attention::Attention::new(&gpu, hd)?,
+            attention: AttentionKernel::new(&gpu, hd, coop_gemm)?,
             glu: if b.use_gated_mlp {
                 Some(glu::Glu::new(&gpu, act)?)
             } else {

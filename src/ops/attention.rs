@@ -223,10 +223,19 @@ impl Attention {
         let bufs = [qkv, cos, sin, out, part];
         let mut v = vec![self.kernel.dispatch(gpu, &params, &bufs, grid)];
         if splits > 1 {
-            let g = super::grid_1d(s.batch * s.heads * s.tokens, 64);
-            v.push(self.merge.dispatch(gpu, &params, &bufs, g));
+            v.push(self.record_merge(gpu, &params, &bufs));
         }
         v
+    }
+
+    /// The merge launch alone: combines the partials (`bufs[4]`, [B, heads, N, splits, HD + 2]
+    /// as `params` describes them) into `bufs[3]`; `bufs` in the kernel's binding order (qkv,
+    /// cos, sin, out, partials). For other kernels that write the same partials
+    /// (`ops::coop_attention`).
+    pub fn record_merge(&self, gpu: &Gpu, params: &Params, bufs: &[&wgpu::Buffer; 5]) -> Dispatch {
+        let tokens = (params.b * params.heads * params.n) as usize;
+        self.merge
+            .dispatch(gpu, params, bufs, super::grid_1d(tokens, 64))
     }
 }
 

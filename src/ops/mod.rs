@@ -8,6 +8,7 @@
 
 pub mod attention;
 pub mod coop;
+pub mod coop_attention;
 pub mod embed;
 pub mod frame;
 pub mod glu;
