@@ -275,9 +275,22 @@ fn coop_attention_matches_cpu() {
         |hd: usize| CoopAttention::new(&g, hd).unwrap_or_else(|e| panic!("coop hd {hd}: {e:#}"));
     let e = check_all(&g, &make, false);
     eprintln!("coop attention: worst abs error {e:.2e}");
+    let mut rng = Rng::new(33);
+    // head dim 80 (35 KiB of workgroup memory: more than lavapipe's 32 KiB, so never emulated)
+    let op = CoopAttention::new(&g, 80).unwrap();
+    for (s, splits) in [
+        (shape(2, 5, 6, 10, 2, 80), 1),
+        (shape(1, 1, 12, 11, 2, 80), 3),
+    ] {
+        let (rel, abs) = check(&g, &op, &mut rng, s, splits);
+        eprintln!(
+            "hd 80 n {} splits {splits}: rel {rel:.2e} abs {abs:.2e}",
+            s.tokens
+        );
+        assert!(abs < ABS_TOL, "hd 80 n {} splits {splits}: {abs}", s.tokens);
+    }
     // the ViT-B shape at full width: 12 heads
     let op = CoopAttention::new(&g, 64).unwrap();
-    let mut rng = Rng::new(33);
     for splits in [1, 4] {
         let (rel, abs) = check(&g, &op, &mut rng, shape(1, 5, 32, 32, 12, 64), splits);
         eprintln!("vitb 12 heads splits {splits}: rel {rel:.2e} abs {abs:.2e}");
