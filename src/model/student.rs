@@ -452,11 +452,16 @@ impl Student {
         &self.gpu
     }
 
-    /// Which GEMM kernels run: `portable (tile …)` or `coop`.
+    /// Which GEMM (and attention) kernels run: `portable (tile …)`, or `coop` with
+    /// `+ coop attention` where the attention runs on cooperative matrices too.
     pub fn gemm_path(&self) -> String {
-        match &self.kernels.linear {
+        let gemm = match &self.kernels.linear {
             Gemm::Portable(l) => format!("portable ({:?} tiles)", l.tile()),
             Gemm::Coop(_) => "coop".into(),
+        };
+        match self.kernels.attention {
+            AttentionKernel::Coop(_) => format!("{gemm} + coop attention"),
+            AttentionKernel::Portable(_) => gemm,
         }
     }
 
