@@ -103,8 +103,9 @@ impl AttentionKernel {
     /// a multiple of 16 and it builds; the portable kernel otherwise.
     fn new(gpu: &Gpu, head_dim: usize, coop_gemm: bool) -> Result<AttentionKernel> {
         if coop_gemm && head_dim.is_multiple_of(16) {
-            if let Ok(c) = coop_attention::CoopAttention::new(gpu, head_dim) {
-                return Ok(AttentionKernel::Coop(c));
+            match coop_attention::CoopAttention::new(gpu, head_dim) {
+                Ok(c) => return Ok(AttentionKernel::Coop(c)),
+                Err(e) => eprintln!("travpro: portable attention ({e:#})"),
             }
         }
         Ok(AttentionKernel::Portable(attention::Attention::new(

@@ -107,6 +107,13 @@ impl CoopAttention {
         if sg == 0 {
             bail!("cooperative-matrix attention: the adapter reports no subgroup size");
         }
+        if 4 * sg < 64 {
+            // the softmax runs one invocation per query row: 64 rows need 64 invocations
+            bail!(
+                "cooperative-matrix attention: subgroups of at most {sg} give workgroups under \
+                 64 invocations"
+            );
+        }
         CoopAttention::build(gpu, head_dim, 4 * sg, false)
     }
 

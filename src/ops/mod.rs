@@ -77,6 +77,9 @@ impl Kernel {
     ) -> Result<Kernel> {
         let device = &gpu.device;
         let full = with_common(source);
+        // internal errors too: naga writes the backend's shader (SPIR-V) when the pipeline is
+        // created, and a failure there is an internal error, not a validation one
+        let internal = device.push_error_scope(wgpu::ErrorFilter::Internal);
         let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = shader_module(device, name, full, trusted);
         let mut entries = vec![wgpu::BindGroupLayoutEntry {
@@ -123,7 +126,9 @@ impl Kernel {
             },
             cache: gpu.pipeline_cache(),
         });
-        if let Some(err) = pollster::block_on(scope.pop()) {
+        let invalid = pollster::block_on(scope.pop());
+        let failed = pollster::block_on(internal.pop());
+        if let Some(err) = invalid.or(failed) {
             anyhow::bail!("compiling kernel {name}: {err}");
         }
         Ok(Kernel {
