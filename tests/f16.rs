@@ -12,7 +12,7 @@ mod common;
 use common::*;
 use std::path::Path;
 use travpro::gpu::Gpu;
-use travpro::model::{Maps, Precision, Student, StudentWeights};
+use travpro::model::{Maps, Precision, Student, StudentOptions, StudentWeights};
 use travpro::pipeline::preprocess;
 
 const FIXTURES: &[(&str, bool)] = &[
@@ -73,18 +73,13 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0, f32::max)
 }
 
-#[test]
-fn f16_gemms_keep_the_order_of_d_and_pi() {
-    let g = gpu();
-    if !Precision::F16.supported(&g) {
-        println!("{}: no SHADER_F16, nothing to compare", g.describe());
-        return;
-    }
+/// The gate of this file for one way of building the f16 student, on every fixture.
+fn gate(g: &std::sync::Arc<Gpu>, options: StudentOptions) {
     for &(name, lora) in FIXTURES {
         let w = parts(name, lora);
         let x = images(&fixture(name), &w);
         let full = Student::new(g.clone(), &w).unwrap().run(&x, false).unwrap();
-        let mut s = Student::with_precision(g.clone(), &w, Precision::F16).unwrap();
+        let mut s = Student::with_options(g.clone(), &w, options).unwrap();
         assert_eq!(s.precision(), Precision::F16);
         let half = s.run(&x, false).unwrap();
         assert_eq!(half.len(), full.len());
@@ -106,12 +101,51 @@ fn f16_gemms_keep_the_order_of_d_and_pi() {
             .map(|(a, b)| rel_err(&b.preference, &a.preference))
             .fold(0.0, f64::max);
         println!(
-            "{name}: order agreement of d {agree}/{pairs} = {pct:.3} %, max |Δπ| {dpi:.2e}, \
-             max |Δd| {dd:.2e} ({d_err:.2e} of d's std)"
+            "{name} ({}): order agreement of d {agree}/{pairs} = {pct:.3} %, max |Δπ| {dpi:.2e}, \
+             max |Δd| {dd:.2e} ({d_err:.2e} of d's std)",
+            s.gemm_path()
         );
         assert!(pct >= 99.9, "{name}: order agreement {pct:.3} % < 99.9 %");
         assert!(dpi <= 1e-2, "{name}: max |Δπ| {dpi} > 1e-2");
     }
+}
+
+#[test]
+fn f16_gemms_keep_the_order_of_d_and_pi() {
+    let g = gpu();
+    assert!(
+        Precision::F16.supported(&g),
+        "{}: no SHADER_F16, the f16 gate cannot be measured here",
+        g.describe()
+    );
+    gate(
+        &g,
+        StudentOptions {
+            precision: Precision::F16,
+            ..Default::default()
+        },
+    );
+}
+
+/// The same gate through the cooperative-matrix GEMM and attention.
+#[test]
+#[ignore = "needs an adapter with cooperative matrix (not lavapipe); run: cargo test --release --test f16 -- --ignored"]
+fn f16_coop_path_keeps_the_order_of_d_and_pi() {
+    travpro::gpu::request_coop_matrix(true);
+    let g = Gpu::new().unwrap();
+    assert!(
+        g.coop_matrix(),
+        "{} offers no cooperative matrices",
+        g.describe()
+    );
+    gate(
+        &g,
+        StudentOptions {
+            precision: Precision::F16,
+            gemm: travpro::model::GemmPath::Coop,
+            ..Default::default()
+        },
+    );
 }
 
 #[test]
