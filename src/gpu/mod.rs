@@ -288,6 +288,20 @@ impl Gpu {
         self.bytes.load(Ordering::Relaxed)
     }
 
+    /// `bytes` rounded up to whole words (at least one), refused past one storage binding
+    /// (`hint` ends the message), and counted.
+    fn binding_size(&self, label: &str, bytes: u64, hint: &str) -> Result<u64> {
+        let size = bytes.max(4).div_ceil(4) * 4;
+        if size > self.max_binding() {
+            bail!(
+                "buffer {label:?} needs {size} bytes but this adapter binds at most {} bytes{hint}",
+                self.max_binding()
+            );
+        }
+        self.count(size);
+        Ok(size)
+    }
+
     fn count(&self, size: u64) {
         self.bytes.fetch_add(size, Ordering::Relaxed);
     }
@@ -323,15 +337,11 @@ impl Gpu {
 
     /// A storage buffer of `bytes` bytes (rounded up to 4), zero-initialised.
     pub fn storage(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer> {
-        let size = bytes.max(4).div_ceil(4) * 4;
-        if size > self.max_binding() {
-            bail!(
-                "buffer {label:?} needs {size} bytes but this adapter binds at most {} bytes \
-                 (max_storage_buffer_binding_size); use a smaller --batch",
-                self.max_binding()
-            );
-        }
-        self.count(size);
+        let size = self.binding_size(
+            label,
+            bytes,
+            " (max_storage_buffer_binding_size); use a smaller --batch",
+        )?;
         Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,
@@ -344,14 +354,7 @@ impl Gpu {
 
     /// A storage buffer the CPU writes through a mapping (unified memory only), created mapped.
     pub fn mapped_storage(&self, label: &str, bytes: u64) -> Result<wgpu::Buffer> {
-        let size = bytes.max(4).div_ceil(4) * 4;
-        if size > self.max_binding() {
-            bail!(
-                "buffer {label:?} needs {size} bytes but this adapter binds at most {} bytes",
-                self.max_binding()
-            );
-        }
-        self.count(size);
+        let size = self.binding_size(label, bytes, "")?;
         Ok(self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,

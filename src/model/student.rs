@@ -201,6 +201,15 @@ struct Plan {
     busy: bool,
 }
 
+impl Plan {
+    /// Every launch of a batch in order: the frame launches (when frames were staged), then the
+    /// model's.
+    fn launches(&self) -> impl Iterator<Item = &Dispatch> {
+        let staged = self.staging.iter().flat_map(|s| s.dispatches.iter());
+        staged.chain(self.dispatches.iter())
+    }
+}
+
 struct Staging {
     buf: wgpu::Buffer,
     bytes: usize,
@@ -1121,15 +1130,10 @@ impl Student {
     /// The summed counted cost of one batch of `batch` (built plan in slot 0 needed).
     pub fn counted_cost(&self, batch: usize) -> Option<Cost> {
         let plan = self.plans.get(&(batch, 0))?;
-        let staged = plan.staging.iter().flat_map(|s| s.dispatches.iter());
-        Some(
-            staged
-                .chain(plan.dispatches.iter())
-                .fold(Cost::default(), |a, d| Cost {
-                    flops: a.flops + d.cost.flops,
-                    bytes: a.bytes + d.cost.bytes,
-                }),
-        )
+        Some(plan.launches().fold(Cost::default(), |a, d| Cost {
+            flops: a.flops + d.cost.flops,
+            bytes: a.bytes + d.cost.bytes,
+        }))
     }
 
     /// GPU time of every launch of the last batch submitted in slot 0 with `batch` images
@@ -1143,11 +1147,7 @@ impl Student {
         if plan.busy {
             bail!("a batch of {batch} is still in flight; finish it first");
         }
-        let mut all: Vec<&Dispatch> = Vec::new();
-        if let Some(st) = &plan.staging {
-            all.extend(st.dispatches.iter());
-        }
-        all.extend(plan.dispatches.iter());
+        let all: Vec<&Dispatch> = plan.launches().collect();
         let times = crate::ops::profile(&self.gpu, &all)?;
         Ok(all
             .iter()

@@ -37,25 +37,6 @@ pub fn max_splits() -> usize {
     MAX_SPLITS
 }
 
-/// Keeps the `//#vec4` or the `//#scalar` section of the kernel (up to `//#end`).
-fn select_section(src: &str, vec4: bool) -> String {
-    let mut out = String::with_capacity(src.len());
-    let mut keep = true;
-    for line in src.lines() {
-        match line.trim() {
-            "//#vec4" => keep = vec4,
-            "//#scalar" => keep = !vec4,
-            "//#end" => keep = true,
-            _ if keep => {
-                out.push_str(line);
-                out.push('\n');
-            }
-            _ => {}
-        }
-    }
-    out
-}
-
 pub struct Attention {
     kernel: Kernel,
     merge: Kernel,
@@ -85,7 +66,7 @@ impl Attention {
             tk /= 2;
         }
         let vec4 = head_dim.is_multiple_of(8);
-        let src = select_section(SRC, vec4)
+        let src = super::select_section(SRC, "vec4", "scalar", vec4)
             .replace("{{HD}}", &head_dim.to_string())
             .replace("{{TK}}", &tk.to_string());
         let access = [
@@ -128,13 +109,7 @@ impl Attention {
     /// How many key ranges `record_split` uses for shape `s`: enough for about
     /// [`TARGET_WORKGROUPS`] workgroups, each range at least [`MIN_TILES_PER_SPLIT`] tiles.
     pub fn splits_for(&self, s: &rope::Shape) -> usize {
-        let groups = s.tokens.div_ceil(QUERIES_PER_GROUP) * s.heads * s.batch;
-        let tiles = s.tokens.div_ceil(self.tk);
-        let by_len = (tiles / MIN_TILES_PER_SPLIT).max(1);
-        TARGET_WORKGROUPS
-            .div_ceil(groups.max(1))
-            .clamp(1, MAX_SPLITS)
-            .min(by_len)
+        key_ranges(s, self.tk, MIN_TILES_PER_SPLIT)
     }
 
     /// Bytes of the partials buffer for `splits` key ranges (0 for one range).
@@ -173,33 +148,48 @@ impl Attention {
         scratch: Option<&wgpu::Buffer>,
         splits: usize,
     ) -> Vec<Dispatch> {
-        assert_eq!(s.head_dim, self.head_dim, "attention: head_dim");
+        let bufs = [qkv, cos, sin, out];
+        let kernel = (&self.kernel, self.tk, "attention");
+        self.record_with(gpu, kernel, s, bufs, scratch, splits)
+    }
+
+    /// [`Attention::record_split`] for `kernel` = (a kernel with this one's bindings and
+    /// uniform that writes the same partials, its keys per tile, its name for messages): this
+    /// kernel, or another (`ops::coop_attention`) that shares the checks and the merge.
+    pub(crate) fn record_with(
+        &self,
+        gpu: &Gpu,
+        (kernel, tk, what): (&Kernel, usize, &str),
+        s: &rope::Shape,
+        [qkv, cos, sin, out]: [&wgpu::Buffer; 4],
+        scratch: Option<&wgpu::Buffer>,
+        splits: usize,
+    ) -> Vec<Dispatch> {
+        assert_eq!(s.head_dim, self.head_dim, "{what}: head_dim");
         assert_eq!(
             s.tokens,
             s.prefix + s.hp * s.wp,
-            "attention: tokens = prefix + hp·wp"
+            "{what}: tokens = prefix + hp·wp"
         );
-        let tiles = s.tokens.div_ceil(self.tk);
+        let tiles = s.tokens.div_ceil(tk);
         let splits = splits.clamp(1, tiles.max(1));
         let tps = tiles.div_ceil(splits);
         let d = s.heads * s.head_dim;
         let f = 4u64;
         let rows = (s.batch * s.tokens) as u64;
         let table = (s.hp * s.wp * s.head_dim) as u64 * f;
-        assert!(
-            qkv.size() >= rows * 3 * d as u64 * f,
-            "attention: qkv buffer"
-        );
-        assert!(out.size() >= rows * d as u64 * f, "attention: out buffer");
+        assert!(qkv.size() >= rows * 3 * d as u64 * f, "{what}: qkv buffer");
+        assert!(out.size() >= rows * d as u64 * f, "{what}: out buffer");
         assert!(
             cos.size() >= table.max(16) && sin.size() >= table.max(16),
-            "attention: rope tables (at least 16 bytes: bound as vec4 arrays)"
+            "{what}: rope tables (at least 16 bytes: bound as vec4 arrays)"
         );
         let part = if splits > 1 {
-            let p = scratch.expect("attention: split key ranges need a partials buffer");
+            let p = scratch
+                .unwrap_or_else(|| panic!("{what}: split key ranges need a partials buffer"));
             assert!(
                 p.size() >= self.scratch_bytes(s, splits),
-                "attention: partials buffer"
+                "{what}: partials buffer"
             );
             p
         } else {
@@ -221,22 +211,26 @@ impl Attention {
             (s.batch * splits) as u32,
         ];
         let bufs = [qkv, cos, sin, out, part];
-        let mut v = vec![self.kernel.dispatch(gpu, &params, &bufs, grid)];
+        let mut v = vec![kernel.dispatch(gpu, &params, &bufs, grid)];
         if splits > 1 {
-            v.push(self.record_merge(gpu, &params, &bufs));
+            let tokens = s.batch * s.heads * s.tokens;
+            let g = super::grid_1d(tokens, 64);
+            v.push(self.merge.dispatch(gpu, &params, &bufs, g));
         }
         v
     }
+}
 
-    /// The merge launch alone: combines the partials (`bufs[4]`, [B, heads, N, splits, HD + 2]
-    /// as `params` describes them) into `bufs[3]`; `bufs` in the kernel's binding order (qkv,
-    /// cos, sin, out, partials). For other kernels that write the same partials
-    /// (`ops::coop_attention`).
-    pub fn record_merge(&self, gpu: &Gpu, params: &Params, bufs: &[&wgpu::Buffer; 5]) -> Dispatch {
-        let tokens = (params.b * params.heads * params.n) as usize;
-        self.merge
-            .dispatch(gpu, params, bufs, super::grid_1d(tokens, 64))
-    }
+/// Key ranges for `s` with `tk` keys per tile: enough for about [`TARGET_WORKGROUPS`] workgroups
+/// of [`QUERIES_PER_GROUP`] queries, each range at least `min_tiles` tiles, at most
+/// [`MAX_SPLITS`] (shared by both attention kernels).
+pub(crate) fn key_ranges(s: &rope::Shape, tk: usize, min_tiles: usize) -> usize {
+    let groups = s.tokens.div_ceil(QUERIES_PER_GROUP) * s.heads * s.batch;
+    let by_len = (s.tokens.div_ceil(tk) / min_tiles).max(1);
+    TARGET_WORKGROUPS
+        .div_ceil(groups.max(1))
+        .clamp(1, MAX_SPLITS)
+        .min(by_len)
 }
 
 pub fn cpu(qkv: &[f32], batch: usize, tokens: usize, heads: usize, head_dim: usize) -> Vec<f32> {

@@ -10,7 +10,7 @@
 //! the f32 output holding every scattered row. The CPU reference is [`cpu`] (f16-rounded x and w,
 //! f64 accumulation).
 
-use super::linear::{Epilogue, Scatter};
+use super::linear::{self, Epilogue, Scatter};
 use super::{Access, Dispatch, Kernel};
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
@@ -27,52 +27,15 @@ const EPILOGUES: [Epilogue; 4] = [
     Epilogue::Silu,
 ];
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub m: u32,
-    pub n: u32,
-    pub k: u32,
-    pub rows_per_group: u32,
-    pub group_stride: u32,
-    pub group_offset: u32,
-    pub _pad: [u32; 2],
-}
-
-fn epi_code(e: Epilogue) -> u32 {
-    match e {
-        Epilogue::Bias => 0,
-        Epilogue::Gelu => 1,
-        Epilogue::Residual => 2,
-        Epilogue::Silu => 3,
-    }
-}
-
-/// Keeps the `//#coop` or the `//#emul` sections of the kernel (each up to `//#end`).
-fn select_section(src: &str, emulated: bool) -> String {
-    let mut out = String::with_capacity(src.len());
-    let mut keep = true;
-    for line in src.lines() {
-        match line.trim() {
-            "//#coop" => keep = !emulated,
-            "//#emul" => keep = emulated,
-            "//#end" => keep = true,
-            _ if keep => {
-                out.push_str(line);
-                out.push('\n');
-            }
-            _ => {}
-        }
-    }
-    out
-}
+/// The uniform: the portable GEMM's (same M, N, K and scatter).
+pub use super::linear::Params;
 
 /// The kernel source for one epilogue and workgroup size, before the shared math is added
 /// (what [`Kernel::new`] compiles). `emulated`: the matrix steps as scalar loops (see
 /// [`CoopLinear::emulated`]).
 pub fn wgsl(epi: Epilogue, workgroup: u32, emulated: bool) -> String {
-    select_section(SRC, emulated)
-        .replace("{{EPI}}", &epi_code(epi).to_string())
+    super::select_section(SRC, "emul", "coop", emulated)
+        .replace("{{EPI}}", &epi.code().to_string())
         .replace("{{WG}}", &workgroup.to_string())
 }
 
@@ -179,35 +142,13 @@ impl CoopLinear {
             .find(|(e, _)| *e == epi)
             .expect("every epilogue is built")
             .1;
-        let f = 4u64;
-        let w_bytes = ((n * k * 2) as u64).max(1).div_ceil(16) * 16;
-        assert!(x.size() >= (m * k) as u64 * f, "coop linear: x buffer");
-        assert!(
-            w.size() >= w_bytes,
-            "coop linear: w buffer (f16, 16-byte padded)"
-        );
-        assert!(bias.size() >= n as u64 * f, "coop linear: bias buffer");
-        if epi == Epilogue::Residual {
-            assert!(gamma.size() >= n as u64 * f, "coop linear: gamma buffer");
-        }
-        if m > 0 {
-            let last = scatter.max_row(m);
-            assert!(
-                y.size() >= ((last + 1) * n) as u64 * f,
-                "coop linear: y buffer"
-            );
-        }
-        let params = Params {
-            m: m as u32,
-            n: n as u32,
-            k: k as u32,
-            rows_per_group: scatter.rows_per_group as u32,
-            group_stride: scatter.group_stride as u32,
-            group_offset: scatter.group_offset as u32,
-            _pad: [0; 2],
-        };
+        // w is read in 16-byte units: the f16 matrix padded to 16 bytes
+        let w_bytes = (n * k * 2).max(1).div_ceil(16) * 16;
+        let bufs = [x, w, bias, gamma, y];
+        let params = linear::launch_params(epi, &bufs, (m, n, k), scatter, w_bytes, false)
+            .unwrap_or_else(|e| panic!("coop linear: {e:#}"));
         let grid = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1];
-        kernel.dispatch(gpu, &params, &[x, w, bias, gamma, y], grid)
+        kernel.dispatch(gpu, &params, &bufs, grid)
     }
 }
 

@@ -8,18 +8,15 @@
 //! q (RoPE applied, times the scale), k (RoPE applied), v and the softmax weights are rounded to
 //! f16, so |x| must stay below 65504; [`cpu_f16`] is the matching reference.
 
-use super::attention::{Attention, Params};
+use super::attention::Attention;
 use super::{rope, Access, Dispatch, Kernel};
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
 
 const SRC: &str = include_str!("../../shaders/attention_coop.wgsl");
-const QUERIES_PER_GROUP: usize = 64;
-/// keys per tile (one 16×16 matrix)
+/// keys per tile (one 16×16 matrix); 64 queries per workgroup, as the portable kernel
 const TK: usize = 16;
-/// at most this many splits, as the portable kernel
-const MAX_SPLITS: usize = 8;
-const TARGET_WORKGROUPS: usize = 528;
+/// the portable kernel's 4 tiles of 32 keys per range, in tiles of 16
 const MIN_TILES_PER_SPLIT: usize = 8;
 
 /// Workgroup memory the kernel declares for `head_dim`: KVs (32 × (HD + 8) f16), Ss (64 × 20
@@ -28,25 +25,6 @@ const MIN_TILES_PER_SPLIT: usize = 8;
 pub fn workgroup_bytes(head_dim: usize) -> u32 {
     let hd = head_dim as u32;
     32 * (hd + 8) * 2 + 64 * 20 * 4 + 64 * 24 * 2 + 64 * (hd + 4) * 4
-}
-
-/// Keeps the `//#coop` or the `//#emul` sections of the kernel (each up to `//#end`).
-fn select_section(src: &str, emulated: bool) -> String {
-    let mut out = String::with_capacity(src.len());
-    let mut keep = true;
-    for line in src.lines() {
-        match line.trim() {
-            "//#coop" => keep = !emulated,
-            "//#emul" => keep = emulated,
-            "//#end" => keep = true,
-            _ if keep => {
-                out.push_str(line);
-                out.push('\n');
-            }
-            _ => {}
-        }
-    }
-    out
 }
 
 /// The kernel source for one head dim (a multiple of 16) and workgroup size, before the shared
@@ -66,7 +44,7 @@ pub fn wgsl(head_dim: usize, workgroup: u32, emulated: bool) -> String {
             16 * i
         );
     }
-    select_section(SRC, emulated)
+    super::select_section(SRC, "emul", "coop", emulated)
         .replace("{{HD}}", &head_dim.to_string())
         .replace("{{WG}}", &workgroup.to_string())
         .replace("{{QDECL}}", decl.trim_end())
@@ -83,11 +61,9 @@ pub fn full_wgsl(head_dim: usize, workgroup: u32, emulated: bool) -> String {
 /// The cooperative-matrix attention kernel for one head dim, with the portable kernel's merge.
 pub struct CoopAttention {
     kernel: Kernel,
-    /// the portable kernel, for its `merge` entry point
+    /// the portable kernel: its checks, partials and `merge` entry point
     portable: Attention,
-    head_dim: usize,
     workgroup: u32,
-    no_scratch: wgpu::Buffer,
 }
 
 impl CoopAttention {
@@ -165,9 +141,7 @@ impl CoopAttention {
         Ok(CoopAttention {
             kernel,
             portable: Attention::new(gpu, head_dim)?,
-            head_dim,
             workgroup,
-            no_scratch: gpu.storage("attention_coop.no_partials", 16)?,
         })
     }
 
@@ -184,13 +158,7 @@ impl CoopAttention {
     /// How many key ranges `record_split` uses for shape `s`: enough for about 528 workgroups,
     /// each range at least 8 tiles of 16 keys (the portable kernel's 4 tiles of 32, scaled).
     pub fn splits_for(&self, s: &rope::Shape) -> usize {
-        let groups = s.tokens.div_ceil(QUERIES_PER_GROUP) * s.heads * s.batch;
-        let tiles = s.tokens.div_ceil(TK);
-        let by_len = (tiles / MIN_TILES_PER_SPLIT).max(1);
-        TARGET_WORKGROUPS
-            .div_ceil(groups.max(1))
-            .clamp(1, MAX_SPLITS)
-            .min(by_len)
+        super::attention::key_ranges(s, TK, MIN_TILES_PER_SPLIT)
     }
 
     /// Bytes of the partials buffer for `splits` key ranges (0 for one range): the portable
@@ -215,62 +183,10 @@ impl CoopAttention {
         scratch: Option<&wgpu::Buffer>,
         splits: usize,
     ) -> Vec<Dispatch> {
-        assert_eq!(s.head_dim, self.head_dim, "coop attention: head_dim");
-        assert_eq!(
-            s.tokens,
-            s.prefix + s.hp * s.wp,
-            "coop attention: tokens = prefix + hp·wp"
-        );
-        let tiles = s.tokens.div_ceil(TK);
-        let splits = splits.clamp(1, tiles.max(1));
-        let tps = tiles.div_ceil(splits);
-        let d = s.heads * s.head_dim;
-        let f = 4u64;
-        let rows = (s.batch * s.tokens) as u64;
-        let table = (s.hp * s.wp * s.head_dim) as u64 * f;
-        assert!(
-            qkv.size() >= rows * 3 * d as u64 * f,
-            "coop attention: qkv buffer"
-        );
-        assert!(
-            out.size() >= rows * d as u64 * f,
-            "coop attention: out buffer"
-        );
-        assert!(
-            cos.size() >= table.max(16) && sin.size() >= table.max(16),
-            "coop attention: rope tables (at least 16 bytes: bound as vec4 arrays)"
-        );
-        let part = if splits > 1 {
-            let p = scratch.expect("coop attention: split key ranges need a partials buffer");
-            assert!(
-                p.size() >= self.scratch_bytes(s, splits),
-                "coop attention: partials buffer"
-            );
-            p
-        } else {
-            &self.no_scratch
-        };
-        let params = Params {
-            b: s.batch as u32,
-            n: s.tokens as u32,
-            heads: s.heads as u32,
-            d: d as u32,
-            scale: (self.head_dim as f32).powf(-0.5),
-            r1: s.prefix as u32,
-            splits: splits as u32,
-            tps: tps as u32,
-        };
-        let grid = [
-            s.tokens.div_ceil(QUERIES_PER_GROUP) as u32,
-            s.heads as u32,
-            (s.batch * splits) as u32,
-        ];
-        let bufs = [qkv, cos, sin, out, part];
-        let mut v = vec![self.kernel.dispatch(gpu, &params, &bufs, grid)];
-        if splits > 1 {
-            v.push(self.portable.record_merge(gpu, &params, &bufs));
-        }
-        v
+        let kernel = (&self.kernel, TK, "coop attention");
+        let bufs = [qkv, cos, sin, out];
+        self.portable
+            .record_with(gpu, kernel, s, bufs, scratch, splits)
     }
 }
 

@@ -53,7 +53,8 @@ impl Epilogue {
         ]
     }
 
-    fn code(self) -> u32 {
+    /// The kernels' `EPI` value.
+    pub(crate) fn code(self) -> u32 {
         match self {
             Epilogue::Bias => 0,
             Epilogue::Gelu => 1,
@@ -639,62 +640,78 @@ impl Linear {
             Precision::F32 => 4,
             Precision::F16 => 2,
         };
-        if scatter.rows_per_group == 0 {
-            bail!("GEMM {m}×{n}×{k}: a scatter with 0 rows per group");
-        }
-        let fits = |v: usize| u32::try_from(v).is_ok();
-        if ![
-            m,
-            n,
-            k,
-            scatter.rows_per_group,
-            scatter.group_stride,
-            scatter.group_offset,
-        ]
-        .into_iter()
-        .all(fits)
-        {
-            bail!("GEMM {m}×{n}×{k}: sizes or scatter beyond 32 bits");
-        }
-        let rows = if m == 0 { 0 } else { scatter.max_row(m) + 1 };
-        let mut need = vec![
-            ("x", x, m * k * 4),
-            ("w", w, n * k * wb),
-            ("bias", bias, n * 4),
-            ("y", y, rows * n * 4),
-        ];
-        if epi == Epilogue::Residual {
-            need.push(("gamma", gamma, n * 4));
-        }
-        let vec4 = self.tile.resolve(m, n) != Tile::Legacy64 && vec4_path(n, k);
-        if vec4 {
-            // bound as vec4 arrays: even an unread gamma must hold one vec4
-            need.push(("gamma", gamma, 16));
-        }
-        for (what, buf, bytes) in need {
-            if buf.size() < bytes as u64 {
-                bail!(
-                    "GEMM {m}×{n}×{k}: buffer {what} holds {} bytes, the shape needs {bytes}",
-                    buf.size()
-                );
-            }
-        }
         let tile = self.tile.resolve(m, n);
         let vec4 = tile != Tile::Legacy64 && vec4_path(n, k);
+        // bound as vec4 arrays: even an unread gamma must hold one vec4
+        let bufs = [x, w, bias, gamma, y];
+        let params = launch_params(epi, &bufs, (m, n, k), scatter, n * k * wb, vec4)?;
         let kernel = self.kernel(gpu, (tile, epi, vec4))?;
-        let params = Params {
-            m: m as u32,
-            n: n as u32,
-            k: k as u32,
-            rows_per_group: scatter.rows_per_group as u32,
-            group_stride: scatter.group_stride as u32,
-            group_offset: scatter.group_offset as u32,
-            _pad: [0; 2],
-        };
         let s = tile.shape();
         let grid = [n.div_ceil(s.bn) as u32, m.div_ceil(s.bm) as u32, 1];
-        Ok(kernel.dispatch(gpu, &params, &[x, w, bias, gamma, y], grid))
+        Ok(kernel.dispatch(gpu, &params, &bufs, grid))
     }
+}
+
+/// What every GEMM kernel (portable and cooperative-matrix) checks before a launch: the
+/// scatter, 32-bit sizes, and each buffer (x, w, bias, gamma, y, in binding order) against the
+/// shape (`w_bytes` for w; gamma only for the residual, and 16 bytes when `vec4` binds it as a
+/// vec4 array); returns the launch's uniform.
+pub(crate) fn launch_params(
+    epi: Epilogue,
+    bufs: &[&wgpu::Buffer; 5],
+    (m, n, k): (usize, usize, usize),
+    scatter: Scatter,
+    w_bytes: usize,
+    vec4: bool,
+) -> Result<Params> {
+    if scatter.rows_per_group == 0 {
+        bail!("GEMM {m}×{n}×{k}: a scatter with 0 rows per group");
+    }
+    let fits = |v: usize| u32::try_from(v).is_ok();
+    if ![
+        m,
+        n,
+        k,
+        scatter.rows_per_group,
+        scatter.group_stride,
+        scatter.group_offset,
+    ]
+    .into_iter()
+    .all(fits)
+    {
+        bail!("GEMM {m}×{n}×{k}: sizes or scatter beyond 32 bits");
+    }
+    let [x, w, bias, gamma, y] = *bufs;
+    let rows = if m == 0 { 0 } else { scatter.max_row(m) + 1 };
+    let mut need = vec![
+        ("x", x, m * k * 4),
+        ("w", w, w_bytes),
+        ("bias", bias, n * 4),
+        ("y", y, rows * n * 4),
+    ];
+    if epi == Epilogue::Residual {
+        need.push(("gamma", gamma, n * 4));
+    }
+    if vec4 {
+        need.push(("gamma", gamma, 16));
+    }
+    for (what, buf, bytes) in need {
+        if buf.size() < bytes as u64 {
+            bail!(
+                "GEMM {m}×{n}×{k}: buffer {what} holds {} bytes, the shape needs {bytes}",
+                buf.size()
+            );
+        }
+    }
+    Ok(Params {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        rows_per_group: scatter.rows_per_group as u32,
+        group_stride: scatter.group_stride as u32,
+        group_offset: scatter.group_offset as u32,
+        _pad: [0; 2],
+    })
 }
 
 /// `v` rounded to f16 and back (round to nearest even), clamped to ±65504 as the f16 kernels

@@ -411,6 +411,27 @@ pub fn profile(gpu: &Gpu, dispatches: &[&Dispatch]) -> Result<Vec<f64>> {
     Ok(times)
 }
 
+/// Keeps one of two alternative sections of a kernel's source: the lines between `//#<a>` and
+/// `//#end` when `use_a`, those between `//#<b>` and `//#end` otherwise; lines outside both stay.
+pub(crate) fn select_section(src: &str, a: &str, b: &str, use_a: bool) -> String {
+    let (a, b) = (format!("//#{a}"), format!("//#{b}"));
+    let mut out = String::with_capacity(src.len());
+    let mut keep = true;
+    for line in src.lines() {
+        match line.trim() {
+            t if t == a => keep = use_a,
+            t if t == b => keep = !use_a,
+            "//#end" => keep = true,
+            _ if keep => {
+                out.push_str(line);
+                out.push('\n');
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
 /// A grid of `ceil(threads / wg)` workgroups, folded into y past the 65535-per-dimension limit;
 /// kernels recover the linear index with `linear_id`.
 pub fn grid_1d(threads: usize, wg: usize) -> [u32; 3] {

@@ -112,6 +112,20 @@ fn deliver(
     pb.inc(d.jobs.len() as u64);
 }
 
+/// Reads back a submitted batch and delivers it.
+fn land(
+    student: &mut Student,
+    (d, submitted): (Decoded, Result<Pending>),
+    summary: &mut Summary,
+    report: &dyn Fn(&ProgressBar, &PathBuf, &str),
+    pb: &ProgressBar,
+    opts: &ScoreOptions,
+    channels: usize,
+) {
+    let maps = submitted.and_then(|p| student.finish(p));
+    deliver(&d, maps, summary, report, pb, opts, channels);
+}
+
 /// Scores `jobs` in batches of `opts.batch`. Never stops at a bad image: failures (decode, write)
 /// are collected with their path and the rest are scored. A GPU error fails the remaining images.
 pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summary {
@@ -172,40 +186,33 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                 .map(|o| preprocess::shrink_for_gpu(o, limit, w, h))
                 .collect();
             let frames = preprocess::frames_or_shrunk(&d.originals, &shrunk);
-            if !pipelined || student.frames_per_submit(&frames) < frames.len() {
-                // fail-fast (nothing may be written after a failure), or too big for one
-                // submit: drain, then score it synchronously (in pieces)
-                if let Some((prev, p)) = inflight.take() {
-                    let maps = p.and_then(|p| student.finish(p));
-                    deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
+            let submitted = (pipelined && student.frames_per_submit(&frames) == frames.len())
+                .then(|| student.submit_frames(slot, &frames, want_features));
+            // the second slot's plan doubles the activation memory: if it does not fit, go on
+            // with one slot
+            let second_slot_failed = slot == 1 && matches!(submitted, Some(Err(_)));
+            match submitted {
+                Some(s) if !second_slot_failed => {
+                    slot = 1 - slot;
+                    drop(frames);
+                    if let Some(prev) = inflight.replace((d, s)) {
+                        land(student, prev, &mut summary, &report, &pb, opts, channels);
+                    }
                 }
-                let maps = student.run_frames(&frames, want_features);
-                deliver(&d, maps, &mut summary, &report, &pb, opts, channels);
-                continue;
-            }
-            let submitted = student.submit_frames(slot, &frames, want_features);
-            if submitted.is_err() && slot == 1 {
-                // the second slot's plan doubles the activation memory: if it does not fit,
-                // drain and go on with one slot, synchronously
-                if let Some((prev, p)) = inflight.take() {
-                    let maps = p.and_then(|p| student.finish(p));
-                    deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
+                _ => {
+                    // fail-fast (nothing may be written after a failure), too big for one
+                    // submit, or one slot only: drain, then score it synchronously (in pieces)
+                    pipelined &= !second_slot_failed;
+                    if let Some(prev) = inflight.take() {
+                        land(student, prev, &mut summary, &report, &pb, opts, channels);
+                    }
+                    let maps = student.run_frames(&frames, want_features);
+                    deliver(&d, maps, &mut summary, &report, &pb, opts, channels);
                 }
-                pipelined = false;
-                let maps = student.run_frames(&frames, want_features);
-                deliver(&d, maps, &mut summary, &report, &pb, opts, channels);
-                continue;
-            }
-            slot = 1 - slot;
-            drop(frames);
-            if let Some((prev, p)) = inflight.replace((d, submitted)) {
-                let maps = p.and_then(|p| student.finish(p));
-                deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
             }
         }
-        if let Some((prev, p)) = inflight.take() {
-            let maps = p.and_then(|p| student.finish(p));
-            deliver(&prev, maps, &mut summary, &report, &pb, opts, channels);
+        if let Some(prev) = inflight.take() {
+            land(student, prev, &mut summary, &report, &pb, opts, channels);
         }
     });
     pb.finish_and_clear();
