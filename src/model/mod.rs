@@ -3,8 +3,10 @@
 //! the teacher readout through a prototype bank ([`teacher`]).
 
 pub mod adapt;
+pub mod bank;
 pub mod config;
 pub mod lora;
+pub mod readout;
 pub mod site;
 pub mod student;
 pub mod synthetic;

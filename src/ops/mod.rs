@@ -13,6 +13,7 @@ pub mod embed;
 pub mod frame;
 pub mod glu;
 pub mod heads;
+pub mod kmeans;
 pub mod layernorm;
 pub mod linear;
 pub mod pool;

@@ -4,9 +4,12 @@
 //! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`; the benchmark ([`bench`])
 //! behind `travpro bench`.
 
+pub mod bank;
 pub mod bench;
 pub mod engine;
 pub mod evaluate;
+pub mod fit_teacher;
+pub mod grid_masks;
 pub mod inputs;
 pub mod output;
 pub mod pairs;
