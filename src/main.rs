@@ -285,6 +285,13 @@ enum Command {
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
     },
+    /// Cluster ground tokens into a prototype bank (Lloyd's k-means on the GPU): a partial bank
+    /// that fit-teacher completes.
+    Bank(BankArgs),
+    /// Fit the teacher's readout (u, log τ) to ordered region pairs, then m, σ_f: a complete bank.
+    FitTeacher(FitTeacherArgs),
+    /// Non-ground PNG masks → ground .npy masks at a token grid (majority vote, ties non-ground).
+    GridMasks(GridMasksArgs),
 }
 
 /// Usage or model error: exit 2. Some inputs failed: exit 1.
@@ -338,6 +345,19 @@ fn token_jobs(
         jobs.retain(|j| !j.input.canonicalize().is_ok_and(|p| p.starts_with(&m)));
     }
     Ok((jobs, problems))
+}
+
+/// Whether `teacher-norm --bank` keeps the bank's token statistics: yes when the bank records
+/// the hash of the statistics it was clustered with (`travpro bank`); a bank whose statistics
+/// no longer match that hash is refused.
+fn keep_bank_stats(b: &Bank) -> Result<bool> {
+    match b.metadata.get("stats_hash") {
+        None => Ok(false),
+        Some(h) if *h == travpro::model::bank::stats_hash(&b.token_mean, &b.token_std) => Ok(true),
+        Some(h) => anyhow::bail!(
+            "the bank's token_mean/token_std do not match the stats_hash {h} it was clustered with"
+        ),
+    }
 }
 
 fn run_teacher_norm(
@@ -403,8 +423,22 @@ fn run_teacher_norm(
             if let Some(i) = std.iter().position(|&s| s <= 0.0) {
                 bail!("channel {i} is constant over the corpus (token_std 0): the teacher divides by token_std");
             }
-            b.token_mean = mean;
-            b.token_std = std;
+            // a bank from `travpro bank` was clustered in its statistics: keep them (new ones
+            // would move B's space); any other bank takes the corpus's
+            let kept = keep_bank_stats(&b)?;
+            if kept {
+                eprintln!(
+                    "travpro: {} carries the statistics it was clustered with (stats_hash): kept; map_mean and map_std are computed in that space",
+                    bank.as_ref().map_or(String::new(), |p| p.display().to_string())
+                );
+                meta.insert(
+                    "stats_hash".to_string(),
+                    travpro::model::bank::stats_hash(&b.token_mean, &b.token_std),
+                );
+            } else {
+                b.token_mean = mean;
+                b.token_std = std;
+            }
             b.map_mean = 0.0;
             b.map_std = 1.0;
             let mut ground = Vec::new();
@@ -915,6 +949,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             chunk_tokens,
             inputs,
         )?),
+        Command::Bank(a) => run_bank(a),
+        Command::FitTeacher(a) => run_fit_teacher(a),
+        Command::GridMasks(a) => run_grid_masks(a),
     }
 }
 
@@ -1045,5 +1082,302 @@ fn main() -> ExitCode {
             eprintln!("travpro: error: {e:#}");
             ExitCode::from(2)
         }
+    }
+}
+
+/// `--missing-mask`: what a missing ground mask means.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum MissingMaskArg {
+    /// every token of the file is ground (close-up images)
+    Ground,
+    /// exit 2, nothing written
+    Error,
+}
+
+impl From<MissingMaskArg> for travpro::pipeline::bank::MissingMask {
+    fn from(m: MissingMaskArg) -> Self {
+        match m {
+            MissingMaskArg::Ground => Self::Ground,
+            MissingMaskArg::Error => Self::Error,
+        }
+    }
+}
+
+#[derive(clap::Args)]
+struct BankArgs {
+    /// token statistics (teacher-norm's output: token_mean, token_std)
+    #[arg(long)]
+    stats: PathBuf,
+    /// output partial bank (bank, token_mean, token_std, scores = 0, log_tau = ln 0.1, counts)
+    #[arg(short, long)]
+    output: PathBuf,
+    /// number of prototypes K (default 256, or the K of --init FILE)
+    #[arg(long)]
+    k: Option<usize>,
+    /// Lloyd iterations at most
+    #[arg(long, default_value_t = 100)]
+    iters: usize,
+    /// stop when inertia's relative decrease is below this (0: run every iteration)
+    #[arg(long, default_value_t = 1e-4)]
+    tol: f64,
+    /// kmeans++ (scikit-learn's greedy seeding on --sample tokens) or a safetensors with bank [K, C]
+    #[arg(long, default_value = "kmeans++")]
+    init: String,
+    /// seed of the sample and of k-means++
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// tokens sampled for k-means++
+    #[arg(long, default_value_t = 262_144)]
+    sample: usize,
+    /// directory of ground masks (teacher-norm's naming rule): only ground tokens are clustered
+    #[arg(long)]
+    ground_masks: Option<PathBuf>,
+    /// a token file without its ground mask: error, or count every token as ground
+    #[arg(long, value_enum, default_value = "error")]
+    missing_mask: MissingMaskArg,
+    /// tokens per GPU chunk (bounds memory)
+    #[arg(long, default_value_t = DEFAULT_CHUNK_TOKENS)]
+    chunk_tokens: usize,
+    /// print the result as JSON
+    #[arg(long)]
+    json: bool,
+    /// token files or directories
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct FitTeacherArgs {
+    /// bank's output (a partial bank): u starts at its scores, log τ at its log_tau
+    #[arg(long)]
+    bank: PathBuf,
+    /// token directory: the tokens of image P (JSONL-relative) are DIR/P with .safetensors or .npy
+    #[arg(long)]
+    tokens: PathBuf,
+    /// TRAIN pairs (eval's JSONL format)
+    #[arg(long)]
+    pairs: PathBuf,
+    /// pairs whose accuracy is only reported (no step is selected)
+    #[arg(long)]
+    report_pairs: Option<PathBuf>,
+    /// refuse image and mask paths outside this directory
+    #[arg(long)]
+    root: Option<PathBuf>,
+    /// ground masks: DIR/P with .npy (m, σ_f over ground tokens)
+    #[arg(long)]
+    ground_masks: Option<PathBuf>,
+    /// a token file without its ground mask: error, or count every token as ground
+    #[arg(long, value_enum, default_value = "error")]
+    missing_mask: MissingMaskArg,
+    /// token files or directories for m, σ_f (default: every image the TRAIN pairs use, once)
+    #[arg(long, num_args = 1..)]
+    norm_tokens: Vec<PathBuf>,
+    /// output teacher (a complete bank file)
+    #[arg(short, long)]
+    output: PathBuf,
+    /// AdamW steps
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    /// pairs per step, sampled without replacement within an epoch (the loss is their sum)
+    #[arg(long, default_value_t = 48, conflicts_with = "full_batch")]
+    batch_pairs: usize,
+    /// every pair every step (deterministic)
+    #[arg(long)]
+    full_batch: bool,
+    /// AdamW learning rate
+    #[arg(long, default_value_t = 3e-2)]
+    lr: f64,
+    /// AdamW decoupled weight decay (on u and log τ)
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    /// seed of the pair sampling
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// tokens per GPU chunk
+    #[arg(long, default_value_t = DEFAULT_CHUNK_TOKENS)]
+    chunk_tokens: usize,
+    /// print the result as JSON
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(clap::Args)]
+struct GridMasksArgs {
+    /// token grid HxW (rows x columns), e.g. 15x28
+    #[arg(long)]
+    grid: String,
+    /// output directory (mirrors the masks' relative paths, .npy)
+    #[arg(short, long)]
+    output: PathBuf,
+    /// non-ground PNG masks (non-zero = non-ground) or directories of them
+    #[arg(required = true)]
+    masks: Vec<PathBuf>,
+}
+
+/// A bar over `len` steps on stderr (hidden when stderr is not a terminal).
+fn step_bar(len: usize, what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len as u64);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(&format!(
+        "{what} {{bar:30}} {{pos}}/{{len}} {{msg}}"
+    )) {
+        pb.set_style(style);
+    }
+    pb
+}
+
+fn run_bank(a: BankArgs) -> Result<(), Failure> {
+    use travpro::pipeline::bank::{run_bank, BankRequest};
+    let init_file = (a.init != "kmeans++").then(|| PathBuf::from(&a.init));
+    let req = BankRequest {
+        stats: a.stats,
+        output: a.output.clone(),
+        k: a.k,
+        iters: a.iters,
+        tol: a.tol,
+        init_file,
+        seed: a.seed,
+        sample: a.sample,
+        ground_masks: a.ground_masks,
+        missing_mask: a.missing_mask.into(),
+        chunk_tokens: a.chunk_tokens,
+        inputs: a.inputs,
+    };
+    let gpu = Gpu::new()?;
+    let pb = step_bar(a.iters, "k-means");
+    let o = run_bank(gpu, &req, &mut |it, inertia| {
+        pb.set_position(it as u64);
+        pb.set_message(format!("inertia {inertia:.6}"));
+    });
+    pb.finish_and_clear();
+    let o = o?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&o.json(&a.output)).unwrap_or_default()
+        );
+    } else {
+        let r = &o.result;
+        println!(
+            "wrote {}: K = {}, C = {}, {} tokens from {} files, {} iterations, inertia {:.6} → {:.6} \
+             (final {:.6}), {} empty clusters re-seeded, {:.0} tokens/s per iteration",
+            a.output.display(),
+            o.bank.k,
+            o.bank.c,
+            r.tokens,
+            o.files,
+            r.iterations,
+            r.inertia.first().copied().unwrap_or(f64::NAN),
+            r.inertia.last().copied().unwrap_or(f64::NAN),
+            r.final_inertia,
+            r.reseeded.len(),
+            o.tokens_per_second()
+        );
+    }
+    Ok(())
+}
+
+fn run_fit_teacher(a: FitTeacherArgs) -> Result<(), Failure> {
+    use travpro::model::readout::ReadoutOptions;
+    use travpro::pipeline::fit_teacher::{run_fit, FitRequest};
+    let req = FitRequest {
+        bank: a.bank,
+        tokens: a.tokens,
+        pairs: a.pairs,
+        report_pairs: a.report_pairs,
+        root: a.root,
+        ground_masks: a.ground_masks,
+        missing_mask: a.missing_mask.into(),
+        norm_tokens: a.norm_tokens,
+        output: a.output.clone(),
+        opts: ReadoutOptions {
+            steps: a.steps,
+            batch_pairs: (!a.full_batch).then_some(a.batch_pairs),
+            lr: a.lr,
+            weight_decay: a.weight_decay,
+            seed: a.seed,
+            report_every: (a.steps / 20).max(1),
+        },
+        chunk_tokens: a.chunk_tokens,
+    };
+    if !a.full_batch && a.batch_pairs == 0 {
+        return Err(anyhow::anyhow!("--batch-pairs must be at least 1").into());
+    }
+    let gpu = Gpu::new()?;
+    let pb = step_bar(a.steps, "fit");
+    let o = run_fit(
+        gpu,
+        &req,
+        &mut |w| pb.suspend(|| eprintln!("travpro: warning: {w}")),
+        &mut |step, loss| {
+            pb.set_position(step as u64);
+            pb.set_message(format!("batch loss {loss:.4}"));
+        },
+    );
+    pb.finish_and_clear();
+    let o = o?;
+    print_errors(&o.errors);
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&o.json(&a.output)).unwrap_or_default()
+        );
+    } else {
+        let f = &o.fit;
+        println!(
+            "wrote {}: {} pairs used ({} skipped), {} steps, loss {:.4}, train accuracy {:.4}{}, τ = {:.4}, \
+             {} of {} prototypes got gradient, m = {:.6}, σ_f = {:.6} over {} tokens",
+            a.output.display(),
+            o.pairs_used,
+            o.errors.len(),
+            f.step_loss.len(),
+            f.final_loss,
+            f.train_accuracy,
+            f.report_curve
+                .last()
+                .map_or(String::new(), |(_, acc)| format!(", report accuracy {acc:.4}")),
+            f.readout.log_tau.exp(),
+            f.prototypes_with_gradient,
+            o.bank.k,
+            o.bank.map_mean,
+            o.bank.map_std,
+            o.norm_tokens
+        );
+    }
+    if o.errors.is_empty() {
+        Ok(())
+    } else {
+        Err(Failure::Inputs)
+    }
+}
+
+fn run_grid_masks(a: GridMasksArgs) -> Result<(), Failure> {
+    let (h, w) = a
+        .grid
+        .split_once(['x', 'X'])
+        .and_then(|(h, w)| {
+            Some((
+                h.trim().parse::<usize>().ok()?,
+                w.trim().parse::<usize>().ok()?,
+            ))
+        })
+        .ok_or_else(|| anyhow::anyhow!("--grid {:?}: expected HxW, e.g. 15x28", a.grid))?;
+    let o = travpro::pipeline::grid_masks::grid_masks(&a.masks, &a.output, h, w)?;
+    for (p, e) in &o.failed {
+        eprintln!("travpro: {}: {e}", p.display());
+    }
+    println!(
+        "wrote {} ground masks at {h}x{w} to {}{}",
+        o.written.len(),
+        a.output.display(),
+        if o.failed.is_empty() {
+            String::new()
+        } else {
+            format!(" ({} failed)", o.failed.len())
+        }
+    );
+    if o.failed.is_empty() {
+        Ok(())
+    } else {
+        Err(Failure::Inputs)
     }
 }

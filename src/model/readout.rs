@@ -243,6 +243,53 @@ impl Readout {
         (loss, ok as f64 / p.pairs.len().max(1) as f64)
     }
 
+    /// The loss summed over `batch` (pair indices) and its exact gradient [∂/∂u (K), ∂/∂log τ];
+    /// `used` is scratch of one flag per region.
+    pub fn gradient(&self, p: &Problem, batch: &[usize], used: &mut Vec<bool>) -> (f64, Vec<f64>) {
+        let k = p.k;
+        let inv_tau = (-self.log_tau).exp();
+        used.clear();
+        used.resize(p.regions.len(), false);
+        for &i in batch {
+            let (a, b) = p.pairs[i];
+            used[a] = true;
+            used[b] = true;
+        }
+        let ids: Vec<usize> = (0..p.regions.len()).filter(|&r| used[r]).collect();
+        let evals: Vec<(usize, RegionEval)> = ids
+            .par_iter()
+            .map(|&r| {
+                (
+                    r,
+                    eval_region(p, &p.regions[r], &self.scores, inv_tau, true),
+                )
+            })
+            .collect();
+        let mut fbar = vec![0f64; p.regions.len()];
+        for (r, e) in &evals {
+            fbar[*r] = e.f;
+        }
+        let mut coef = vec![0f64; p.regions.len()];
+        let mut loss = 0.0;
+        for &i in batch {
+            let (a, b) = p.pairs[i];
+            let d = fbar[a] - fbar[b];
+            loss -= log_sigmoid(d);
+            let g = -sigmoid(-d);
+            coef[a] += g;
+            coef[b] -= g;
+        }
+        let mut grad = vec![0f64; k + 1];
+        for (r, e) in &evals {
+            let c = coef[*r];
+            for (g, a) in grad[..k].iter_mut().zip(&e.alpha) {
+                *g += c * a;
+            }
+            grad[k] += c * e.dtau;
+        }
+        (loss, grad)
+    }
+
     /// Fits u and log τ on `train` from `start`; `report` (if any) only gets its accuracy
     /// recorded every `report_every` steps. `progress(step, batch loss)` after each step.
     pub fn fit(
@@ -295,7 +342,6 @@ impl Readout {
             }
         };
         record(&params, 0, &mut report_curve);
-        let mut coef = vec![0f64; train.regions.len()];
         let mut used = vec![false; train.regions.len()];
         for step in 1..=opts.steps {
             let batch: Vec<usize> = match opts.batch_pairs {
@@ -313,41 +359,11 @@ impl Readout {
                 }
                 _ => (0..np).collect(),
             };
-            let (u, log_tau) = (&params[..k], params[k]);
-            let inv_tau = (-log_tau).exp();
-            used.iter_mut().for_each(|x| *x = false);
-            for &i in &batch {
-                let (a, b) = train.pairs[i];
-                used[a] = true;
-                used[b] = true;
-            }
-            let ids: Vec<usize> = (0..train.regions.len()).filter(|&r| used[r]).collect();
-            let evals: Vec<(usize, RegionEval)> = ids
-                .par_iter()
-                .map(|&r| (r, eval_region(train, &train.regions[r], u, inv_tau, true)))
-                .collect();
-            let mut fbar = vec![0f64; train.regions.len()];
-            for (r, e) in &evals {
-                fbar[*r] = e.f;
-            }
-            coef.iter_mut().for_each(|c| *c = 0.0);
-            let mut loss = 0.0;
-            for &i in &batch {
-                let (a, b) = train.pairs[i];
-                let d = fbar[a] - fbar[b];
-                loss -= log_sigmoid(d);
-                let g = -sigmoid(-d);
-                coef[a] += g;
-                coef[b] -= g;
-            }
-            let mut grad = vec![0f64; k + 1];
-            for (r, e) in &evals {
-                let c = coef[*r];
-                for (g, a) in grad[..k].iter_mut().zip(&e.alpha) {
-                    *g += c * a;
-                }
-                grad[k] += c * e.dtau;
-            }
+            let cur = Readout {
+                scores: params[..k].to_vec(),
+                log_tau: params[k],
+            };
+            let (loss, grad) = cur.gradient(train, &batch, &mut used);
             for (s, g) in gsum.iter_mut().zip(&grad[..k]) {
                 *s += g.abs();
             }
