@@ -362,7 +362,7 @@ pub fn run_fit(
     }
     bank.map_mean = m.mean[0] as f32;
     bank.map_std = m.std()[0] as f32;
-    if !(bank.map_std > 0.0) {
+    if bank.map_std.is_nan() || bank.map_std <= 0.0 {
         bail!("f is constant over the ground tokens (σ_f = 0)");
     }
     let meta = &mut bank.metadata;
