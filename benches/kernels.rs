@@ -1,12 +1,12 @@
-//! Kernel throughput at the ViT-B/16 @ 512² shapes and of the teacher readout at K = 256,
-//! C = 2560, on whatever adapter the environment selects: `cargo bench --bench kernels
+//! Kernel throughput at the ViT-B/16 @ 512² shapes and of the teacher readout and the k-means
+//! assignment at K = 256, C = 2560, on whatever adapter the environment selects: `cargo bench --bench kernels
 //! [-- ITERS]`. GPU time per launch from timestamp queries (the fastest of ITERS), or wall-clock
 //! per submit + wait where the adapter has no timestamps. On lavapipe these numbers are for information only:
 //! lavapipe is a correctness device.
 
 use std::time::Instant;
 use travpro::gpu::Gpu;
-use travpro::ops::{self, attention, coop, linear, rope, teacher};
+use travpro::ops::{self, attention, coop, kmeans, linear, rope, teacher};
 use travpro::seed::Rng;
 
 /// Seconds for `ds` (launched in order): the fastest of `iters` timestamp-query measurements
@@ -196,4 +196,16 @@ fn main() {
             2.0 * (n * k * c) as f64 / s / 1e9
         );
     }
+    // the k-means assignment (`travpro bank`) at K = 256, C = 2560 on one 8192-token chunk
+    let km = kmeans::Scores::new(&gpu).unwrap();
+    let hn = up("half norms", &rng.vec(k, 1.0));
+    let best = gpu.storage("best", (n * 2 * 4) as u64).unwrap();
+    let d = km.record_assign(&gpu, &tokens, &bank, &hn, &best, (n, k, c));
+    let s = time(&gpu, &d, iters);
+    println!(
+        "kmeans assign {n} tokens K={k} C={c}:  {:8.3} ms  {:8.0} tokens/s  {:8.1} GFLOP/s",
+        s * 1e3,
+        n as f64 / s,
+        2.0 * (n * k * c) as f64 / s / 1e9
+    );
 }
