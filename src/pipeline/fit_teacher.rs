@@ -301,7 +301,12 @@ pub fn run_fit(
         Some(p) => {
             let b = build(&mut scorer, &start, req, p)?;
             errors.extend(b.errors);
-            Some(b.problem)
+            if b.problem.pairs.is_empty() {
+                warn(&format!("{}: no usable report pairs", p.display()));
+                None
+            } else {
+                Some(b.problem)
+            }
         }
         None => None,
     };
