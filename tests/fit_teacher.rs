@@ -334,3 +334,49 @@ fn end_to_end_teacher_ranks_heldout_pairs() {
         "mean {mean}, std {sd}"
     );
 }
+
+#[test]
+fn norm_tokens_give_the_same_moments_as_the_pairs_images() {
+    // every fixture image is used by some pair: --norm-tokens over the token directory (bank's
+    // mask rule) and the default (the TRAIN pairs' images, each once) count the same tokens
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (
+        tmp.path().join("a.safetensors"),
+        tmp.path().join("b.safetensors"),
+    );
+    let (_, ja) = fit(&["--full-batch", "--steps", "20"], &a);
+    let tokens = dir("fit").join("tokens");
+    let (_, jb) = fit(
+        &["--full-batch", "--steps", "20", "--norm-tokens", s(&tokens)],
+        &b,
+    );
+    assert_eq!(ja["images"], 10);
+    assert_eq!(ja["norm_tokens"], jb["norm_tokens"]);
+    let (ta, tb) = (read_tensors(&a), read_tensors(&b));
+    for name in ["map_mean", "map_std"] {
+        let (x, y) = (ta[name].data[0] as f64, tb[name].data[0] as f64);
+        assert!((x - y).abs() <= 1e-6 * x.abs(), "{name}: {x} vs {y}");
+    }
+    // without ground masks every token counts, with a warning
+    let d = dir("fit");
+    let o = travpro(&[
+        "fit-teacher",
+        "--bank",
+        s(&d.join("bank.safetensors")),
+        "--tokens",
+        s(&tokens),
+        "--pairs",
+        s(&d.join("pairs.jsonl")),
+        "--steps",
+        "5",
+        "--json",
+        "-o",
+        s(&tmp.path().join("c.safetensors")),
+    ]);
+    assert!(
+        text(&o).contains("m and σ_f count every token"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(stdout_json(&o)["norm_tokens"], 240);
+}

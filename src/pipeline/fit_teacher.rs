@@ -20,7 +20,7 @@ use super::teacher::map_moments;
 use super::tokens::{read_mask, TokenFile};
 use crate::gpu::Gpu;
 use crate::metrics::coverage;
-use crate::model::bank::{normalize_tokens, stats_hash, Scorer};
+use crate::model::bank::{normalize_tokens, stats_hash, Scorer, MAX_C, MAX_K};
 use crate::model::readout::{FitResult, Problem, Readout, ReadoutOptions};
 use crate::model::weights::TensorFile;
 use crate::model::{Bank, Teacher};
@@ -267,6 +267,14 @@ pub fn read_start_bank(path: &Path) -> Result<Bank> {
         }
     }
     let b = Bank::from_tensors(&f.tensors, f.metadata, &path.display().to_string(), false)?;
+    if b.k > MAX_K || b.c > MAX_C {
+        bail!(
+            "{}: bank [{}, {}]: K and C must be at most {MAX_K} and {MAX_C}",
+            path.display(),
+            b.k,
+            b.c
+        );
+    }
     if let Some(h) = b.metadata.get("stats_hash") {
         if *h != stats_hash(&b.token_mean, &b.token_std) {
             bail!(
