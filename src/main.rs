@@ -12,8 +12,9 @@ use travpro::model::{
     Bank, GemmPath, PrecisionChoice, Site, Student, StudentOptions, StudentWeights, Teacher, Tile,
 };
 use travpro::pipeline::evaluate::{self, Request};
+use travpro::pipeline::output::{self, SaveSet};
 use travpro::pipeline::pairs;
-use travpro::pipeline::{bench, inputs, output::SaveSet, score, teacher, tokens};
+use travpro::pipeline::{bench, inputs, score, teacher, tokens};
 
 #[derive(Parser)]
 #[command(
@@ -110,6 +111,17 @@ enum Command {
         /// comma-separated outputs: preference, nonground, png, features
         #[arg(long, default_value = "preference,nonground,png")]
         save: SaveSet,
+        /// overlay colour scale: per-image (each image's min..max of d) or fixed:LO,HI (one
+        /// scale for every image, so overlays compare)
+        #[arg(
+            long,
+            default_value = "per-image",
+            value_name = "per-image|fixed:LO,HI"
+        )]
+        scale: output::Scale,
+        /// no legend band (colour bar and π ramp) below the overlay
+        #[arg(long)]
+        no_legend: bool,
         /// images per GPU batch
         #[arg(long, default_value_t = 4)]
         batch: usize,
@@ -566,6 +578,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             adapter,
             output,
             save,
+            scale,
+            no_legend,
             batch,
             quiet,
             skip_existing,
@@ -578,7 +592,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
             }
             let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
             let kinds = save.kinds();
-            let jobs = inputs::select(jobs, &output, shard, skip_existing.then_some(&kinds[..]));
+            inputs::refuse_overwrite(&jobs, &kinds, &[])?;
+            let found = jobs.len();
+            let jobs = inputs::select(
+                jobs,
+                &output,
+                shard,
+                skip_existing.then_some(&kinds[..]),
+                "score",
+            );
             let weights = model.load()?;
             let site = adapter
                 .as_deref()
@@ -593,11 +615,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
             for p in &walk_problems {
                 eprintln!("travpro: skipped {p}");
             }
-            if jobs.is_empty() {
+            if found == 0 {
                 eprintln!("travpro: no images found in the inputs");
             }
             let opts = score::ScoreOptions {
                 save,
+                overlay: output::OverlayOptions {
+                    scale,
+                    legend: !no_legend,
+                },
                 batch,
                 progress: !quiet,
                 fail_fast,
@@ -605,8 +631,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let summary = score::score(&mut student, &jobs, &opts);
             let failed = summary.failed.len() + walk_problems.len();
             println!(
-                "scored {} images in {:.2} s ({:.2} images/s) on {}{}",
-                summary.scored,
+                "scored {} in {:.2} s ({:.2} images/s) on {}{}",
+                inputs::count(summary.scored, "image"),
                 summary.seconds,
                 summary.images_per_second(),
                 gpu.describe(),
@@ -617,13 +643,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 }
             );
             if failed > 0 {
-                eprintln!("travpro: {failed} failed:");
-                for p in &walk_problems {
-                    eprintln!("  {p}");
-                }
-                for (p, e) in &summary.failed {
-                    eprintln!("  {}: {e}", p.display());
-                }
+                // each failure was printed once, as it happened
+                eprintln!("travpro: {failed} failed: each is listed above as \"skipped\"");
                 if fail_fast {
                     eprintln!("travpro: stopped at the first failure (--fail-fast)");
                 }
@@ -944,11 +965,23 @@ fn run_teacher(
     if save.contains(&TeacherSave::Alpha) {
         kinds.push(".alpha.npy");
     }
+    let stats_path = output.join("stats.json");
+    inputs::refuse_overwrite(
+        &jobs,
+        &kinds,
+        if stats {
+            std::slice::from_ref(&stats_path)
+        } else {
+            &[]
+        },
+    )?;
+    let found = jobs.len();
     let jobs = inputs::select(
         jobs,
         &output,
         choice.shard,
         choice.skip_existing.then_some(&kinds[..]),
+        "do",
     );
     let bank = Bank::read(&bank_path)?;
     let gpu = Gpu::new()?;
@@ -959,8 +992,14 @@ fn run_teacher(
     for p in &walk_problems {
         eprintln!("travpro: skipped {p}");
     }
-    if jobs.is_empty() {
+    if found == 0 {
         eprintln!("travpro: no token files found in the inputs");
+    }
+    if t.chunk_tokens() != chunk_tokens {
+        eprintln!(
+            "travpro: --chunk-tokens {chunk_tokens}: using {} (a multiple of the kernel's 64-token block that fits one storage binding)",
+            t.chunk_tokens()
+        );
     }
     let opts = teacher::TeacherOptions {
         save_alpha: save.contains(&TeacherSave::Alpha),
@@ -969,25 +1008,41 @@ fn run_teacher(
         fail_fast: choice.fail_fast,
     };
     let summary = teacher::teacher_all(&mut t, &jobs, &output, &opts, |p, msg| {
-        eprintln!("travpro: skipped {}: {msg}", p.display())
+        eprintln!("travpro: skipped {}", inputs::with_path(p, msg))
     });
+    let failed = summary.failed.len() + walk_problems.len();
     if stats {
-        let json = teacher::stats_json(
+        // with failures: "complete": false, every input in its place (exit 1)
+        let json = teacher::stats_json_full(
             &bank_path.display().to_string(),
             bank.k,
             ground_masks.is_some(),
-            &summary.stats,
+            &summary,
+            &inputs,
+            &walk_problems,
         );
-        let path = output.join("stats.json");
         let text = serde_json::to_string_pretty(&json).context("encoding stats.json")?;
-        travpro::util::write_atomic(&path, text.as_bytes())?;
+        travpro::util::write_atomic(&stats_path, text.as_bytes())?;
         print!("{}", teacher::stats_table(&summary.stats));
-        println!("wrote {}", path.display());
+        if inputs.len() > 1 {
+            println!("by input argument:");
+            print!(
+                "{}",
+                teacher::stats_table(&teacher::arg_stats(&summary, &inputs, bank.k))
+            );
+        }
+        if failed > 0 {
+            eprintln!(
+                "travpro: {} is incomplete (\"complete\": false): {} failed",
+                stats_path.display(),
+                inputs::count(failed, "input")
+            );
+        }
+        println!("wrote {}", stats_path.display());
     }
-    let failed = summary.failed.len() + walk_problems.len();
     println!(
-        "teacher: {} files, {} tokens in {:.2} s ({:.0} tokens/s, {:.1} MB/s of token data) on {}, K = {}, C = {}, {} tokens per chunk{}",
-        summary.done,
+        "teacher: {}, {} tokens in {:.2} s ({:.0} tokens/s, {:.1} MB/s of token data) on {}, K = {}, C = {}, {} tokens per chunk{}",
+        inputs::count(summary.done, "file"),
         summary.tokens,
         summary.seconds,
         summary.tokens_per_second(),

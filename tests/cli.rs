@@ -139,7 +139,7 @@ fn a_bad_image_is_reported_and_the_rest_are_scored() {
     assert_eq!(o.status.code(), Some(1), "{t}");
     assert!(t.contains("broken.png") && t.contains("empty.jpg"), "{t}");
     assert!(
-        t.contains("scored 1 images") && t.contains("2 failed"),
+        t.contains("scored 1 image in") && t.contains("2 failed"),
         "{t}"
     );
     for kind in ["preference.npy", "nonground.npy", "png"] {

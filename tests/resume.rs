@@ -166,10 +166,12 @@ fn shards_partition_the_inputs() {
     let job = travpro::pipeline::inputs::Job {
         input: "x".into(),
         output_stem: Path::new("/a/out/sub/f003").into(),
+        arg: 0,
     };
     let other = travpro::pipeline::inputs::Job {
         input: "y".into(),
         output_stem: Path::new("/elsewhere/sub/f003").into(),
+        arg: 0,
     };
     for k in 0..3 {
         let s: travpro::pipeline::inputs::Shard = format!("{k}/3").parse().unwrap();
@@ -222,7 +224,7 @@ fn teacher_jobs_shard_and_resume_too() {
     let o = run(&["--skip-existing"]);
     assert!(o.status.success(), "{}", text(&o));
     assert!(
-        text(&o).contains("3 of 3 inputs already done"),
+        text(&o).contains("all 3 inputs already done: nothing to do"),
         "{}",
         text(&o)
     );

@@ -2,7 +2,7 @@
 //! scores the current one, write every requested output, report failures by path and go on.
 
 use super::inputs::Job;
-use super::output::{write_all, SaveSet};
+use super::output::{write_all, OverlayOptions, SaveSet};
 use super::preprocess;
 use crate::model::student::{Maps, Pending};
 use crate::model::Student;
@@ -17,6 +17,8 @@ use std::time::Instant;
 #[derive(Clone, Debug)]
 pub struct ScoreOptions {
     pub save: SaveSet,
+    /// how `.png` overlays are drawn
+    pub overlay: OverlayOptions,
     pub batch: usize,
     /// Draw a progress bar (only on a terminal).
     pub progress: bool,
@@ -88,7 +90,12 @@ fn deliver(
                 .par_iter()
                 .zip(&d.originals)
                 .zip(&maps)
-                .map(|((j, orig), m)| (j, write_all(&j.output_stem, opts.save, orig, m, channels)))
+                .map(|((j, orig), m)| {
+                    (
+                        j,
+                        write_all(&j.output_stem, opts.save, orig, m, channels, &opts.overlay),
+                    )
+                })
                 .collect();
             for (j, r) in written {
                 match r {
@@ -143,7 +150,7 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
     );
     let mut summary = Summary::default();
     let report = |pb: &ProgressBar, path: &PathBuf, msg: &str| {
-        pb.suspend(|| eprintln!("travpro: skipped {}: {msg}", path.display()))
+        pb.suspend(|| eprintln!("travpro: skipped {}", super::inputs::with_path(path, msg)))
     };
 
     let want_features = opts.save.features;

@@ -61,6 +61,7 @@ pub struct FileStats {
 }
 
 /// Accumulates α rows into usage sums and a histogram of effective numbers (bounded memory).
+#[derive(Clone, Debug)]
 pub struct UsageAccumulator {
     k: usize,
     sum: Vec<f64>,
@@ -98,6 +99,18 @@ impl UsageAccumulator {
             let n = effective_count(row, EFFECTIVE_MASS, &mut self.scratch);
             self.hist[n] += 1;
         }
+    }
+
+    /// Adds another accumulator's tokens (same K): the statistics of both inputs together.
+    pub fn merge(&mut self, other: &UsageAccumulator) {
+        for (a, b) in self.sum.iter_mut().zip(&other.sum) {
+            *a += b;
+        }
+        for (a, b) in self.hist.iter_mut().zip(&other.hist) {
+            *a += b;
+        }
+        self.tokens += other.tokens;
+        self.counted += other.counted;
     }
 
     /// The value at 0-based rank `r` of the sorted effective numbers.
@@ -188,6 +201,70 @@ pub fn stats_json(bank: &str, k: usize, masked: bool, stats: &[FileStats]) -> se
     })
 }
 
+/// The statistics of each input argument (a file, or every file below a directory), named by
+/// the argument: the per-site view. An argument none of whose files succeeded has no usage.
+pub fn arg_stats(summary: &Summary, args: &[PathBuf], k: usize) -> Vec<FileStats> {
+    let empty = UsageAccumulator::new(k);
+    (0..args.len())
+        .filter(|i| summary.by_arg.contains_key(i) || summary.failed_args.contains(i))
+        .map(|i| summary.by_arg.get(&i).unwrap_or(&empty).finish(&args[i]))
+        .collect()
+}
+
+/// `stats.json` as `teacher --stats` writes it: [`stats_json`] plus `complete` (false when some
+/// input failed: every input keeps its place, a failed one with its `error` and null usage),
+/// `failed`, and `by_argument` (the same statistics and Bhattacharyya matrix per input argument,
+/// each with its own `complete`).
+pub fn stats_json_full(
+    bank: &str,
+    k: usize,
+    masked: bool,
+    summary: &Summary,
+    args: &[PathBuf],
+    walk_problems: &[String],
+) -> serde_json::Value {
+    let mut v = stats_json(bank, k, masked, &summary.stats);
+    let errors: std::collections::HashMap<&Path, &str> = summary
+        .failed
+        .iter()
+        .map(|(p, e)| (p.as_path(), e.as_str()))
+        .collect();
+    if let Some(list) = v["inputs"].as_array_mut() {
+        for (entry, st) in list.iter_mut().zip(&summary.stats) {
+            if let Some(e) = errors.get(st.input.as_path()) {
+                entry["error"] = serde_json::json!(e);
+            }
+        }
+    }
+    let by = arg_stats(summary, args, k);
+    let mut a = stats_json(bank, k, masked, &by);
+    let arg_index: Vec<usize> = (0..args.len())
+        .filter(|i| summary.by_arg.contains_key(i) || summary.failed_args.contains(i))
+        .collect();
+    if let Some(list) = a["inputs"].as_array_mut() {
+        for (entry, i) in list.iter_mut().zip(&arg_index) {
+            entry["complete"] = serde_json::json!(!summary.failed_args.contains(i));
+        }
+    }
+    let mut failed: Vec<serde_json::Value> = summary
+        .failed
+        .iter()
+        .map(|(p, e)| serde_json::json!({"input": p.display().to_string(), "error": e}))
+        .collect();
+    failed.extend(
+        walk_problems
+            .iter()
+            .map(|p| serde_json::json!({"error": p})),
+    );
+    v["complete"] = serde_json::json!(failed.is_empty());
+    v["failed"] = serde_json::json!(failed);
+    v["by_argument"] = serde_json::json!({
+        "inputs": a["inputs"],
+        "bhattacharyya": a["bhattacharyya"],
+    });
+    v
+}
+
 /// The statistics as a table a person reads: one row per input, then the Bhattacharyya matrix.
 pub fn stats_table(stats: &[FileStats]) -> String {
     use std::fmt::Write;
@@ -253,6 +330,8 @@ pub struct FileOutcome {
     /// token bytes read from the file
     pub bytes: u64,
     pub stats: Option<FileStats>,
+    /// the accumulator behind `stats`, to merge into its input argument's
+    pub usage: Option<UsageAccumulator>,
 }
 
 fn with_suffix(stem: &Path, suffix: &str) -> PathBuf {
@@ -347,7 +426,8 @@ pub fn teacher_file(
     Ok(FileOutcome {
         tokens: n,
         bytes: tf.data_bytes(),
-        stats: acc.map(|a| a.finish(input)),
+        stats: acc.as_ref().map(|a| a.finish(input)),
+        usage: acc,
     })
 }
 
@@ -360,6 +440,11 @@ pub struct Summary {
     pub bytes: u64,
     pub seconds: f64,
     pub stats: Vec<FileStats>,
+    /// the statistics of every input argument's files together, by argument index
+    /// ([`super::inputs::Job::arg`])
+    pub by_arg: std::collections::BTreeMap<usize, UsageAccumulator>,
+    /// input arguments with a failed file (their statistics are incomplete)
+    pub failed_args: std::collections::BTreeSet<usize>,
 }
 
 impl Summary {
@@ -390,10 +475,24 @@ pub fn teacher_all(
                 s.tokens += o.tokens as u64;
                 s.bytes += o.bytes;
                 s.stats.extend(o.stats);
+                if let Some(u) = o.usage {
+                    match s.by_arg.get_mut(&job.arg) {
+                        Some(a) => a.merge(&u),
+                        None => {
+                            s.by_arg.insert(job.arg, u);
+                        }
+                    }
+                }
             }
             Err(e) => {
                 let msg = format!("{e:#}");
                 report(&job.input, &msg);
+                if opts.stats {
+                    // keeps its place (and number) in the statistics, with no usage
+                    s.stats
+                        .push(UsageAccumulator::new(teacher.k()).finish(&job.input));
+                    s.failed_args.insert(job.arg);
+                }
                 s.failed.push((job.input.clone(), msg));
                 if opts.fail_fast {
                     break;
