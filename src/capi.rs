@@ -195,6 +195,8 @@ fn engine_mut<'a>(h: *mut TravproEngine) -> Result<&'a mut Engine, Failure> {
 /// Loads a packed model file (`model_path`), or the embedded demo model when it is null, on the
 /// adapter the environment selects (WGPU_BACKEND, WGPU_ADAPTER_NAME). Writes the handle to `out`.
 /// GEMM precision from TRAVPRO_PRECISION: f32 (default), f16 or auto (f16 where offered).
+/// The adapter from TRAVPRO_GPU: its number in `travpro info` under the same WGPU_BACKEND
+/// (default: WGPU_ADAPTER_NAME, else by WGPU_POWER_PREF).
 ///
 /// # Safety
 /// `model_path` is null or a NUL-terminated string; `out` points to writable storage.
@@ -218,6 +220,14 @@ pub unsafe extern "C" fn travpro_engine_new(
         if let Ok(p) = std::env::var("TRAVPRO_PRECISION") {
             options.precision = crate::model::PrecisionChoice::parse(&p)
                 .map_err(|e| (TRAVPRO_ERR_ARGUMENT, format!("TRAVPRO_PRECISION: {e:#}")))?;
+        }
+        if let Ok(g) = std::env::var("TRAVPRO_GPU") {
+            options.gpu = Some(g.trim().parse().map_err(|_| {
+                (
+                    TRAVPRO_ERR_ARGUMENT,
+                    format!("TRAVPRO_GPU={g:?}: expected an adapter number from `travpro info`"),
+                )
+            })?);
         }
         let engine = Engine::from_file(path.as_deref(), options)
             .map_err(|e| (TRAVPRO_ERR_MODEL, format!("{e:#}")))?;

@@ -25,6 +25,11 @@ use travpro::pipeline::{bench, inputs, score, teacher, tokens};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// GPU adapter number, as `travpro info` numbers them under the same WGPU_BACKEND
+    /// (default: WGPU_ADAPTER_NAME, else the first discrete, integrated, other, virtual, CPU
+    /// adapter by WGPU_POWER_PREF)
+    #[arg(long, global = true, value_name = "N")]
+    gpu: Option<usize>,
 }
 
 /// Where the model comes from, and how it is checked.
@@ -75,7 +80,9 @@ enum TeacherSave {
 
 #[derive(Subcommand)]
 enum Command {
-    /// List GPU adapters with their backend, features and limits (honours WGPU_BACKEND, WGPU_ADAPTER_NAME).
+    /// List GPU adapters (numbered as --gpu takes them) with their backend, features and limits,
+    /// and mark the one a command would use (honours --gpu, WGPU_BACKEND, WGPU_ADAPTER_NAME,
+    /// WGPU_POWER_PREF).
     Info,
     /// Pack a transformers backbone + PEFT LoRA (merged) + heads file into one model file.
     Convert {
@@ -142,15 +149,21 @@ enum Command {
         inputs: Vec<PathBuf>,
     },
     /// Benchmark the student: startup, latency p50/p90, images/s, GPU time and GFLOP/s per kernel family.
+    ///
+    /// Defaults: the ViT-B/16 model at 512² (`--model vitb16-512`: minutes on a CPU adapter such
+    /// as lavapipe; `--model demo` for a quick look) and `--precision auto` (f16 where the
+    /// adapter has SHADER_F16, lavapipe included), unlike score/eval/adapt, which default to f32.
     Bench {
         /// a packed model file, `demo` (the embedded one), or a named synthetic configuration
-        /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64)
-        #[arg(long, default_value = "vitb16-512")]
-        model: String,
+        /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64;
+        /// the default)
+        #[arg(long)]
+        model: Option<String>,
         /// batch sizes, comma-separated
         #[arg(long, default_value = "1", value_delimiter = ',')]
         batch: Vec<usize>,
-        /// f32, f16 (needs SHADER_F16) or auto (f16 where the adapter has it)
+        /// f32, f16 (needs SHADER_F16) or auto (f16 where the adapter has it; the bench's
+        /// default, where score/eval/adapt default to f32)
         #[arg(long, default_value = "auto")]
         precision: PrecisionChoice,
         /// GEMM kernels: portable, coop (cooperative matrices, f16) or auto (coop where offered
@@ -367,6 +380,11 @@ fn run_teacher_norm(
     if let Some(p) = problems.first() {
         bail!("{p}");
     }
+    {
+        let mut read: Vec<&std::path::Path> = jobs.iter().map(|j| j.input.as_path()).collect();
+        read.extend(bank.as_deref());
+        inputs::refuse_output_is_input(&output, &read)?;
+    }
     if jobs.is_empty() {
         bail!("no token files found in the inputs");
     }
@@ -466,6 +484,8 @@ fn run_teacher_norm(
 }
 
 fn run(cli: Cli) -> Result<(), Failure> {
+    let gpu_index = cli.gpu;
+    gpu::select_gpu(gpu_index);
     match cli.command {
         Command::Bench {
             model,
@@ -479,6 +499,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             no_startup,
             json,
         } => {
+            let model_given = model.is_some();
+            let model = model.unwrap_or_else(|| "vitb16-512".to_string());
             let weights = bench_weights(&model)?;
             if gemm != GemmPath::Portable {
                 gpu::request_coop_matrix(true);
@@ -509,6 +531,12 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 let (s, g, st) = r?;
                 (Some(s), g, st)
             };
+            if !model_given && gpu.info.device_type == wgpu::DeviceType::Cpu {
+                eprintln!(
+                    "travpro: benchmarking ViT-B/16 at 512² (the default --model vitb16-512) on a CPU adapter: \
+                     minutes per run; `travpro bench --model demo` is a quick look"
+                );
+            }
             let runs = bench::run(&mut student, &opts)?;
             let report = bench::BenchReport {
                 adapter: gpu.describe(),
@@ -531,7 +559,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Info => {
-            print!("{}", gpu::info_report());
+            let (report, chosen) = gpu::info_report(gpu_index)?;
+            print!("{report}");
+            chosen.context("no adapter would be used")?;
             Ok(())
         }
         Command::Convert {
@@ -545,6 +575,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let load = Load {
                 check_finite: !no_check_finite,
             };
+            {
+                let mut read: Vec<PathBuf> = vec![heads.clone()];
+                for d in std::iter::once(&backbone).chain(lora.as_ref()) {
+                    if let Ok(entries) = std::fs::read_dir(d) {
+                        read.extend(entries.flatten().map(|e| e.path()));
+                    }
+                }
+                let read: Vec<&std::path::Path> = read.iter().map(|p| p.as_path()).collect();
+                inputs::refuse_output_is_input(&output, &read)?;
+            }
             let w = StudentWeights::from_parts_with(&backbone, lora.as_deref(), &heads, &load)?;
             let dt = match dtype {
                 DType::F32 => safetensors::Dtype::F32,
@@ -731,15 +771,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
             } else {
                 if pairs_file.is_some() {
                     println!(
-                        "pairs: {} scored, {skipped} skipped, {} images",
-                        rep.pairs, ev.frames
+                        "pairs: {} scored, {skipped} skipped, {}",
+                        rep.pairs,
+                        inputs::count(ev.frames, "image")
                     );
-                    println!(
-                        "accuracy: {:.4} ({}/{})",
-                        rep.accuracy(),
-                        rep.correct,
-                        rep.pairs
-                    );
+                    match rep.accuracy() {
+                        Some(a) => {
+                            println!("accuracy: {a:.4} ({}/{})", rep.correct, rep.pairs)
+                        }
+                        None => println!("accuracy: n/a (no pair was scored)"),
+                    }
                     let width = rep.relations.keys().map(|k| k.len()).max().unwrap_or(0);
                     for (k, &(n, c)) in &rep.relations {
                         println!("  {k:width$}  {n:6} pairs  {:.4}", c as f64 / n as f64);
@@ -775,10 +816,41 @@ fn run(cli: Cli) -> Result<(), Failure> {
             batch,
             root,
         } => {
-            let weights = model.load()?;
+            let opts = AdaptOptions {
+                beta,
+                lr,
+                steps,
+                weight_decay,
+                batch_pairs,
+                seed,
+            };
+            opts.check()?;
+            if batch == 0 {
+                return Err(anyhow::anyhow!("--batch must be at least 1").into());
+            }
             let (train, mut errors) = pairs::read_pairs_in(&train_file, root.as_deref())?;
             let (valp, val_errors) = pairs::read_pairs_in(&val, root.as_deref())?;
             errors.extend(val_errors);
+            {
+                let mut read: Vec<&std::path::Path> = vec![&train_file, &val];
+                read.extend(model.model.as_deref());
+                for p in train.iter().chain(&valp) {
+                    read.push(&p.pos.image);
+                    read.push(&p.neg.image);
+                }
+                inputs::refuse_output_is_input(&output, &read)?;
+            }
+            if train_file
+                .canonicalize()
+                .ok()
+                .is_some_and(|t| val.canonicalize().ok() == Some(t))
+            {
+                eprintln!(
+                    "travpro: warning: --pairs and --val are the same file ({}): the VAL accuracy then measures fit, not generalisation",
+                    val.display()
+                );
+            }
+            let weights = model.load()?;
             let mut student = model.student(Gpu::new()?, &weights)?;
             let req = Request {
                 sets: vec![&train, &valp],
@@ -806,14 +878,6 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 .into());
             }
             let moments = ev.moments.expect("moments were requested");
-            let opts = AdaptOptions {
-                beta,
-                lr,
-                steps,
-                weight_decay,
-                batch_pairs,
-                seed,
-            };
             let fit = adapt::fit(&train_d, &val_d, &moments, &opts);
             let mut meta = std::collections::HashMap::new();
             for (k, v) in [

@@ -15,12 +15,20 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
+    if !dir.is_dir() {
+        anyhow::bail!(
+            "cannot write {}: the directory {} does not exist",
+            path.display(),
+            dir.display()
+        );
+    }
     let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
     let res = (|| {
-        let mut f =
-            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        // errors name the file asked for; the temporary file is an implementation detail
+        let mut f = std::fs::File::create(&tmp)
+            .with_context(|| format!("cannot write {}", path.display()))?;
         f.write_all(bytes)
-            .with_context(|| format!("writing {}", tmp.display()))?;
+            .with_context(|| format!("cannot write {}", path.display()))?;
         f.sync_data().ok();
         std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))
     })();

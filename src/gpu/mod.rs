@@ -47,50 +47,148 @@ fn instance_from_env() -> wgpu::Instance {
     wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env())
 }
 
-fn backends_from_env() -> wgpu::Backends {
-    wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY)
+/// The names `WGPU_BACKEND` takes (comma-separated), as wgpu parses them.
+pub const BACKEND_NAMES: &str =
+    "vulkan (vk), dx12 (d3d12), metal (mtl), gl (opengl, gles), webgpu, noop";
+
+/// The backends `WGPU_BACKEND` selects (default: wgpu's primary ones: Vulkan, Metal, DX12,
+/// WebGPU); an unknown or empty name is an error listing the valid ones (wgpu itself would
+/// ignore it and find no adapter).
+pub fn backends_from_env() -> Result<wgpu::Backends> {
+    let Ok(v) = std::env::var("WGPU_BACKEND") else {
+        return Ok(wgpu::Backends::PRIMARY);
+    };
+    for item in v.to_lowercase().split(',').map(str::trim) {
+        let known = [
+            "vulkan", "vk", "dx12", "d3d12", "metal", "mtl", "opengl", "gles", "gl", "webgpu",
+            "noop",
+        ];
+        if !known.contains(&item) {
+            bail!("WGPU_BACKEND={v:?}: unknown backend {item:?}; valid (comma-separated): {BACKEND_NAMES}");
+        }
+    }
+    Ok(wgpu::Backends::from_comma_list(&v))
 }
 
-/// Every adapter the environment's backends offer.
-pub fn list_adapters() -> Vec<wgpu::Adapter> {
+/// `WGPU_POWER_PREF`: low, high (the default) or none; anything else is an error.
+pub fn power_preference_from_env() -> Result<wgpu::PowerPreference> {
+    match std::env::var("WGPU_POWER_PREF") {
+        Err(_) => Ok(wgpu::PowerPreference::HighPerformance),
+        Ok(v) => match v.to_lowercase().as_str() {
+            "low" => Ok(wgpu::PowerPreference::LowPower),
+            "high" => Ok(wgpu::PowerPreference::HighPerformance),
+            "none" => Ok(wgpu::PowerPreference::None),
+            _ => bail!("WGPU_POWER_PREF={v:?}: valid values are low, high, none"),
+        },
+    }
+}
+
+/// Every adapter the environment's backends offer, in the order `travpro info` numbers them
+/// (the numbers `--gpu` takes).
+pub fn list_adapters() -> Result<Vec<wgpu::Adapter>> {
+    let backends = backends_from_env()?;
     let instance = instance_from_env();
-    pollster::block_on(instance.enumerate_adapters(backends_from_env()))
+    Ok(pollster::block_on(instance.enumerate_adapters(backends)))
 }
 
-fn pick_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
-    let backends = backends_from_env();
+/// The adapter index `--gpu` / [`select_gpu`] asked for (`usize::MAX`: none).
+static SELECTED_GPU: AtomicU64 = AtomicU64::new(u64::MAX);
+
+/// Devices opened by [`Gpu::new`], [`Gpu::open`] and [`Gpu::open_with`] after this call use
+/// adapter `index` of [`list_adapters`] (`None`: the environment's choice). The CLI's `--gpu`.
+pub fn select_gpu(index: Option<usize>) {
+    SELECTED_GPU.store(index.map_or(u64::MAX, |i| i as u64), Ordering::Relaxed);
+}
+
+/// The index [`select_gpu`] set, if any.
+pub fn selected_gpu() -> Option<usize> {
+    match SELECTED_GPU.load(Ordering::Relaxed) {
+        u64::MAX => None,
+        i => Some(i as usize),
+    }
+}
+
+fn no_adapter_hint() -> String {
+    "on Linux install a Vulkan driver (e.g. `apt-get install mesa-vulkan-drivers` for the CPU \
+     driver lavapipe)"
+        .to_string()
+}
+
+/// Which of `adapters` a command uses: `index` (`--gpu N`), else the first whose name contains
+/// `WGPU_ADAPTER_NAME` (case-insensitive), else the first by `WGPU_POWER_PREF` (high: discrete,
+/// integrated, other, virtual, CPU; low: integrated first; none: the first), as wgpu's
+/// `request_adapter` orders them.
+pub fn choose_adapter(adapters: &[wgpu::Adapter], index: Option<usize>) -> Result<usize> {
+    let names = || {
+        if adapters.is_empty() {
+            "none".to_string()
+        } else {
+            adapters
+                .iter()
+                .enumerate()
+                .map(|(i, a)| format!("{i}: {}", a.get_info().name))
+                .collect::<Vec<_>>()
+                .join(", ")
+        }
+    };
+    let backend = std::env::var("WGPU_BACKEND").map_or("default".to_string(), |v| format!("{v:?}"));
+    if let Some(i) = index {
+        if i >= adapters.len() {
+            bail!(
+                "GPU adapter {i} asked for (--gpu, TRAVPRO_GPU): there {} under WGPU_BACKEND={backend} ({}); `travpro info` lists them",
+                match adapters.len() {
+                    1 => "is 1 adapter".to_string(),
+                    n => format!("are {n} adapters"),
+                },
+                names()
+            );
+        }
+        return Ok(i);
+    }
+    if adapters.is_empty() {
+        bail!(
+            "no GPU adapter found under WGPU_BACKEND={backend}; {}",
+            no_adapter_hint()
+        );
+    }
     if let Ok(name) = std::env::var("WGPU_ADAPTER_NAME") {
         let want = name.to_lowercase();
-        let adapters = pollster::block_on(instance.enumerate_adapters(backends));
-        let names: Vec<String> = adapters.iter().map(|a| a.get_info().name).collect();
         return adapters
-            .into_iter()
-            .find(|a| a.get_info().name.to_lowercase().contains(&want))
+            .iter()
+            .position(|a| a.get_info().name.to_lowercase().contains(&want))
             .ok_or_else(|| {
                 anyhow!(
                     "WGPU_ADAPTER_NAME={name:?} matches no adapter; available: {}",
-                    if names.is_empty() {
-                        "none".to_string()
-                    } else {
-                        names.join(", ")
-                    }
+                    names()
                 )
             });
     }
-    let power_preference =
-        wgpu::PowerPreference::from_env().unwrap_or(wgpu::PowerPreference::HighPerformance);
-    pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
-        power_preference,
-        force_fallback_adapter: false,
-        compatible_surface: None,
-        apply_limit_buckets: false,
-    }))
-    .map_err(|e| {
-        anyhow!(
-            "no GPU adapter found ({e}); on Linux install a Vulkan driver \
-             (e.g. `apt-get install mesa-vulkan-drivers` for the CPU driver lavapipe)"
-        )
-    })
+    let pref = power_preference_from_env()?;
+    let order = |t: wgpu::DeviceType| -> u8 {
+        let low = pref == wgpu::PowerPreference::LowPower;
+        match t {
+            wgpu::DeviceType::DiscreteGpu if low => 2,
+            wgpu::DeviceType::IntegratedGpu if low => 1,
+            wgpu::DeviceType::DiscreteGpu => 1,
+            wgpu::DeviceType::IntegratedGpu => 2,
+            wgpu::DeviceType::Other => 3,
+            wgpu::DeviceType::VirtualGpu => 4,
+            wgpu::DeviceType::Cpu => 5,
+        }
+    };
+    if pref == wgpu::PowerPreference::None {
+        return Ok(0);
+    }
+    Ok((0..adapters.len())
+        .min_by_key(|&i| (order(adapters[i].get_info().device_type), i))
+        .expect("not empty"))
+}
+
+fn pick_adapter(index: Option<usize>) -> Result<wgpu::Adapter> {
+    power_preference_from_env()?;
+    let mut adapters = list_adapters()?;
+    let i = choose_adapter(&adapters, index)?;
+    Ok(adapters.swap_remove(i))
 }
 
 /// Whether to open the device with cooperative matrices: the adapter offers them with a
@@ -130,12 +228,18 @@ impl Gpu {
     /// (Jetson, laptops) when the adapter offers `MAPPABLE_PRIMARY_BUFFERS`;
     /// `TRAVPRO_UNIFIED_MEMORY=0` turns it off, `=1` asks for it on any adapter.
     pub fn new() -> Result<Arc<Gpu>> {
+        Gpu::new_on(selected_gpu())
+    }
+
+    /// As [`Gpu::new`] on adapter `index` of [`list_adapters`] (`None`: the environment's
+    /// choice, [`choose_adapter`]).
+    pub fn new_on(index: Option<usize>) -> Result<Arc<Gpu>> {
         let want = match std::env::var("TRAVPRO_UNIFIED_MEMORY").as_deref() {
             Ok("0") => Some(false),
             Ok("1") => Some(true),
             _ => None,
         };
-        Gpu::open(want)
+        Gpu::open_on(index, want, pipeline_cache_dir_from_env().as_deref())
     }
 
     /// As [`Gpu::new`], with unified memory on (`Some(true)`, where the adapter allows), off, or
@@ -146,8 +250,17 @@ impl Gpu {
 
     /// As [`Gpu::open`], keeping compiled pipelines in `cache_dir` (none: no pipeline cache).
     pub fn open_with(unified_memory: Option<bool>, cache_dir: Option<&Path>) -> Result<Arc<Gpu>> {
-        let instance = instance_from_env();
-        let adapter = pick_adapter(&instance)?;
+        Gpu::open_on(selected_gpu(), unified_memory, cache_dir)
+    }
+
+    /// As [`Gpu::open_with`] on adapter `index` of [`list_adapters`] (`None`: the
+    /// environment's choice, [`choose_adapter`]).
+    pub fn open_on(
+        index: Option<usize>,
+        unified_memory: Option<bool>,
+        cache_dir: Option<&Path>,
+    ) -> Result<Arc<Gpu>> {
+        let adapter = pick_adapter(index)?;
         let info = adapter.get_info();
         let limits = adapter.limits();
         let mappable = wgpu::Features::MAPPABLE_PRIMARY_BUFFERS;
@@ -430,21 +543,24 @@ impl Gpu {
 }
 
 /// The `travpro info` report: every adapter, its backend, features and limits.
-pub fn info_report() -> String {
+/// `travpro info`: every adapter under `WGPU_BACKEND`, numbered as `--gpu` takes them, the one a
+/// command would use (with `index`, `WGPU_ADAPTER_NAME`, `WGPU_POWER_PREF`) marked
+/// `<- used`. The second value says why none would be used, if so.
+pub fn info_report(index: Option<usize>) -> Result<(String, Result<usize>)> {
     use std::fmt::Write;
     let mut s = String::new();
-    let adapters = list_adapters();
-    if adapters.is_empty() {
-        let _ = writeln!(
-            s,
-            "no adapters found (backends from WGPU_BACKEND: {:?})",
-            backends_from_env()
-        );
-    }
+    power_preference_from_env()?;
+    let adapters = list_adapters()?;
+    let chosen = choose_adapter(&adapters, index);
     for (i, a) in adapters.iter().enumerate() {
         let info = a.get_info();
         let l = a.limits();
-        let _ = writeln!(s, "adapter {i}: {}", info.name);
+        let mark = if chosen.as_ref().ok() == Some(&i) {
+            "  <- used"
+        } else {
+            ""
+        };
+        let _ = writeln!(s, "adapter {i}: {}{mark}", info.name);
         let _ = writeln!(
             s,
             "  backend: {:?}, type: {:?}",
@@ -476,5 +592,5 @@ pub fn info_report() -> String {
             l.max_storage_buffers_per_shader_stage
         );
     }
-    s
+    Ok((s, chosen))
 }

@@ -80,6 +80,35 @@ pub struct AdaptOptions {
     pub seed: u64,
 }
 
+impl AdaptOptions {
+    /// Refuses options no fit can use: β ≥ 0 and weight decay ≥ 0 (finite), a finite positive
+    /// learning rate, at least one step, at least one pair per step.
+    pub fn check(&self) -> anyhow::Result<()> {
+        if !(self.beta.is_finite() && self.beta >= 0.0) {
+            anyhow::bail!("--beta {}: β must be a finite number ≥ 0", self.beta);
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            anyhow::bail!(
+                "--lr {}: the learning rate must be a finite number > 0",
+                self.lr
+            );
+        }
+        if self.steps == 0 {
+            anyhow::bail!("--steps 0: at least 1 step");
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            anyhow::bail!(
+                "--weight-decay {}: must be a finite number ≥ 0",
+                self.weight_decay
+            );
+        }
+        if self.batch_pairs == Some(0) {
+            anyhow::bail!("--batch-pairs 0: at least 1 pair per step");
+        }
+        Ok(())
+    }
+}
+
 impl Default for AdaptOptions {
     fn default() -> Self {
         AdaptOptions {

@@ -167,6 +167,22 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<(String, Vec<usize>, bool)> {
     v
 }
 
+/// Every value of `tensors` finite, else an error naming `what` (the file they came from).
+fn check_finite_in<'a, I>(tensors: I, what: &str) -> Result<()>
+where
+    I: IntoIterator<Item = (&'a String, &'a Tensor)>,
+{
+    for (name, t) in tensors {
+        if let Some(i) = t.data.iter().position(|v| !v.is_finite()) {
+            bail!(
+                "{what}: tensor {name}: element {i} is {} (weights must be finite)",
+                t.data[i]
+            );
+        }
+    }
+    Ok(())
+}
+
 impl StudentWeights {
     /// Checks names, shapes and finiteness ([`Self::validate_shapes`] and
     /// [`Self::check_finite`]).
@@ -249,6 +265,11 @@ impl StudentWeights {
             BackboneConfig::from_hf_json(&text).with_context(|| cfg_path.display().to_string())?;
         let mut tensors = read_backbone_tensors(backbone_dir)?;
         let (heads_cfg, heads_tensors) = read_heads(heads_file, &backbone)?;
+        if load.check_finite {
+            // the scan names the file a bad value came from
+            check_finite_in(&tensors, &backbone_dir.display().to_string())?;
+            check_finite_in(&heads_tensors, &heads_file.display().to_string())?;
+        }
         tensors.extend(heads_tensors);
         let mut w = StudentWeights {
             config: ModelConfig {
@@ -268,7 +289,12 @@ impl StudentWeights {
             w.validate_shapes().context("after merging LoRA")?;
         }
         if load.check_finite {
-            w.check_finite()?;
+            match lora_dir {
+                Some(d) => w
+                    .check_finite()
+                    .with_context(|| format!("after merging the LoRA in {}", d.display()))?,
+                None => w.check_finite()?,
+            }
         }
         Ok(w)
     }

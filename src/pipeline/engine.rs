@@ -41,6 +41,10 @@ pub struct EngineOptions {
     /// GEMM precision: f32 (the default, what `travpro score` computes), f16, or auto (f16
     /// where the adapter has SHADER_F16). The C API reads `TRAVPRO_PRECISION`.
     pub precision: PrecisionChoice,
+    /// The adapter, by its number in `travpro info` under the same WGPU_BACKEND
+    /// ([`crate::gpu::list_adapters`]); `None`: the environment's choice (WGPU_ADAPTER_NAME,
+    /// WGPU_POWER_PREF). The C API reads `TRAVPRO_GPU`.
+    pub gpu: Option<usize>,
 }
 
 impl Default for EngineOptions {
@@ -48,6 +52,7 @@ impl Default for EngineOptions {
         EngineOptions {
             want_features: false,
             precision: PrecisionChoice::Fixed(Precision::F32),
+            gpu: None,
         }
     }
 }
@@ -66,10 +71,14 @@ pub struct Engine {
 }
 
 impl Engine {
-    /// Opens the adapter the environment selects (WGPU_BACKEND, WGPU_ADAPTER_NAME) and uploads
-    /// the model.
+    /// Opens adapter `options.gpu`, or the one the environment selects (WGPU_BACKEND,
+    /// WGPU_ADAPTER_NAME, WGPU_POWER_PREF), and uploads the model.
     pub fn new(weights: &StudentWeights, options: EngineOptions) -> Result<Engine> {
-        Engine::with_gpu(Gpu::new()?, weights, options)
+        let gpu = match options.gpu {
+            Some(i) => Gpu::new_on(Some(i))?,
+            None => Gpu::new()?,
+        };
+        Engine::with_gpu(gpu, weights, options)
     }
 
     pub fn with_gpu(

@@ -243,12 +243,9 @@ pub struct PairReport {
 }
 
 impl PairReport {
-    pub fn accuracy(&self) -> f64 {
-        if self.pairs == 0 {
-            0.0
-        } else {
-            self.correct as f64 / self.pairs as f64
-        }
+    /// correct / pairs; `None` when no pair was scored (no accuracy, not 0).
+    pub fn accuracy(&self) -> Option<f64> {
+        (self.pairs > 0).then(|| self.correct as f64 / self.pairs as f64)
     }
 }
 

@@ -482,7 +482,7 @@ impl NpyStream {
             .unwrap_or_default();
         let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
         let f = std::fs::File::create(&tmp)
-            .map_err(|e| anyhow::anyhow!("creating {}: {e}", tmp.display()))?;
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
         let mut s = NpyStream {
             path: path.to_path_buf(),
             tmp,
@@ -492,7 +492,7 @@ impl NpyStream {
         };
         if let Some(w) = s.file.as_mut() {
             w.write_all(&npy_header_f32(shape))
-                .map_err(|e| anyhow::anyhow!("writing {}: {e}", s.tmp.display()))?;
+                .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", s.path.display()))?;
         }
         Ok(s)
     }
@@ -510,7 +510,7 @@ impl NpyStream {
         let w = self.file.as_mut().expect("NpyStream used after finish");
         // .npy '<f4' is little-endian: the byte order of every target wgpu runs on
         w.write_all(bytemuck::cast_slice(data))
-            .map_err(|e| anyhow::anyhow!("writing {}: {e}", self.tmp.display()))?;
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", self.path.display()))?;
         self.written += data.len();
         Ok(())
     }
@@ -529,7 +529,7 @@ impl NpyStream {
         let w = self.file.take().expect("NpyStream finished twice");
         let res = w
             .into_inner()
-            .map_err(|e| anyhow::anyhow!("writing {}: {}", self.tmp.display(), e.error()))
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {}", self.path.display(), e.error()))
             .and_then(|f| {
                 f.sync_data().ok();
                 drop(f);
