@@ -135,11 +135,11 @@ impl Default for OverlayOptions {
 }
 
 /// Opacity of the colour over the photo.
-pub const OVERLAY_ALPHA: f32 = 0.6;
+const OVERLAY_ALPHA: f32 = 0.6;
 /// The colour non-ground is tinted towards.
-pub const NONGROUND_RGB: [f32; 3] = [230.0, 30.0, 30.0];
+const NONGROUND_RGB: [f32; 3] = [230.0, 30.0, 30.0];
 /// At most this share of the colour is replaced by [`NONGROUND_RGB`] (at π ≥ 0.75).
-pub const NONGROUND_TINT: f32 = 0.7;
+const NONGROUND_TINT: f32 = 0.7;
 
 /// The soft non-ground tint: 0 for π ≤ 0.25, rising linearly to [`NONGROUND_TINT`] at π ≥ 0.75.
 pub fn nonground_tint(pi: f32) -> f32 {
