@@ -77,8 +77,8 @@ fn convert_then_score_a_directory_matches_pytorch() {
         let png = image::open(format!("{s}.png")).unwrap();
         assert_eq!(
             (png.width(), png.height()),
-            (96, 64),
-            "the overlay has the image's size"
+            (96, 64 + travpro::pipeline::output::legend_height(96)),
+            "the overlay has the image's size, plus the legend band below"
         );
     }
 }
@@ -278,9 +278,10 @@ fn the_embedded_demo_model_scores_the_examples() {
         let (_, pi) = npy(&out.join(format!("{stem}.nonground.npy")));
         assert!(pi.iter().all(|&p| (0.0..=1.0).contains(&p)));
     }
-    // rocket.jpg is 640×427: the overlay keeps the original size
+    // rocket.jpg is 640×427: the overlay keeps the original size (plus the legend band: 32 rows
+    // at 512 to 767 pixels wide)
     let png = image::open(out.join("rocket.png")).unwrap();
-    assert_eq!((png.width(), png.height()), (640, 427));
+    assert_eq!((png.width(), png.height()), (640, 427 + 32));
 }
 
 #[test]

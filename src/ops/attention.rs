@@ -95,12 +95,6 @@ impl Attention {
         self.vec4
     }
 
-    /// `qkv` [B·N, 3·D] → `out` [B·N, D], RoPE applied on the fly to the q and k of the
-    /// `s.hp`×`s.wp` patch tokens behind the `s.prefix` CLS/register tokens; `cos`, `sin` are the
-    /// [hp·wp, head_dim] tables of [`rope::tables`] (when there are no patch tokens, any buffers
-    /// of at least 16 bytes).
-    /// Panics when the shape does not add up or a buffer is too small (the kernel has no bounds
-    /// checks).
     /// Keys per workgroup-memory tile.
     pub fn key_tile(&self) -> usize {
         self.tk
@@ -120,7 +114,12 @@ impl Attention {
         (s.batch * s.heads * s.tokens * splits * (self.head_dim + 2) * 4) as u64
     }
 
-    /// One launch, the key range not split: `qkv` [B·N, 3·D] → `out` [B·N, D].
+    /// One launch, the key range not split: `qkv` [B·N, 3·D] → `out` [B·N, D], RoPE applied on
+    /// the fly to the q and k of the `s.hp`×`s.wp` patch tokens behind the `s.prefix`
+    /// CLS/register tokens; `cos`, `sin` are the [hp·wp, head_dim] tables of [`rope::tables`]
+    /// (when there are no patch tokens, any buffers of at least 16 bytes).
+    /// Panics when the shape does not add up or a buffer is too small (the kernel has no bounds
+    /// checks).
     pub fn record(
         &self,
         gpu: &Gpu,
