@@ -342,6 +342,8 @@ fn load_site(path: &std::path::Path, weights: &StudentWeights) -> Result<Site> {
 fn print_errors(errors: &[pairs::LineError]) {
     let mut sorted: Vec<&pairs::LineError> = errors.iter().collect();
     sorted.sort_by(|a, b| (&a.file, a.line).cmp(&(&b.file, b.line)));
+    // one file read twice (the same --pairs and --val) reports each bad line once
+    sorted.dedup_by(|a, b| a.file == b.file && a.line == b.line && a.message == b.message);
     for e in sorted {
         eprintln!("travpro: skipped {e}");
     }
@@ -919,10 +921,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 );
             } else {
                 println!(
-                    "{} TRAIN pairs, {} VAL pairs, {} frames",
-                    train_d.len(),
-                    val_d.len(),
-                    ev.frames
+                    "TRAIN: {}, VAL: {}, {}",
+                    inputs::count(train_d.len(), "pair"),
+                    inputs::count(val_d.len(), "pair"),
+                    inputs::count(ev.frames, "frame")
                 );
                 let every = (steps / 10).max(1);
                 println!("  step      loss   VAL acc");

@@ -525,12 +525,12 @@ fn adapt_options_are_validated_before_any_work() {
         "--steps",
         "3",
     ]);
-    assert!(
-        text(&o).contains("--pairs and --val are the same file"),
-        "{}",
-        text(&o)
-    );
+    let t = text(&o);
+    assert!(t.contains("--pairs and --val are the same file"), "{t}");
     assert!(out.exists());
+    // a bad line of the one file is reported once, not once for TRAIN and once for VAL
+    let bad: Vec<&str> = t.lines().filter(|l| l.contains("pairs.jsonl:4:")).collect();
+    assert_eq!(bad.len(), 1, "{t}");
 }
 
 #[test]
