@@ -174,3 +174,48 @@ def test_bad_options_are_refused(vlm, tmp_path, capsys):
     assert main(["tokens", "--vlm", str(tmp_path), "-q", "-o", str(tmp_path / "out"), str(tmp_path / "z.png")]) == 2
     assert "no config.json" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_f16_tokens_are_stored_as_f16(vlm, tmp_path):
+    d, _ = vlm
+    random_image((64, 96), 5).save(tmp_path / "x.png")
+    for dt in ("f16", "f32"):
+        assert main(["tokens", "--vlm", str(d / "full"), "--layer", "2", "--size", "64x96", "--dtype", dt, "-q",
+                     "-o", str(tmp_path / dt), str(tmp_path / "x.png")]) == 0
+    a, b = tokens_of(tmp_path / "f32" / "x.safetensors"), tokens_of(tmp_path / "f16" / "x.safetensors")
+    assert a.dtype == torch.float32 and b.dtype == torch.float16
+    assert float((a - b.float()).abs().max()) <= 1e-2 * float(a.abs().max())
+
+
+def test_travpro_teacher_reads_the_tokens(vlm, tmp_path):
+    """The files feed `travpro teacher` unchanged: its d̂ equals the README's formula computed in numpy."""
+    import subprocess
+
+    from safetensors.numpy import save_file
+    from test_export import BIN
+
+    d, _ = vlm
+    os.makedirs(tmp_path / "in" / "sub")
+    random_image((64, 96), 6).save(tmp_path / "in" / "sub" / "x.png")
+    assert main(["tokens", "--vlm", str(d / "full"), "--layer", "2", "--size", "64x96", "-q", "-o",
+                 str(tmp_path / "tok"), str(tmp_path / "in")]) == 0
+    z = tokens_of(tmp_path / "tok" / "sub" / "x.safetensors").double().numpy()  # [2, 3, 40]
+    rng = np.random.default_rng(0)
+    bank = {"bank": rng.normal(size=(5, 40)).astype(np.float32), "token_mean": z.mean((0, 1)).astype(np.float32),
+            "token_std": (z.std((0, 1)) + 0.1).astype(np.float32), "scores": rng.normal(size=5).astype(np.float32),
+            "log_tau": np.array([-1.0], np.float32), "map_mean": np.array([0.2], np.float32),
+            "map_std": np.array([1.5], np.float32)}
+    save_file(bank, str(tmp_path / "bank.safetensors"))
+    assert os.path.isfile(BIN), f"no travpro binary at {BIN}"
+    r = subprocess.run([BIN, "teacher", "--bank", str(tmp_path / "bank.safetensors"), "-o", str(tmp_path / "maps"),
+                        str(tmp_path / "tok")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    b = {k: v.astype(np.float64) for k, v in bank.items()}
+    x = (z - b["token_mean"]) / b["token_std"]
+    x /= np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
+    logit = x @ b["bank"].T / np.exp(b["log_tau"][0])
+    alpha = np.exp(logit - logit.max(-1, keepdims=True))
+    alpha /= alpha.sum(-1, keepdims=True)
+    want = (alpha @ b["scores"] - b["map_mean"][0]) / b["map_std"][0]
+    got = np.load(tmp_path / "maps" / "sub" / "x.teacher.npy")
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
