@@ -59,6 +59,8 @@ def test_export_layout(trained, backbone):
         shapes = {k: list(f.get_slice(k).get_shape()) for k in f.keys()}
     assert shapes == {"proj.weight": [16, 48], "proj.bias": [16], "nonground.weight": [1, 16], "nonground.bias": [1],
                       "preference.weight": [1, 16], "preference.bias": [1]}
+    info = json.loads((out / "export.json").read_text())
+    assert info["step"] == 8 and info["grid"] == [3, 4] and info["backbone"] == os.path.abspath(backbone)
     # an existing non-empty DIR is not overwritten without --force
     assert main(["export", str(run), "-o", str(out)]) == 2
 
