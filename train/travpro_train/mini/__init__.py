@@ -1,0 +1,1 @@
+"""The paper's pipeline in miniature: a procedural terrain dataset (dataset.py)."""
