@@ -136,6 +136,8 @@ def test_resume_continues_exactly(dataset, backbone, tmp_path, monkeypatch):
         main(args_for(dataset, backbone, tmp_path / "b"))
     monkeypatch.setattr(student, "step_loss", real)
     assert main(args_for(dataset, backbone, tmp_path / "b")) == 2  # no overwrite without --resume
+    with open(tmp_path / "b" / "log.jsonl", "a") as f:
+        f.write('{"step": 5, "lo')  # a line cut short by the kill
     assert main(args_for(dataset, backbone, tmp_path / "b", "--resume")) == 0
     a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
     b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)

@@ -144,8 +144,14 @@ def train(args) -> int:
     _write_json(os.path.join(run, "config.json"), cfg)
     log_path = os.path.join(run, "log.jsonl")
     if args.resume and os.path.exists(log_path):  # drop lines logged after the checkpoint
+        def before_checkpoint(ln):
+            try:
+                return json.loads(ln)["step"] <= start
+            except (ValueError, KeyError, TypeError):  # a line cut short by a kill
+                return False
+
         with open(log_path) as f:
-            kept = [ln for ln in f if ln.strip() and json.loads(ln)["step"] <= start]
+            kept = [ln for ln in f if ln.strip() and before_checkpoint(ln)]
         with open(log_path, "w") as f:
             f.writelines(kept)
     elif not args.resume:
