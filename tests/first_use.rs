@@ -813,3 +813,44 @@ fn score_scale_and_legend_flags_reach_the_png() {
     ]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
 }
+
+#[test]
+fn ground_masks_mirror_the_site_names_too() {
+    let expected = read_tensors(&k300().join("expected.safetensors"));
+    let tmp = tempfile::tempdir().unwrap();
+    let masks = tmp.path().join("masks");
+    for (site, tok, mask) in [("siteA", "b.npy", "b.npy"), ("siteB", "c.npy", "c.npy")] {
+        std::fs::create_dir_all(tmp.path().join(site)).unwrap();
+        std::fs::create_dir_all(masks.join(site)).unwrap();
+        std::fs::copy(
+            k300().join("tokens").join(tok),
+            tmp.path().join(site).join("f.npy"),
+        )
+        .unwrap();
+        std::fs::copy(
+            k300().join("masks").join(mask),
+            masks.join(site).join("f.npy"),
+        )
+        .unwrap();
+    }
+    let out = tmp.path().join("out");
+    let o = travpro(&[
+        "teacher",
+        "--bank",
+        s(&k300().join("bank.safetensors")),
+        "-o",
+        s(&out),
+        "--stats",
+        "--ground-masks",
+        s(&masks),
+        s(&tmp.path().join("siteA")),
+        s(&tmp.path().join("siteB")),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
+    let n = &expected["counted_ground"].data;
+    let by = json["by_argument"]["inputs"].as_array().unwrap();
+    assert_eq!(by[0]["counted_tokens"].as_f64().unwrap(), n[1] as f64);
+    assert_eq!(by[1]["counted_tokens"].as_f64().unwrap(), n[2] as f64);
+}
