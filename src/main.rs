@@ -12,8 +12,9 @@ use travpro::model::{
     Bank, GemmPath, PrecisionChoice, Site, Student, StudentOptions, StudentWeights, Teacher, Tile,
 };
 use travpro::pipeline::evaluate::{self, Request};
+use travpro::pipeline::output::{self, SaveSet};
 use travpro::pipeline::pairs;
-use travpro::pipeline::{bench, inputs, output::SaveSet, score, teacher, tokens};
+use travpro::pipeline::{bench, inputs, score, teacher, tokens};
 
 #[derive(Parser)]
 #[command(
@@ -24,6 +25,11 @@ use travpro::pipeline::{bench, inputs, output::SaveSet, score, teacher, tokens};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// GPU adapter number, as `travpro info` numbers them under the same WGPU_BACKEND
+    /// (default: WGPU_ADAPTER_NAME, else the first discrete, integrated, other, virtual, CPU
+    /// adapter by WGPU_POWER_PREF)
+    #[arg(long, global = true, value_name = "N")]
+    gpu: Option<usize>,
 }
 
 /// Where the model comes from, and how it is checked.
@@ -74,7 +80,9 @@ enum TeacherSave {
 
 #[derive(Subcommand)]
 enum Command {
-    /// List GPU adapters with their backend, features and limits (honours WGPU_BACKEND, WGPU_ADAPTER_NAME).
+    /// List GPU adapters (numbered as --gpu takes them) with their backend, features and limits,
+    /// and mark the one a command would use (honours --gpu, WGPU_BACKEND, WGPU_ADAPTER_NAME,
+    /// WGPU_POWER_PREF).
     Info,
     /// Pack a transformers backbone + PEFT LoRA (merged) + heads file into one model file.
     Convert {
@@ -110,6 +118,17 @@ enum Command {
         /// comma-separated outputs: preference, nonground, png, features
         #[arg(long, default_value = "preference,nonground,png")]
         save: SaveSet,
+        /// overlay colour scale: per-image (each image's min..max of d) or fixed:LO,HI (one
+        /// scale for every image, so overlays compare)
+        #[arg(
+            long,
+            default_value = "per-image",
+            value_name = "per-image|fixed:LO,HI"
+        )]
+        scale: output::Scale,
+        /// no legend band (colour bar and π ramp) below the overlay
+        #[arg(long)]
+        no_legend: bool,
         /// images per GPU batch
         #[arg(long, default_value_t = 4)]
         batch: usize,
@@ -130,15 +149,21 @@ enum Command {
         inputs: Vec<PathBuf>,
     },
     /// Benchmark the student: startup, latency p50/p90, images/s, GPU time and GFLOP/s per kernel family.
+    ///
+    /// Defaults: the ViT-B/16 model at 512² (`--model vitb16-512`: minutes on a CPU adapter such
+    /// as lavapipe; `--model demo` for a quick look) and `--precision auto` (f16 where the
+    /// adapter has SHADER_F16, lavapipe included), unlike score/eval/adapt, which default to f32.
     Bench {
         /// a packed model file, `demo` (the embedded one), or a named synthetic configuration
-        /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64)
-        #[arg(long, default_value = "vitb16-512")]
-        model: String,
+        /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64;
+        /// the default)
+        #[arg(long)]
+        model: Option<String>,
         /// batch sizes, comma-separated
         #[arg(long, default_value = "1", value_delimiter = ',')]
         batch: Vec<usize>,
-        /// f32, f16 (needs SHADER_F16) or auto (f16 where the adapter has it)
+        /// f32, f16 (needs SHADER_F16) or auto (f16 where the adapter has it; the bench's
+        /// default, where score/eval/adapt default to f32)
         #[arg(long, default_value = "auto")]
         precision: PrecisionChoice,
         /// GEMM kernels: portable, coop (cooperative matrices, f16) or auto (coop where offered
@@ -317,6 +342,8 @@ fn load_site(path: &std::path::Path, weights: &StudentWeights) -> Result<Site> {
 fn print_errors(errors: &[pairs::LineError]) {
     let mut sorted: Vec<&pairs::LineError> = errors.iter().collect();
     sorted.sort_by(|a, b| (&a.file, a.line).cmp(&(&b.file, b.line)));
+    // one file read twice (the same --pairs and --val) reports each bad line once
+    sorted.dedup_by(|a, b| a.file == b.file && a.line == b.line && a.message == b.message);
     for e in sorted {
         eprintln!("travpro: skipped {e}");
     }
@@ -354,6 +381,11 @@ fn run_teacher_norm(
     let (jobs, problems) = token_jobs(&inputs, std::path::Path::new(""), ground_masks.as_ref())?;
     if let Some(p) = problems.first() {
         bail!("{p}");
+    }
+    {
+        let mut read: Vec<&std::path::Path> = jobs.iter().map(|j| j.input.as_path()).collect();
+        read.extend(bank.as_deref());
+        inputs::refuse_output_is_input(&output, &read)?;
     }
     if jobs.is_empty() {
         bail!("no token files found in the inputs");
@@ -454,6 +486,8 @@ fn run_teacher_norm(
 }
 
 fn run(cli: Cli) -> Result<(), Failure> {
+    let gpu_index = cli.gpu;
+    gpu::select_gpu(gpu_index);
     match cli.command {
         Command::Bench {
             model,
@@ -467,6 +501,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             no_startup,
             json,
         } => {
+            let model_given = model.is_some();
+            let model = model.unwrap_or_else(|| "vitb16-512".to_string());
             let weights = bench_weights(&model)?;
             if gemm != GemmPath::Portable {
                 gpu::request_coop_matrix(true);
@@ -497,6 +533,12 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 let (s, g, st) = r?;
                 (Some(s), g, st)
             };
+            if !model_given && gpu.info.device_type == wgpu::DeviceType::Cpu {
+                eprintln!(
+                    "travpro: benchmarking ViT-B/16 at 512² (the default --model vitb16-512) on a CPU adapter: \
+                     minutes per run; `travpro bench --model demo` is a quick look"
+                );
+            }
             let runs = bench::run(&mut student, &opts)?;
             let report = bench::BenchReport {
                 adapter: gpu.describe(),
@@ -519,7 +561,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Info => {
-            print!("{}", gpu::info_report());
+            let (report, chosen) = gpu::info_report(gpu_index)?;
+            print!("{report}");
+            chosen.context("no adapter would be used")?;
             Ok(())
         }
         Command::Convert {
@@ -533,6 +577,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let load = Load {
                 check_finite: !no_check_finite,
             };
+            {
+                let mut read: Vec<PathBuf> = vec![heads.clone()];
+                for d in std::iter::once(&backbone).chain(lora.as_ref()) {
+                    if let Ok(entries) = std::fs::read_dir(d) {
+                        read.extend(entries.flatten().map(|e| e.path()));
+                    }
+                }
+                let read: Vec<&std::path::Path> = read.iter().map(|p| p.as_path()).collect();
+                inputs::refuse_output_is_input(&output, &read)?;
+            }
             let w = StudentWeights::from_parts_with(&backbone, lora.as_deref(), &heads, &load)?;
             let dt = match dtype {
                 DType::F32 => safetensors::Dtype::F32,
@@ -566,6 +620,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             adapter,
             output,
             save,
+            scale,
+            no_legend,
             batch,
             quiet,
             skip_existing,
@@ -578,7 +634,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
             }
             let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
             let kinds = save.kinds();
-            let jobs = inputs::select(jobs, &output, shard, skip_existing.then_some(&kinds[..]));
+            inputs::refuse_overwrite(&jobs, &kinds, &[])?;
+            let found = jobs.len();
+            let jobs = inputs::select(
+                jobs,
+                &output,
+                shard,
+                skip_existing.then_some(&kinds[..]),
+                "score",
+            );
             let weights = model.load()?;
             let site = adapter
                 .as_deref()
@@ -593,11 +657,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
             for p in &walk_problems {
                 eprintln!("travpro: skipped {p}");
             }
-            if jobs.is_empty() {
+            if found == 0 {
                 eprintln!("travpro: no images found in the inputs");
             }
             let opts = score::ScoreOptions {
                 save,
+                overlay: output::OverlayOptions {
+                    scale,
+                    legend: !no_legend,
+                },
                 batch,
                 progress: !quiet,
                 fail_fast,
@@ -605,8 +673,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let summary = score::score(&mut student, &jobs, &opts);
             let failed = summary.failed.len() + walk_problems.len();
             println!(
-                "scored {} images in {:.2} s ({:.2} images/s) on {}{}",
-                summary.scored,
+                "scored {} in {:.2} s ({:.2} images/s) on {}{}",
+                inputs::count(summary.scored, "image"),
                 summary.seconds,
                 summary.images_per_second(),
                 gpu.describe(),
@@ -617,13 +685,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 }
             );
             if failed > 0 {
-                eprintln!("travpro: {failed} failed:");
-                for p in &walk_problems {
-                    eprintln!("  {p}");
-                }
-                for (p, e) in &summary.failed {
-                    eprintln!("  {}: {e}", p.display());
-                }
+                // each failure was printed once, as it happened
+                eprintln!("travpro: {failed} failed: each is listed above as \"skipped\"");
                 if fail_fast {
                     eprintln!("travpro: stopped at the first failure (--fail-fast)");
                 }
@@ -710,15 +773,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
             } else {
                 if pairs_file.is_some() {
                     println!(
-                        "pairs: {} scored, {skipped} skipped, {} images",
-                        rep.pairs, ev.frames
+                        "pairs: {} scored, {skipped} skipped, {}",
+                        rep.pairs,
+                        inputs::count(ev.frames, "image")
                     );
-                    println!(
-                        "accuracy: {:.4} ({}/{})",
-                        rep.accuracy(),
-                        rep.correct,
-                        rep.pairs
-                    );
+                    match rep.accuracy() {
+                        Some(a) => {
+                            println!("accuracy: {a:.4} ({}/{})", rep.correct, rep.pairs)
+                        }
+                        None => println!("accuracy: n/a (no pair was scored)"),
+                    }
                     let width = rep.relations.keys().map(|k| k.len()).max().unwrap_or(0);
                     for (k, &(n, c)) in &rep.relations {
                         println!("  {k:width$}  {n:6} pairs  {:.4}", c as f64 / n as f64);
@@ -754,10 +818,41 @@ fn run(cli: Cli) -> Result<(), Failure> {
             batch,
             root,
         } => {
-            let weights = model.load()?;
+            let opts = AdaptOptions {
+                beta,
+                lr,
+                steps,
+                weight_decay,
+                batch_pairs,
+                seed,
+            };
+            opts.check()?;
+            if batch == 0 {
+                return Err(anyhow::anyhow!("--batch must be at least 1").into());
+            }
             let (train, mut errors) = pairs::read_pairs_in(&train_file, root.as_deref())?;
             let (valp, val_errors) = pairs::read_pairs_in(&val, root.as_deref())?;
             errors.extend(val_errors);
+            {
+                let mut read: Vec<&std::path::Path> = vec![&train_file, &val];
+                read.extend(model.model.as_deref());
+                for p in train.iter().chain(&valp) {
+                    read.push(&p.pos.image);
+                    read.push(&p.neg.image);
+                }
+                inputs::refuse_output_is_input(&output, &read)?;
+            }
+            if train_file
+                .canonicalize()
+                .ok()
+                .is_some_and(|t| val.canonicalize().ok() == Some(t))
+            {
+                eprintln!(
+                    "travpro: warning: --pairs and --val are the same file ({}): the VAL accuracy then measures fit, not generalisation",
+                    val.display()
+                );
+            }
+            let weights = model.load()?;
             let mut student = model.student(Gpu::new()?, &weights)?;
             let req = Request {
                 sets: vec![&train, &valp],
@@ -785,14 +880,6 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 .into());
             }
             let moments = ev.moments.expect("moments were requested");
-            let opts = AdaptOptions {
-                beta,
-                lr,
-                steps,
-                weight_decay,
-                batch_pairs,
-                seed,
-            };
             let fit = adapt::fit(&train_d, &val_d, &moments, &opts);
             let mut meta = std::collections::HashMap::new();
             for (k, v) in [
@@ -834,10 +921,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 );
             } else {
                 println!(
-                    "{} TRAIN pairs, {} VAL pairs, {} frames",
-                    train_d.len(),
-                    val_d.len(),
-                    ev.frames
+                    "TRAIN: {}, VAL: {}, {}",
+                    inputs::count(train_d.len(), "pair"),
+                    inputs::count(val_d.len(), "pair"),
+                    inputs::count(ev.frames, "frame")
                 );
                 let every = (steps / 10).max(1);
                 println!("  step      loss   VAL acc");
@@ -944,11 +1031,23 @@ fn run_teacher(
     if save.contains(&TeacherSave::Alpha) {
         kinds.push(".alpha.npy");
     }
+    let stats_path = output.join("stats.json");
+    inputs::refuse_overwrite(
+        &jobs,
+        &kinds,
+        if stats {
+            std::slice::from_ref(&stats_path)
+        } else {
+            &[]
+        },
+    )?;
+    let found = jobs.len();
     let jobs = inputs::select(
         jobs,
         &output,
         choice.shard,
         choice.skip_existing.then_some(&kinds[..]),
+        "do",
     );
     let bank = Bank::read(&bank_path)?;
     let gpu = Gpu::new()?;
@@ -959,8 +1058,14 @@ fn run_teacher(
     for p in &walk_problems {
         eprintln!("travpro: skipped {p}");
     }
-    if jobs.is_empty() {
+    if found == 0 {
         eprintln!("travpro: no token files found in the inputs");
+    }
+    if t.chunk_tokens() != chunk_tokens {
+        eprintln!(
+            "travpro: --chunk-tokens {chunk_tokens}: using {} (a multiple of the kernel's 64-token block that fits one storage binding)",
+            t.chunk_tokens()
+        );
     }
     let opts = teacher::TeacherOptions {
         save_alpha: save.contains(&TeacherSave::Alpha),
@@ -969,25 +1074,41 @@ fn run_teacher(
         fail_fast: choice.fail_fast,
     };
     let summary = teacher::teacher_all(&mut t, &jobs, &output, &opts, |p, msg| {
-        eprintln!("travpro: skipped {}: {msg}", p.display())
+        eprintln!("travpro: skipped {}", inputs::with_path(p, msg))
     });
+    let failed = summary.failed.len() + walk_problems.len();
     if stats {
-        let json = teacher::stats_json(
+        // with failures: "complete": false, every input in its place (exit 1)
+        let json = teacher::stats_json_full(
             &bank_path.display().to_string(),
             bank.k,
             ground_masks.is_some(),
-            &summary.stats,
+            &summary,
+            &inputs,
+            &walk_problems,
         );
-        let path = output.join("stats.json");
         let text = serde_json::to_string_pretty(&json).context("encoding stats.json")?;
-        travpro::util::write_atomic(&path, text.as_bytes())?;
+        travpro::util::write_atomic(&stats_path, text.as_bytes())?;
         print!("{}", teacher::stats_table(&summary.stats));
-        println!("wrote {}", path.display());
+        if inputs.len() > 1 {
+            println!("by input argument:");
+            print!(
+                "{}",
+                teacher::stats_table(&teacher::arg_stats(&summary, &inputs, bank.k))
+            );
+        }
+        if failed > 0 {
+            eprintln!(
+                "travpro: {} is incomplete (\"complete\": false): {} failed",
+                stats_path.display(),
+                inputs::count(failed, "input")
+            );
+        }
+        println!("wrote {}", stats_path.display());
     }
-    let failed = summary.failed.len() + walk_problems.len();
     println!(
-        "teacher: {} files, {} tokens in {:.2} s ({:.0} tokens/s, {:.1} MB/s of token data) on {}, K = {}, C = {}, {} tokens per chunk{}",
-        summary.done,
+        "teacher: {}, {} tokens in {:.2} s ({:.0} tokens/s, {:.1} MB/s of token data) on {}, K = {}, C = {}, {} tokens per chunk{}",
+        inputs::count(summary.done, "file"),
         summary.tokens,
         summary.seconds,
         summary.tokens_per_second(),
