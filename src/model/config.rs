@@ -29,9 +29,12 @@ pub struct BackboneConfig {
 fn get_usize(v: &Value, key: &str, default: usize) -> Result<usize> {
     match v.get(key) {
         None | Some(Value::Null) => Ok(default),
-        Some(x) => x.as_u64().map(|u| u as usize).with_context(|| {
-            format!("config.json: {key} must be a non-negative integer, found {x}")
-        }),
+        Some(x) => x
+            .as_u64()
+            .and_then(|u| usize::try_from(u).ok())
+            .with_context(|| {
+                format!("config.json: {key} must be a non-negative integer, found {x}")
+            }),
     }
 }
 
@@ -59,14 +62,14 @@ fn get_square(v: &Value, key: &str, default: usize) -> Result<usize> {
         None | Some(Value::Null) => Ok(default),
         Some(Value::Array(a)) if a.len() == 2 && a[0] == a[1] => a[0]
             .as_u64()
-            .map(|u| u as usize)
+            .and_then(|u| usize::try_from(u).ok())
             .with_context(|| format!("config.json: {key} must hold integers")),
         Some(Value::Array(a)) => {
             bail!("config.json: {key} = {a:?} is not square; travpro supports square patches")
         }
         Some(x) => x
             .as_u64()
-            .map(|u| u as usize)
+            .and_then(|u| usize::try_from(u).ok())
             .with_context(|| format!("config.json: {key} must be an integer, found {x}")),
     }
 }
@@ -108,6 +111,33 @@ impl BackboneConfig {
 
     /// Rejects configurations travpro does not run, with the reason.
     pub fn validate(&self) -> Result<()> {
+        // the stated bounds first (README § Bounds): every later product stays small
+        use super::bounds::*;
+        for (field, v, lo, hi) in [
+            ("hidden_size", self.hidden_size, 1, MAX_HIDDEN),
+            ("num_hidden_layers", self.num_hidden_layers, 1, MAX_LAYERS),
+            (
+                "num_attention_heads",
+                self.num_attention_heads,
+                1,
+                MAX_HEADS,
+            ),
+            (
+                "intermediate_size",
+                self.intermediate_size,
+                1,
+                MAX_INTERMEDIATE,
+            ),
+            ("patch_size", self.patch_size, 1, MAX_PATCH),
+            (
+                "num_register_tokens",
+                self.num_register_tokens,
+                0,
+                MAX_REGISTERS,
+            ),
+        ] {
+            check_range(&format!("config: {field}"), v, lo, hi)?;
+        }
         if self.hidden_size == 0 || self.num_attention_heads == 0 || self.num_hidden_layers == 0 {
             bail!(
                 "config: hidden_size, num_attention_heads and num_hidden_layers must be positive"
@@ -210,6 +240,10 @@ impl ModelConfig {
         self.backbone.validate()?;
         let h = &self.heads;
         let p = self.backbone.patch_size;
+        use super::bounds::*;
+        check_range("heads: image_h", h.image_h, 1, MAX_IMAGE_SIDE)?;
+        check_range("heads: image_w", h.image_w, 1, MAX_IMAGE_SIDE)?;
+        check_range("heads: C′ (proj.weight rows)", h.channels, 1, MAX_PROJ)?;
         if h.image_h < p || h.image_w < p {
             bail!(
                 "heads: image {}x{} is smaller than one {p}x{p} patch",
@@ -227,6 +261,10 @@ impl ModelConfig {
         if h.grid_h == 0 || h.grid_w == 0 || h.channels == 0 {
             bail!("heads: grid_h, grid_w and C′ must be positive");
         }
+        // pooling windows may overlap, up to GRID_PER_PATCH cells per patch and side
+        let (hp, wp) = self.patch_grid();
+        check_range("heads: grid_h", h.grid_h, 1, GRID_PER_PATCH * hp)?;
+        check_range("heads: grid_w", h.grid_w, 1, GRID_PER_PATCH * wp)?;
         Ok(())
     }
 }

@@ -62,13 +62,30 @@ impl LoraConfig {
         let r = v
             .get("r")
             .and_then(Value::as_u64)
-            .ok_or_else(|| anyhow!("adapter_config.json: r is missing"))? as usize;
+            .ok_or_else(|| anyhow!("adapter_config.json: r is missing"))?;
+        let r = usize::try_from(r).unwrap_or(usize::MAX);
         let lora_alpha = v.get("lora_alpha").and_then(Value::as_f64).unwrap_or(8.0);
+        if !lora_alpha.is_finite() {
+            bail!("adapter_config.json: lora_alpha = {lora_alpha} is not finite");
+        }
+        use super::bounds::{check_range, MAX_LORA_RANK};
+        check_range("adapter_config.json: r", r, 1, MAX_LORA_RANK)?;
+        let rank_pattern = pattern_map(&v, "rank_pattern", |x| {
+            x.as_u64().and_then(|u| usize::try_from(u).ok())
+        })?;
+        for (k, rk) in &rank_pattern {
+            check_range(
+                &format!("adapter_config.json: rank_pattern[{k:?}]"),
+                *rk,
+                1,
+                MAX_LORA_RANK,
+            )?;
+        }
         Ok(LoraConfig {
             r,
             lora_alpha,
             use_rslora: flag("use_rslora"),
-            rank_pattern: pattern_map(&v, "rank_pattern", |x| x.as_u64().map(|u| u as usize))?,
+            rank_pattern,
             alpha_pattern: pattern_map(&v, "alpha_pattern", Value::as_f64)?,
         })
     }
@@ -163,6 +180,9 @@ pub fn merge(
             anyhow!("{what}: {module} adapts {target}, which the backbone does not have")
         })?;
         let (out_f, in_f) = (base.shape[0], base.shape[1]);
+        if base.data.len() != out_f * in_f || a.data.len() != a.shape.iter().product::<usize>() {
+            bail!("{what}: {target}: data disagrees with its shape");
+        }
         let (r, scale) = cfg.scaling(peft_module_name(module))?;
         if a.shape != [r, in_f] {
             bail!("{what}: tensor {key}: shape {:?}, expected [{r}, {in_f}] (r from adapter_config.json, in from {target})", a.shape);

@@ -3,6 +3,7 @@
 //! the teacher readout through a prototype bank ([`teacher`]).
 
 pub mod adapt;
+pub mod bounds;
 pub mod config;
 pub mod lora;
 pub mod site;

@@ -292,6 +292,12 @@ impl Student {
         };
         weights.validate_shapes()?;
         let c = weights.config.clone();
+        // every buffer sized on the CPU first: a model that cannot fit is refused before upload
+        let weight_bytes = match precision {
+            Precision::F32 => 4,
+            Precision::F16 => 2,
+        };
+        super::bounds::check_fits(&c, weight_bytes, gpu.max_binding())?;
         let b = &c.backbone;
         let (d, inter, hd) = (b.hidden_size, b.intermediate_size, b.head_dim());
         let act = b.activation()?;
@@ -509,12 +515,11 @@ impl Student {
 
     /// Bytes per image of the largest activation buffer (each must fit one storage binding).
     fn largest_per_image(&self) -> u64 {
-        let b = &self.config.backbone;
-        let n = self.config.tokens() as u64;
-        let mlp = if b.use_gated_mlp { 2 } else { 1 } * b.intermediate_size as u64;
-        let (hp, wp) = self.config.patch_grid();
-        let patches = (hp * wp * b.num_channels * b.patch_size * b.patch_size) as u64;
-        4 * (n * mlp).max(n * 3 * b.hidden_size as u64).max(patches)
+        // checked in Student::new (check_fits): a batch of one's sizes do not overflow
+        super::bounds::plan_sizes(&self.config, 1, 4)
+            .map(|s| s.largest_activation())
+            .unwrap_or(u64::MAX)
+            .max(1)
     }
 
     /// The largest batch whose activations fit this adapter's storage-binding limit.
@@ -540,24 +545,26 @@ impl Student {
         let cp = c.heads.channels;
         let cells = batch * c.cells();
         let p = b.patch_size;
-        let f = 4u64;
-        let image = g.storage("image", (batch * self.input_len()) as u64 * f)?;
-        let patches = g.storage("patches", (batch * np * b.num_channels * p * p) as u64 * f)?;
-        let x = g.storage("x", (m * d) as u64 * f)?;
-        let xn = g.storage("xn", (m * d) as u64 * f)?;
-        let qkv = g.storage("qkv", (m * 3 * d) as u64 * f)?;
-        let att = g.storage("att", (m * d) as u64 * f)?;
-        let hidden = g.storage("mlp", (m * inter) as u64 * f)?;
+        // the sizes Student::new checked, for this batch (checked arithmetic)
+        let sz = super::bounds::plan_sizes(c, batch, 4)?;
+        let buf = |name: &str| g.storage(name, sz.activation(name));
+        let image = buf("image")?;
+        let patches = buf("patches")?;
+        let x = buf("x")?;
+        let xn = buf("xn")?;
+        let qkv = buf("qkv")?;
+        let att = buf("att")?;
+        let hidden = buf("mlp")?;
         let gated = if b.use_gated_mlp {
-            Some(g.storage("gate_up", (m * 2 * inter) as u64 * f)?)
+            Some(buf("gate_up")?)
         } else {
             None
         };
-        let pooled = g.storage("pooled", (cells * d) as u64 * f)?;
-        let phi = g.storage("phi", (cells * cp) as u64 * f)?;
-        let pi = g.storage("pi", cells as u64 * f)?;
-        let dd = g.storage("d", cells as u64 * f)?;
-        let readback = g.readback("readback", (cells * (2 + cp)) as u64 * f);
+        let pooled = buf("pooled")?;
+        let phi = buf("phi")?;
+        let pi = buf("pi")?;
+        let dd = buf("d")?;
+        let readback = g.readback("readback", sz.activation("readback"));
         let eps = b.layer_norm_eps as f32;
         let w = &self.w;
         // bytes per weight element, for the counted memory traffic

@@ -121,6 +121,9 @@ impl Bank {
             );
         }
         let (k, c) = (b.shape[0], b.shape[1]);
+        use super::bounds::{check_range, MAX_BANK_K, MAX_TOKEN_C};
+        check_range(&format!("{what}: tensor bank: K"), k, 1, MAX_BANK_K)?;
+        check_range(&format!("{what}: tensor bank: C"), c, 1, MAX_TOKEN_C)?;
         let need =
             |name: &str, v: Option<Vec<f32>>, default: f32, len: usize| -> Result<Vec<f32>> {
                 match v {

@@ -247,6 +247,8 @@ impl StudentWeights {
             .with_context(|| format!("reading {}", cfg_path.display()))?;
         let backbone =
             BackboneConfig::from_hf_json(&text).with_context(|| cfg_path.display().to_string())?;
+        // before any tensor is read: the checkpoint's headers hold the layers the config names
+        check_layer_count(backbone_dir, &cfg_path, backbone.num_hidden_layers)?;
         let mut tensors = read_backbone_tensors(backbone_dir)?;
         let (heads_cfg, heads_tensors) = read_heads(heads_file, &backbone)?;
         tensors.extend(heads_tensors);
@@ -417,7 +419,38 @@ pub(crate) fn find_layer(name: &str) -> Option<usize> {
     None
 }
 
-fn read_backbone_tensors(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
+/// Reads only the safetensors headers of a backbone directory and refuses a config that names
+/// more layers than the checkpoint holds (so the error comes before gigabytes are converted).
+fn check_layer_count(dir: &Path, cfg_path: &Path, layers: usize) -> Result<()> {
+    let mut held = 0usize;
+    for f in backbone_files(dir)? {
+        let file = std::fs::File::open(&f).with_context(|| format!("opening {}", f.display()))?;
+        // SAFETY: read-only map, dropped at the end of the iteration (as in TensorFile::read)
+        let map = unsafe { memmap2::Mmap::map(&file) }
+            .with_context(|| format!("reading {}", f.display()))?;
+        let (_, meta) = SafeTensors::read_metadata(&map[..])
+            .map_err(|e| anyhow!("{}: not a valid safetensors file: {e}", f.display()))?;
+        for name in meta.tensors().keys() {
+            if let Some(pos) = find_layer(name) {
+                let digits = &name[pos + 6..];
+                let end = digits.find('.').unwrap_or(digits.len());
+                if let Ok(i) = digits[..end].parse::<usize>() {
+                    held = held.max(i.saturating_add(1));
+                }
+            }
+        }
+    }
+    if layers > held {
+        bail!(
+            "{}: num_hidden_layers = {layers}, but the checkpoint in {} holds {held} layers",
+            cfg_path.display(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+fn backbone_files(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
     let mut files: Vec<_> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -430,6 +463,11 @@ fn read_backbone_tensors(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
             dir.display()
         );
     }
+    Ok(files)
+}
+
+fn read_backbone_tensors(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
+    let files = backbone_files(dir)?;
     let mut raw = BTreeMap::new();
     for f in &files {
         for (k, t) in TensorFile::read(f)?.tensors {
@@ -448,6 +486,45 @@ fn meta_usize(meta: &HashMap<String, String>, key: &str, what: &str) -> Result<u
     v.trim()
         .parse()
         .map_err(|_| anyhow!("{what}: metadata {key} = {v:?} is not a positive integer"))
+}
+
+/// The heads metadata within README § Bounds (image side, grid ≤ 4 × the patch grid, C′),
+/// named by the file and key.
+pub fn check_heads(h: &HeadsConfig, backbone: &BackboneConfig, what: &str) -> Result<()> {
+    use super::bounds::*;
+    let p = backbone.patch_size.max(1);
+    check_range(
+        &format!("{what}: metadata image_h"),
+        h.image_h,
+        p,
+        MAX_IMAGE_SIDE,
+    )?;
+    check_range(
+        &format!("{what}: metadata image_w"),
+        h.image_w,
+        p,
+        MAX_IMAGE_SIDE,
+    )?;
+    let (hp, wp) = (h.image_h / p, h.image_w / p);
+    check_range(
+        &format!("{what}: metadata grid_h"),
+        h.grid_h,
+        1,
+        GRID_PER_PATCH * hp,
+    )?;
+    check_range(
+        &format!("{what}: metadata grid_w"),
+        h.grid_w,
+        1,
+        GRID_PER_PATCH * wp,
+    )?;
+    check_range(
+        &format!("{what}: C′ (proj.weight rows)"),
+        h.channels,
+        1,
+        MAX_PROJ,
+    )?;
+    Ok(())
 }
 
 /// Reads `heads.safetensors`: tensors and the grid/image metadata.
@@ -475,6 +552,7 @@ pub fn read_heads(
         image_w: meta_usize(&f.metadata, "image_w", &what)?,
         channels: proj.shape[0],
     };
+    check_heads(&cfg, backbone, &what)?;
     let known = [
         "proj.weight",
         "proj.bias",

@@ -144,6 +144,12 @@ pub fn parse_region(v: &Value, paths: &Resolver) -> Result<Region> {
                 if !(f >= 0.0 && f.is_finite()) {
                     bail!("\"point\" {name} = {f} is outside the image");
                 }
+                if f >= u32::MAX as f64 {
+                    bail!(
+                        "\"point\" {name} = {f} is outside travpro's bound 0..{}",
+                        u32::MAX
+                    );
+                }
                 Ok(f.floor() as u64)
             };
             RegionKind::Point {
@@ -155,9 +161,15 @@ pub fn parse_region(v: &Value, paths: &Resolver) -> Result<Region> {
             let path = paths.resolve(string_field(v, "mask")?)?;
             let label = match v.get("label") {
                 None | Some(Value::Null) => None,
-                Some(l) => Some(l.as_u64().ok_or_else(|| {
-                    anyhow!("\"label\" must be a non-negative integer, found {l}")
-                })?),
+                Some(l) => {
+                    let l = l.as_u64().ok_or_else(|| {
+                        anyhow!("\"label\" must be a non-negative integer, found {l}")
+                    })?;
+                    if l > u16::MAX as u64 {
+                        bail!("\"label\" = {l} is outside the bound 0..=65535 (PNG masks hold at most 16-bit values)");
+                    }
+                    Some(l)
+                }
             };
             RegionKind::Mask { path, label }
         }

@@ -106,6 +106,12 @@ pub fn parse_npy_header(bytes: &[u8]) -> Result<NpyHeader> {
         .filter(|p| !p.is_empty())
     {
         let part = part.trim_end_matches('L');
+        if shape.len() == crate::model::bounds::MAX_NPY_DIMS {
+            bail!(
+                ".npy header: shape has more than {} dimensions",
+                crate::model::bounds::MAX_NPY_DIMS
+            );
+        }
         shape.push(
             part.parse::<usize>()
                 .map_err(|_| anyhow!(".npy header: bad dimension {part:?} in shape"))?,
@@ -169,14 +175,10 @@ impl TokenFile {
                 bail!("{what}: Fortran-order .npy is not supported (save with C order)");
             }
             let dtype = npy_float(&h.descr).with_context(|| what.clone())?;
-            let n: usize = h.shape.iter().product();
-            (
-                "array".to_string(),
-                h.shape,
-                dtype,
-                h.data_offset,
-                n * dtype.size(),
-            )
+            let mut dims = h.shape.clone();
+            dims.push(dtype.size());
+            let nbytes = crate::model::bounds::checked_product(&what, &dims)?;
+            ("array".to_string(), h.shape, dtype, h.data_offset, nbytes)
         } else {
             let st = safetensors::SafeTensors::deserialize(&map)
                 .map_err(|e| anyhow!("{what}: neither a .npy nor a valid safetensors file: {e}"))?;
@@ -212,11 +214,21 @@ impl TokenFile {
                 "{what}: tensor {tensor}: shape {shape:?}, expected [h, w, C] or [N, h, w, C] (no zero sizes)"
             );
         }
-        let n: usize = shape.iter().product();
-        if n * dtype.size() != nbytes || offset + nbytes > map.len() {
+        let c = shape[shape.len() - 1];
+        crate::model::bounds::check_range(
+            &format!("{what}: tensor {tensor}: C (last dimension)"),
+            c,
+            1,
+            crate::model::bounds::MAX_TOKEN_C,
+        )?;
+        // checked: a shape whose product passes 2⁶⁴ is an error, not a wrapped size
+        let mut dims = shape.clone();
+        dims.push(dtype.size());
+        let need =
+            crate::model::bounds::checked_product(&format!("{what}: tensor {tensor}"), &dims)?;
+        if need != nbytes || offset.checked_add(nbytes).is_none_or(|end| end > map.len()) {
             bail!(
-                "{what}: tensor {tensor}: shape {shape:?} needs {} bytes of {dtype:?} but the file holds {}",
-                n * dtype.size(),
+                "{what}: tensor {tensor}: shape {shape:?} needs {need} bytes of {dtype:?} but the file holds {}",
                 map.len().saturating_sub(offset)
             );
         }
@@ -252,11 +264,14 @@ impl TokenFile {
     /// Replaces `out` with tokens `start..start + count` in f32.
     pub fn read_tokens(&self, start: usize, count: usize, out: &mut Vec<f32>) -> Result<()> {
         let c = self.channels();
-        if start + count > self.n_tokens() {
+        if start
+            .checked_add(count)
+            .is_none_or(|end| end > self.n_tokens())
+        {
             bail!(
                 "{}: tokens {start}..{} out of range ({} tokens)",
                 self.path.display(),
-                start + count,
+                start.saturating_add(count),
                 self.n_tokens()
             );
         }
@@ -324,8 +339,9 @@ pub fn read_mask(path: &Path) -> Result<Mask> {
     if h.fortran_order && h.shape.len() > 1 {
         bail!("ground mask {what}: Fortran-order .npy is not supported");
     }
-    let n: usize = h.shape.iter().product();
-    let data = bytes.get(h.data_offset..h.data_offset + n).ok_or_else(|| {
+    let n = crate::model::bounds::checked_product(&format!("ground mask {what}"), &h.shape)?;
+    let end = h.data_offset.saturating_add(n);
+    let data = bytes.get(h.data_offset..end).ok_or_else(|| {
         anyhow!(
             "ground mask {what}: shape {:?} but the file is truncated",
             h.shape
