@@ -1,5 +1,6 @@
 //! `travpro adapt`: pairs drawn from a hidden target d* = d + w*ᵀφ are learnt (VAL accuracy rises
-//! well above step 0); reversed TRAIN pairs fall back to w = 0; the site file scores as d′ says.
+//! well above step 0); the best VAL step is kept, and reversed TRAIN pairs against a VAL that step 0
+//! orders perfectly fall back to w = 0 (asserted, not implied); the site file scores as d′ says.
 
 mod common;
 use common::*;
@@ -244,27 +245,48 @@ fn adapt_learns_a_hidden_site_and_score_applies_it() {
 #[test]
 fn reversed_train_pairs_fall_back_to_zero() {
     let s = scene(true);
+    // On VAL ordered by d* (val.jsonl) reversed TRAIN pairs may or may not beat step 0 by a pair
+    // of noise; what holds there is the keep-best rule: the kept step is the earliest maximum of
+    // the VAL curve, and its accuracy is that maximum.
     let r = adapt(&s, "site.safetensors");
-    let (a0, a) = (
-        r["val_accuracy_step0"].as_f64().unwrap(),
-        r["val_accuracy"].as_f64().unwrap(),
-    );
+    let curve: Vec<f64> = r["curve"]
+        .as_array()
+        .expect("the JSON report has the curve")
+        .iter()
+        .map(|p| p["val_accuracy"].as_f64().unwrap())
+        .collect();
+    let best = curve.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let first = curve.iter().position(|&a| a == best).unwrap();
+    assert_eq!(r["val_accuracy"].as_f64().unwrap(), best);
+    assert_eq!(r["step"].as_u64().unwrap() as usize, first);
+    assert_eq!(r["fell_back"], (first == 0));
     println!(
-        "reversed TRAIN: VAL accuracy {a0:.3} -> {a:.3}, fell back: {}",
-        r["fell_back"]
+        "reversed TRAIN, VAL by d*: step 0 {:.3}, best {best:.3} at step {first}",
+        curve[0]
     );
-    assert!(a >= a0, "the kept result is no worse than step 0 on VAL");
-    if r["fell_back"] == true {
-        let site = travpro::model::Site::read(&s.dir.join("site.safetensors"), 24).unwrap();
-        assert!(site.weight.iter().all(|&v| v == 0.0) && site.bias == 0.0);
-        assert_eq!(site.metadata["step"], "0");
-    }
-    // VAL that step 0 already gets right: the fallback writes w = 0, b = 0 and says so
-    let text = adapt_with(&s, "fallback.safetensors", "val_by_d.jsonl", false);
-    let text = text.as_str().unwrap();
-    assert!(text.contains("no step beat step 0"), "{text}");
+    // VAL that step 0 orders perfectly (val_by_d.jsonl): no step can beat it, yet the reversed
+    // TRAIN pairs move w (VAL accuracy falls below 1 along the curve), so the fallback itself
+    // must happen: w = 0, b = 0 written (not the last or any trained step), and reported.
+    let r = adapt_with(&s, "fallback.safetensors", "val_by_d.jsonl", true);
+    let curve: Vec<f64> = r["curve"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["val_accuracy"].as_f64().unwrap())
+        .collect();
+    assert_eq!(curve[0], 1.0);
+    let worst = curve.iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(worst < 0.9, "the reversed pairs never moved w: worst VAL accuracy {worst}");
+    assert_eq!(r["fell_back"], true, "{r}");
+    assert_eq!(r["step"], 0, "{r}");
+    assert_eq!(r["val_accuracy"].as_f64().unwrap(), 1.0);
     let site = travpro::model::Site::read(&s.dir.join("fallback.safetensors"), 24).unwrap();
     assert!(site.weight.iter().all(|&v| v == 0.0) && site.bias == 0.0);
     assert_eq!(site.metadata["fell_back"], "true");
+    assert_eq!(site.metadata["step"], "0");
     assert_eq!(site.metadata["val_accuracy_step0"], "1");
+    // and the text report says so
+    let text = adapt_with(&s, "fallback2.safetensors", "val_by_d.jsonl", false);
+    let text = text.as_str().unwrap();
+    assert!(text.contains("no step beat step 0"), "{text}");
 }

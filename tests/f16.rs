@@ -6,7 +6,14 @@
 //!   agrees when sign(d_i − d_j) is the same at f16 as at f32, where sign ∈ {−1, 0, +1}: a pair
 //!   tied at f32 (d_i == d_j exactly) agrees only if it is tied at f16 too, and a pair tied at f16
 //!   only does not agree;
-//! - max |Δπ| ≤ 1e-2 over every cell of every image.
+//! - max |Δπ| ≤ 1e-2 over every cell of every image;
+//! - d's scale: max |Δd| / std(d) ≤ 8·u·G over every image, u = 2⁻¹¹ (f16's unit roundoff) and
+//!   G = 4L + 2 the GEMMs on d's path (patch embedding; qkv, o, up or gate-up, down per layer;
+//!   proj). Derivation: an f16 GEMM rounds both its weights and its staged activations to f16
+//!   (≤ u each, so ≤ 2u per product, summed in f32); with independent roundings the output's rms
+//!   error is ≈ 2u of its rms, a 4σ tail covers the maximum over cells, so 8u per GEMM; the G
+//!   GEMMs' errors add at most linearly (LayerNorm renormalises, pooling averages, the heads are
+//!   f32). For L = 2 that is 3.9e-2; for L = 3 (fixture B), 5.5e-2.
 
 mod common;
 use common::*;
@@ -107,6 +114,12 @@ fn gate(g: &std::sync::Arc<Gpu>, options: StudentOptions) {
         );
         assert!(pct >= 99.9, "{name}: order agreement {pct:.3} % < 99.9 %");
         assert!(dpi <= 1e-2, "{name}: max |Δπ| {dpi} > 1e-2");
+        let gemms = 4 * w.config.backbone.num_hidden_layers + 2;
+        let bound = 8.0 * 2f64.powi(-11) * gemms as f64;
+        assert!(
+            d_err <= bound,
+            "{name}: max |Δd| is {d_err:.3e} of d's std > 8·u·G = {bound:.3e} (G = {gemms})"
+        );
     }
 }
 

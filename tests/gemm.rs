@@ -247,7 +247,16 @@ fn tiles_agree_bit_for_bit_in_f32() {
         .flat_map(|o| o.iter().zip(&outs[0]).map(|(a, b)| (a - b).abs()))
         .fold(0f32, f32::max);
     println!("max difference between f32 tiles: {diff:e}");
-    assert!(diff <= 1e-5, "f32 tiles differ by {diff}");
+    // bit for bit: the same bits, not merely close values
+    for (t, o) in outs.iter().enumerate().skip(1) {
+        for (i, (a, b)) in o.iter().zip(&outs[0]).enumerate() {
+            assert_eq!(
+                a.to_bits(),
+                b.to_bits(),
+                "tile {t} differs from tile 0 at output {i}: {a:e} vs {b:e}"
+            );
+        }
+    }
 }
 
 #[test]
