@@ -276,7 +276,10 @@ fn reversed_train_pairs_fall_back_to_zero() {
         .collect();
     assert_eq!(curve[0], 1.0);
     let worst = curve.iter().cloned().fold(f64::INFINITY, f64::min);
-    assert!(worst < 0.9, "the reversed pairs never moved w: worst VAL accuracy {worst}");
+    assert!(
+        worst < 0.9,
+        "the reversed pairs never moved w: worst VAL accuracy {worst}"
+    );
     assert_eq!(r["fell_back"], true, "{r}");
     assert_eq!(r["step"], 0, "{r}");
     assert_eq!(r["val_accuracy"].as_f64().unwrap(), 1.0);

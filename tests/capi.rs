@@ -30,6 +30,11 @@ fn header_is_up_to_date() {
     let fresh = generate_header();
     let path = root().join("include/travpro.h");
     if std::env::var_os("TRAVPRO_UPDATE_HEADER").is_some() {
+        // in CI the rewrite would make this test vacuous (.ci/lint.sh refuses the variable too)
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "TRAVPRO_UPDATE_HEADER is set in CI: the header would be rewritten, not checked"
+        );
         std::fs::write(&path, &fresh).unwrap();
     }
     let committed = std::fs::read_to_string(&path).unwrap_or_default();

@@ -306,3 +306,76 @@ fn precision_reaches_score_engine_and_bench() {
         assert!(text(&o).contains("cooperative"), "{}", text(&o));
     }
 }
+
+/// README's full-ViT-B figure: the order agreement of d between f16 and f32 on the seeded
+/// ViT-B/16 at 512² (tests/vitb.rs's model) over the seeded image and its mirror, gated as above
+/// (≥ 99.9 %) and recorded in benches/results/f16-vitb16-512-order-<adapter>.json.
+#[test]
+#[ignore = "two ViT-B forwards per precision (about 2 min on lavapipe); run: cargo test --release --test f16 -- --ignored f16_full_vitb"]
+fn f16_full_vitb_keeps_the_order_of_d() {
+    use travpro::model::synthetic;
+    let g = gpu();
+    assert!(
+        Precision::F16.supported(&g),
+        "{}: no SHADER_F16",
+        g.describe()
+    );
+    let cfg = synthetic::vitb16_512_config(64);
+    let w = synthetic::seeded_weights(&cfg, Some((8, 16.0))).unwrap();
+    let pixels = synthetic::seeded_image(512, 512);
+    let img = image::RgbImage::from_raw(512, 512, pixels).unwrap();
+    let mirror = image::imageops::flip_horizontal(&img);
+    let mut x = vec![0f32; 2 * 3 * 512 * 512];
+    let (a, b) = x.split_at_mut(3 * 512 * 512);
+    preprocess::normalize_into(&img, a);
+    preprocess::normalize_into(&mirror, b);
+    let full = Student::new(g.clone(), &w).unwrap().run(&x, false).unwrap();
+    let half = Student::with_precision(g.clone(), &w, Precision::F16)
+        .unwrap()
+        .run(&x, false)
+        .unwrap();
+    let (agree, pairs) = order_agreement(&full, &half);
+    let pct = 100.0 * agree as f64 / pairs as f64;
+    let dpi = full
+        .iter()
+        .zip(&half)
+        .map(|(a, b)| max_abs_diff(&a.nonground, &b.nonground))
+        .fold(0.0, f32::max);
+    println!(
+        "ViT-B/16 512² on {}: order agreement of d {agree}/{pairs} = {pct:.3} %, max |Δπ| {dpi:.2e}",
+        g.describe()
+    );
+    let adapter: String = g
+        .describe()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() {
+                c.to_ascii_lowercase()
+            } else {
+                '-'
+            }
+        })
+        .collect();
+    let adapter = adapter
+        .split('-')
+        .filter(|s| !s.is_empty())
+        .take(4)
+        .collect::<Vec<_>>()
+        .join("-");
+    let out = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("benches/results")
+        .join(format!("f16-vitb16-512-order-{adapter}.json"));
+    let record = serde_json::json!({
+        "test": "tests/f16.rs f16_full_vitb_keeps_the_order_of_d",
+        "adapter": g.describe(),
+        "model": "seeded ViT-B/16 512² (synthetic::vitb16_512_config(64), LoRA r 8)",
+        "images": "synthetic::seeded_image(512, 512) and its mirror",
+        "agreeing_pairs": agree,
+        "pairs": pairs,
+        "order_agreement_percent": pct,
+        "max_abs_delta_pi": dpi,
+    });
+    std::fs::write(&out, serde_json::to_string_pretty(&record).unwrap() + "\n").unwrap();
+    assert!(pct >= 99.9, "order agreement {pct:.3} % < 99.9 %");
+    assert!(dpi <= 1e-2, "max |Δπ| {dpi} > 1e-2");
+}

@@ -124,7 +124,7 @@ def main():
             results.append(r)
             print(f"torch {dt} batch {b}: p50 {r['p50_ms']:.2f} ms p90 {r['p90_ms']:.2f} ms "
                   f"{r['images_per_s']:.1f} images/s (model alone {r['model_p50_ms']:.2f} ms)", flush=True)
-        del m
+        m = None  # free the model before the next dtype (a `del` confuses closures' linting)
         if cuda:
             torch.cuda.empty_cache()
             torch.cuda.reset_peak_memory_stats(dev)

@@ -12,7 +12,8 @@ Writes tests/fixtures/<name>/ (backbone/, lora/, heads.safetensors, site.safeten
 expected.safetensors) and tests/fixtures/vitb16_512/expected.safetensors, whose weights are not
 stored: both this script and the Rust test derive them from the counter-based hash in
 `seeded()` (src/seed.rs is its twin). Also writes tests/fixtures/resize/ (PIL resize truth) and
-the demo model's parts under target/demo-parts/ (tools/make_demo.sh packs them).
+the demo model's parts under target/demo-parts/ (tools/make_demo.sh packs them into
+weights/demo.safetensors).
 
 Requires: torch transformers peft safetensors pillow numpy
 """
@@ -343,9 +344,6 @@ def main():
         make_vitb()
 
 
-if __name__ == "__main__":
-    sys.exit(main())
-
 
 # ---------------------------------------------------------------- eval fixtures (issue: eval/adapt)
 
@@ -506,3 +504,7 @@ def make_eval():
 def load_file_np(path):
     from safetensors.numpy import load_file
     return load_file(path)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
