@@ -11,6 +11,10 @@
 # Knobs: MODEL (vitb16-512), BATCHES (1,8), ITERS (20), SKIP_TORCH=1, TORCH_DEVICE (cuda),
 # PEAK_FP32_TFLOPS / PEAK_FP16_TENSOR_TFLOPS (H100 SXM: 67 / 989) for the %-of-peak column.
 # Budget: about 8 minutes on an H100 (most of it PyTorch start-up and the two cold compiles).
+#
+# Every step runs even when one fails; the last line is one summary of what passed, failed and
+# was skipped (also $OUT/summary.txt), and the exit status is 1 when any step failed.
+# Dry run on lavapipe: bash benches/gpu.sh prepare && SKIP_TORCH=1 MODEL=demo ITERS=2 bash benches/gpu.sh
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
@@ -67,39 +71,96 @@ if [ -n "$built" ] && [ "$built" != "$here" ] && [ ! -e "$built" ]; then
 fi
 [ -x target/release/travpro ] || { mkdir -p target/release && cp "$BIN" target/release/travpro; }
 
+# every step runs (one device run is all there is); the summary and the exit status say which failed
+passed=() failed=() skipped=()
+ok() { passed+=("$1"); }
+bad() { failed+=("$1"); echo "!! $1 FAILED"; }
+skip() { skipped+=("$1 ($2)"); echo "-- $1 skipped: $2"; }
+
 log adapter
 nvidia-smi --query-gpu=name,clocks.max.sm,memory.total --format=csv 2>/dev/null | tee "$OUT/gpu.txt"
-"$BIN" info | tee "$OUT/info.txt" | head -4
+if "$BIN" info >"$OUT/info.txt" 2>&1 && grep -q "^adapter 0:" "$OUT/info.txt"; then
+  ok adapter
+else
+  bad "adapter (travpro info found none)"
+fi
+head -4 "$OUT/info.txt"
 coop=0
 grep -q EXPERIMENTAL_COOPERATIVE_MATRIX "$OUT/info.txt" && coop=1
 
 log "correctness of the GPU-only paths (cooperative matrix is never offered by lavapipe)"
+# where the adapter offers cooperative matrices the ignored GPU-only tests run too (the coop paths,
+# the f16 full-ViT-B figure, written to $OUT); without, they stay ignored and are listed as skipped
+export TRAVPRO_RESULTS_DIR="$OUT"
+ignored=--include-ignored
+[ $coop = 1 ] || ignored=
 for t in coop coop_attention gemm attention f16; do
-  [ -x .bench/$t ] || continue
-  timeout 120 .bench/$t --include-ignored 2>&1 | grep -E "^test |test result|panicked|rel|agree" | tee -a "$OUT/tests.txt"
+  if [ ! -x .bench/$t ]; then skip "test $t" "no .bench/$t (run: bash benches/gpu.sh prepare)"; continue; fi
+  timeout 300 .bench/$t $ignored >"$OUT/test-$t.txt" 2>&1
+  rc=$?
+  grep -E "^test |test result|panicked|rel|agree" "$OUT/test-$t.txt" | tee -a "$OUT/tests.txt"
+  if [ $rc -eq 0 ]; then ok "test $t"; else bad "test $t (exit $rc)"; fi
+  [ -n "$ignored" ] || skip "test $t --include-ignored" "no cooperative matrices"
 done
 
 run_bench() { # name, extra args
   local name=$1; shift
   log "travpro $name"
-  timeout 150 "$BIN" bench --model "$MODEL" --batch "$BATCHES" --iters "$ITERS" --json "$@" \
-    >"$OUT/travpro-$name.json" 2>"$OUT/travpro-$name.err" || { tail -5 "$OUT/travpro-$name.err"; return 0; }
-  python3 -c "import json,sys; r=json.load(open(sys.argv[1])); [print(f\"  batch {b['batch']}: p50 {b['p50_ms']:.2f} ms, {b['pipelined_images_per_s']:.1f} img/s pipelined, {b.get('gflops') or 0:.0f} GFLOP/s\") for b in r['runs']]" "$OUT/travpro-$name.json"
+  if ! timeout 150 "$BIN" bench --model "$MODEL" --batch "$BATCHES" --iters "$ITERS" --json "$@" \
+    >"$OUT/travpro-$name.json" 2>"$OUT/travpro-$name.err"; then
+    tail -5 "$OUT/travpro-$name.err"
+    bad "bench $name"
+    return 0
+  fi
+  if python3 -c "import json,sys; r=json.load(open(sys.argv[1])); [print(f\"  batch {b['batch']}: p50 {b['p50_ms']:.2f} ms, {b['pipelined_images_per_s']:.1f} img/s pipelined, {b.get('gflops') or 0:.0f} GFLOP/s\") for b in r['runs']]" "$OUT/travpro-$name.json"; then
+    ok "bench $name"
+  else
+    bad "bench $name (unreadable JSON)"
+  fi
 }
 run_bench f32 --precision f32
-run_bench f16 --precision f16 --no-startup
-[ $coop = 1 ] && run_bench coop --precision f16 --gemm coop --no-startup
+if "$BIN" info 2>/dev/null | grep -q SHADER_F16; then
+  run_bench f16 --precision f16 --no-startup
+else
+  skip "bench f16" "no SHADER_F16"
+fi
+if [ $coop = 1 ]; then
+  run_bench coop --precision f16 --gemm coop --no-startup
+else
+  skip "bench coop" "no cooperative matrices"
+fi
 
-if [ "${SKIP_TORCH:-0}" != 1 ]; then
+if [ "${SKIP_TORCH:-0}" = 1 ]; then
+  skip "pytorch eager" "SKIP_TORCH=1"
+else
   log "pytorch eager"
   timeout 240 python3 tools/bench_torch.py --device "${TORCH_DEVICE:-cuda}" --batch "$BATCHES" \
-    --dtype fp32,fp16 --iters "$ITERS" --json "$OUT/torch.json" 2>&1 | grep -v Warning | tail -6
+    --dtype fp32,fp16 --iters "$ITERS" --json "$OUT/torch.json" >"$OUT/torch.txt" 2>&1
+  rc=$?
+  grep -v Warning "$OUT/torch.txt" | tail -6
+  if [ $rc -eq 0 ]; then ok "pytorch eager"; else bad "pytorch eager (exit $rc)"; fi
 fi
 
 if [ -x .bench/kernels ]; then
   log "kernel benches"
-  timeout 90 .bench/kernels 10 2>&1 | tee "$OUT/kernels.txt" | tail -30
+  timeout 90 .bench/kernels 10 >"$OUT/kernels.txt" 2>&1
+  rc=$?
+  tail -30 "$OUT/kernels.txt"
+  if [ $rc -eq 0 ]; then ok "kernel benches"; else bad "kernel benches (exit $rc)"; fi
+else
+  skip "kernel benches" "no .bench/kernels"
 fi
 
 log table
-python3 tools/compare_bench.py "$OUT" | tee "$OUT/table.md"
+if python3 tools/compare_bench.py "$OUT" >"$OUT/table.md" 2>"$OUT/table.err"; then
+  cat "$OUT/table.md"
+  ok table
+else
+  cat "$OUT/table.err"
+  bad table
+fi
+
+join() { local IFS=';'; echo "$*" | sed 's/;/, /g'; }
+summary="gpu.sh: ${#passed[@]} passed, ${#failed[@]} failed${failed:+ ($(join "${failed[@]}"))}, ${#skipped[@]} skipped${skipped:+ ($(join "${skipped[@]}"))}"
+echo "$summary" | tee "$OUT/summary.txt"
+[ ${#failed[@]} -eq 0 ]

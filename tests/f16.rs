@@ -362,9 +362,13 @@ fn f16_full_vitb_keeps_the_order_of_d() {
         .take(4)
         .collect::<Vec<_>>()
         .join("-");
-    let out = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("benches/results")
-        .join(format!("f16-vitb16-512-order-{adapter}.json"));
+    // benches/gpu.sh points TRAVPRO_RESULTS_DIR at its $OUT (the device's copy returns only that)
+    let dir = std::env::var_os("TRAVPRO_RESULTS_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| {
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/results")
+        });
+    let out = dir.join(format!("f16-vitb16-512-order-{adapter}.json"));
     let record = serde_json::json!({
         "test": "tests/f16.rs f16_full_vitb_keeps_the_order_of_d",
         "adapter": g.describe(),
