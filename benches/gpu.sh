@@ -20,8 +20,11 @@ cd "$(dirname "$0")/.."
 
 if [ "${1:-}" = prepare ]; then
   set -e
-  grep -qs '^/.bench/$' .git/info/exclude 2>/dev/null || { mkdir -p .git/info; echo /.bench/ >>.git/info/exclude; }
-  grep -qs '^/.gl/$' .git/info/exclude 2>/dev/null || echo /.gl/ >>.git/info/exclude
+  # a worktree's .git is a file: ask git where its exclude file lives
+  exclude=$(git rev-parse --git-path info/exclude)
+  mkdir -p "$(dirname "$exclude")"
+  grep -qs '^/.bench/$' "$exclude" || echo /.bench/ >>"$exclude"
+  grep -qs '^/.gl/$' "$exclude" || echo /.gl/ >>"$exclude"
   cargo build --release --locked
   cargo bench --locked --no-run --bench kernels 2>&1 | tail -1
   cargo test --release --locked --no-run --test coop --test coop_attention --test gemm --test attention --test f16 2>/dev/null | tail -1 || true

@@ -216,6 +216,8 @@ struct Staging {
     dispatches: Vec<Dispatch>,
     /// unified memory: `buf` is mapped for writing (set by the map callback)
     mapped: Arc<AtomicBool>,
+    /// unified memory: a `map_async` for writing was asked and has not completed yet
+    map_requested: bool,
 }
 
 /// A batch submitted with [`Student::submit_frames`] whose maps are not read back yet.
@@ -245,6 +247,10 @@ pub struct Student {
     compile_s: f64,
     /// bytes of the weight buffers
     weight_bytes: u64,
+    /// unified memory: batches staged through the mapped buffer, and how many of them had to
+    /// wait on the queue for the mapping (see [`Student::unified_uploads`])
+    mapped_uploads: usize,
+    queue_waits: usize,
 }
 
 fn concat(parts: &[&[f32]]) -> Vec<f32> {
@@ -455,6 +461,8 @@ impl Student {
             plans: HashMap::new(),
             compile_s,
             weight_bytes: 0,
+            mapped_uploads: 0,
+            queue_waits: 0,
         };
         s.weight_bytes = s.gpu.buffer_bytes() - bytes_before;
         s.set_site(None)?;
@@ -973,17 +981,30 @@ impl Student {
                 bytes,
                 dispatches,
                 mapped: Arc::new(AtomicBool::new(g.unified_memory)),
+                map_requested: false,
             });
         }
-        let st = plan.staging.as_ref().expect("staging was built");
         if g.unified_memory {
-            // mapped again by `finish`, after the GPU is done with it; wait here only otherwise
+            let st = plan.staging.as_mut().expect("staging was built");
+            // mapped again by `finish` right after its readback, so this is normally set; if
+            // not (the slot was never finished since), a non-blocking poll, then a wait
             if !st.mapped.load(Ordering::Acquire) {
-                map_for_writing(st);
+                if !st.map_requested {
+                    map_for_writing(st);
+                    st.map_requested = true;
+                }
                 g.device
-                    .poll(wgpu::PollType::wait_indefinitely())
+                    .poll(wgpu::PollType::Poll)
                     .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+                if !st.mapped.load(Ordering::Acquire) {
+                    self.queue_waits += 1;
+                    g.device
+                        .poll(wgpu::PollType::wait_indefinitely())
+                        .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+                }
             }
+            st.map_requested = false;
+            let st = plan.staging.as_ref().expect("staging was built");
             if !st.mapped.load(Ordering::Acquire) {
                 bail!("mapping the frame buffer for writing failed");
             }
@@ -1006,8 +1027,10 @@ impl Student {
             }
             st.buf.unmap();
             st.mapped.store(false, Ordering::Release);
+            self.mapped_uploads += 1;
             return self.submit(key, want_features, true);
         }
+        let st = plan.staging.as_ref().expect("staging was built");
         let mut offset = 0;
         for (i, f) in frames.iter().enumerate() {
             let len = frame::staged_len(f);
@@ -1108,6 +1131,20 @@ impl Student {
             .ok_or_else(|| anyhow!("unknown batch"))?;
         plan.busy = false;
         let data = self.gpu.read_mapped(&plan.readback, len)?;
+        if self.gpu.unified_memory {
+            // the batch is done with the frame buffer: map it for the slot's next frames now,
+            // so that submit_frames finds it mapped and does not wait
+            if let Some(st) = plan.staging.as_mut() {
+                if !st.mapped.load(Ordering::Acquire) && !st.map_requested {
+                    map_for_writing(st);
+                    st.map_requested = true;
+                    self.gpu
+                        .device
+                        .poll(wgpu::PollType::Poll)
+                        .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+                }
+            }
+        }
         let (gh, gw) = (self.config.heads.grid_h, self.config.heads.grid_w);
         Ok((0..batch)
             .map(|i| Maps {
@@ -1124,6 +1161,12 @@ impl Student {
 }
 
 impl Student {
+    /// Unified memory: `(batches staged through the mapped frame buffer, of them those whose
+    /// submit had to wait on the queue for the mapping)`. (0, 0) on the copy path.
+    pub fn unified_uploads(&self) -> (usize, usize) {
+        (self.mapped_uploads, self.queue_waits)
+    }
+
     /// Seconds [`Student::new`] spent compiling kernels (through the pipeline cache, if any).
     pub fn compile_seconds(&self) -> f64 {
         self.compile_s
