@@ -14,7 +14,11 @@
 #
 # Every step runs even when one fails; the last line is one summary of what passed, failed and
 # was skipped (also $OUT/summary.txt), and the exit status is 1 when any step failed.
-# Dry run on lavapipe: bash benches/gpu.sh prepare && SKIP_TORCH=1 MODEL=demo ITERS=2 bash benches/gpu.sh
+# Dry run on lavapipe (about 10 minutes on a loaded 2-core machine):
+#   bash benches/gpu.sh prepare && SKIP_TORCH=1 SKIP_SLOW=1 MODEL=demo ITERS=2 BATCHES=1 \
+#     KERNELS_TIMEOUT=300 bash benches/gpu.sh
+# (measured with the default 90 s kernel timeout on a loaded machine: the kernel benches timed out
+# and the run ended "gpu.sh: 9 passed, 1 failed (kernel benches (exit 124)), 7 skipped (…)", exit 1)
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
@@ -106,6 +110,21 @@ for t in coop coop_attention gemm attention f16; do
   [ -n "$ignored" ] || skip "test $t --include-ignored" "no cooperative matrices"
 done
 
+# README's f16 full-ViT-B figure (an ignored test: four ViT-B forwards; minutes on lavapipe,
+# SKIP_SLOW=1 skips it); where the loop above ran --include-ignored it has run already
+if [ -n "$ignored" ]; then
+  :
+elif [ "${SKIP_SLOW:-0}" = 1 ]; then
+  skip "f16 full ViT-B" "SKIP_SLOW=1"
+elif [ -x .bench/f16 ] && grep -q SHADER_F16 "$OUT/info.txt"; then
+  timeout 600 .bench/f16 --ignored f16_full_vitb >"$OUT/test-f16-vitb.txt" 2>&1
+  rc=$?
+  grep -E "^test |test result|panicked|agree" "$OUT/test-f16-vitb.txt" | tee -a "$OUT/tests.txt"
+  if [ $rc -eq 0 ]; then ok "f16 full ViT-B"; else bad "f16 full ViT-B (exit $rc)"; fi
+else
+  skip "f16 full ViT-B" "no .bench/f16 or no SHADER_F16"
+fi
+
 run_bench() { # name, extra args
   local name=$1; shift
   log "travpro $name"
@@ -146,7 +165,7 @@ fi
 
 if [ -x .bench/kernels ]; then
   log "kernel benches"
-  timeout 90 .bench/kernels 10 >"$OUT/kernels.txt" 2>&1
+  timeout "${KERNELS_TIMEOUT:-90}" .bench/kernels 10 >"$OUT/kernels.txt" 2>&1
   rc=$?
   tail -30 "$OUT/kernels.txt"
   if [ $rc -eq 0 ]; then ok "kernel benches"; else bad "kernel benches (exit $rc)"; fi
