@@ -251,6 +251,10 @@ pub struct Student {
     /// wait on the queue for the mapping (see [`Student::unified_uploads`])
     mapped_uploads: usize,
     queue_waits: usize,
+    /// submits so far, and the one (1-based) that fails on purpose: the test-only failure hook
+    /// `TRAVPRO_TEST_FAIL_SUBMIT=N` (a GPU error mid-run, as a validation error would give)
+    submits: usize,
+    fail_submit: Option<usize>,
 }
 
 fn concat(parts: &[&[f32]]) -> Vec<f32> {
@@ -463,6 +467,10 @@ impl Student {
             weight_bytes: 0,
             mapped_uploads: 0,
             queue_waits: 0,
+            submits: 0,
+            fail_submit: std::env::var("TRAVPRO_TEST_FAIL_SUBMIT")
+                .ok()
+                .and_then(|v| v.parse().ok()),
         };
         s.weight_bytes = s.gpu.buffer_bytes() - bytes_before;
         s.set_site(None)?;
@@ -1059,6 +1067,15 @@ impl Student {
         want_features: bool,
         frames: bool,
     ) -> Result<Pending> {
+        self.submits += 1;
+        if self.fail_submit == Some(self.submits) {
+            bail!(
+                "GPU validation error while scoring a batch of {}: injected failure of submit {} \
+                 (TRAVPRO_TEST_FAIL_SUBMIT)",
+                key.0,
+                self.submits
+            );
+        }
         let plan = self.plans.get_mut(&key).expect("plan was built");
         let g = &self.gpu;
         let batch = key.0;
