@@ -311,7 +311,7 @@ fn precision_reaches_score_engine_and_bench() {
 /// ViT-B/16 at 512² (tests/vitb.rs's model) over the seeded image and its mirror, gated as above
 /// (≥ 99.9 %) and recorded in benches/results/f16-vitb16-512-order-<adapter>.json.
 #[test]
-#[ignore = "two ViT-B forwards per precision (about 2 min on lavapipe); run: cargo test --release --test f16 -- --ignored f16_full_vitb"]
+#[ignore = "two ViT-B forwards per precision (19 min on lavapipe on the loaded 2-core CI machine); run: cargo test --release --test f16 -- --ignored f16_full_vitb"]
 fn f16_full_vitb_keeps_the_order_of_d() {
     use travpro::model::synthetic;
     let g = gpu();
