@@ -4,6 +4,7 @@
 
 pub mod adapt;
 pub mod bank;
+pub mod bounds;
 pub mod config;
 pub mod lora;
 pub mod readout;

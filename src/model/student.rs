@@ -216,6 +216,8 @@ struct Staging {
     dispatches: Vec<Dispatch>,
     /// unified memory: `buf` is mapped for writing (set by the map callback)
     mapped: Arc<AtomicBool>,
+    /// unified memory: a `map_async` for writing was asked and has not completed yet
+    map_requested: bool,
 }
 
 /// A batch submitted with [`Student::submit_frames`] whose maps are not read back yet.
@@ -245,6 +247,14 @@ pub struct Student {
     compile_s: f64,
     /// bytes of the weight buffers
     weight_bytes: u64,
+    /// unified memory: batches staged through the mapped buffer, and how many of them had to
+    /// wait on the queue for the mapping (see [`Student::unified_uploads`])
+    mapped_uploads: usize,
+    queue_waits: usize,
+    /// submits so far, and the one (1-based) that fails on purpose: the test-only failure hook
+    /// `TRAVPRO_TEST_FAIL_SUBMIT=N` (a GPU error mid-run, as a validation error would give)
+    submits: usize,
+    fail_submit: Option<usize>,
 }
 
 fn concat(parts: &[&[f32]]) -> Vec<f32> {
@@ -292,6 +302,12 @@ impl Student {
         };
         weights.validate_shapes()?;
         let c = weights.config.clone();
+        // every buffer sized on the CPU first: a model that cannot fit is refused before upload
+        let weight_bytes = match precision {
+            Precision::F32 => 4,
+            Precision::F16 => 2,
+        };
+        super::bounds::check_fits(&c, weight_bytes, gpu.max_binding())?;
         let b = &c.backbone;
         let (d, inter, hd) = (b.hidden_size, b.intermediate_size, b.head_dim());
         let act = b.activation()?;
@@ -449,6 +465,12 @@ impl Student {
             plans: HashMap::new(),
             compile_s,
             weight_bytes: 0,
+            mapped_uploads: 0,
+            queue_waits: 0,
+            submits: 0,
+            fail_submit: std::env::var("TRAVPRO_TEST_FAIL_SUBMIT")
+                .ok()
+                .and_then(|v| v.parse().ok()),
         };
         s.weight_bytes = s.gpu.buffer_bytes() - bytes_before;
         s.set_site(None)?;
@@ -509,12 +531,11 @@ impl Student {
 
     /// Bytes per image of the largest activation buffer (each must fit one storage binding).
     fn largest_per_image(&self) -> u64 {
-        let b = &self.config.backbone;
-        let n = self.config.tokens() as u64;
-        let mlp = if b.use_gated_mlp { 2 } else { 1 } * b.intermediate_size as u64;
-        let (hp, wp) = self.config.patch_grid();
-        let patches = (hp * wp * b.num_channels * b.patch_size * b.patch_size) as u64;
-        4 * (n * mlp).max(n * 3 * b.hidden_size as u64).max(patches)
+        // checked in Student::new (check_fits): a batch of one's sizes do not overflow
+        super::bounds::plan_sizes(&self.config, 1, 4)
+            .map(|s| s.largest_activation())
+            .unwrap_or(u64::MAX)
+            .max(1)
     }
 
     /// The largest batch whose activations fit this adapter's storage-binding limit.
@@ -540,24 +561,26 @@ impl Student {
         let cp = c.heads.channels;
         let cells = batch * c.cells();
         let p = b.patch_size;
-        let f = 4u64;
-        let image = g.storage("image", (batch * self.input_len()) as u64 * f)?;
-        let patches = g.storage("patches", (batch * np * b.num_channels * p * p) as u64 * f)?;
-        let x = g.storage("x", (m * d) as u64 * f)?;
-        let xn = g.storage("xn", (m * d) as u64 * f)?;
-        let qkv = g.storage("qkv", (m * 3 * d) as u64 * f)?;
-        let att = g.storage("att", (m * d) as u64 * f)?;
-        let hidden = g.storage("mlp", (m * inter) as u64 * f)?;
+        // the sizes Student::new checked, for this batch (checked arithmetic)
+        let sz = super::bounds::plan_sizes(c, batch, 4)?;
+        let buf = |name: &str| g.storage(name, sz.activation(name));
+        let image = buf("image")?;
+        let patches = buf("patches")?;
+        let x = buf("x")?;
+        let xn = buf("xn")?;
+        let qkv = buf("qkv")?;
+        let att = buf("att")?;
+        let hidden = buf("mlp")?;
         let gated = if b.use_gated_mlp {
-            Some(g.storage("gate_up", (m * 2 * inter) as u64 * f)?)
+            Some(buf("gate_up")?)
         } else {
             None
         };
-        let pooled = g.storage("pooled", (cells * d) as u64 * f)?;
-        let phi = g.storage("phi", (cells * cp) as u64 * f)?;
-        let pi = g.storage("pi", cells as u64 * f)?;
-        let dd = g.storage("d", cells as u64 * f)?;
-        let readback = g.readback("readback", (cells * (2 + cp)) as u64 * f);
+        let pooled = buf("pooled")?;
+        let phi = buf("phi")?;
+        let pi = buf("pi")?;
+        let dd = buf("d")?;
+        let readback = g.readback("readback", sz.activation("readback"));
         let eps = b.layer_norm_eps as f32;
         let w = &self.w;
         // bytes per weight element, for the counted memory traffic
@@ -966,17 +989,30 @@ impl Student {
                 bytes,
                 dispatches,
                 mapped: Arc::new(AtomicBool::new(g.unified_memory)),
+                map_requested: false,
             });
         }
-        let st = plan.staging.as_ref().expect("staging was built");
         if g.unified_memory {
-            // mapped again by `finish`, after the GPU is done with it; wait here only otherwise
+            let st = plan.staging.as_mut().expect("staging was built");
+            // mapped again by `finish` right after its readback, so this is normally set; if
+            // not (the slot was never finished since), a non-blocking poll, then a wait
             if !st.mapped.load(Ordering::Acquire) {
-                map_for_writing(st);
+                if !st.map_requested {
+                    map_for_writing(st);
+                    st.map_requested = true;
+                }
                 g.device
-                    .poll(wgpu::PollType::wait_indefinitely())
+                    .poll(wgpu::PollType::Poll)
                     .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+                if !st.mapped.load(Ordering::Acquire) {
+                    self.queue_waits += 1;
+                    g.device
+                        .poll(wgpu::PollType::wait_indefinitely())
+                        .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+                }
             }
+            st.map_requested = false;
+            let st = plan.staging.as_ref().expect("staging was built");
             if !st.mapped.load(Ordering::Acquire) {
                 bail!("mapping the frame buffer for writing failed");
             }
@@ -999,8 +1035,10 @@ impl Student {
             }
             st.buf.unmap();
             st.mapped.store(false, Ordering::Release);
+            self.mapped_uploads += 1;
             return self.submit(key, want_features, true);
         }
+        let st = plan.staging.as_ref().expect("staging was built");
         let mut offset = 0;
         for (i, f) in frames.iter().enumerate() {
             let len = frame::staged_len(f);
@@ -1029,6 +1067,15 @@ impl Student {
         want_features: bool,
         frames: bool,
     ) -> Result<Pending> {
+        self.submits += 1;
+        if self.fail_submit == Some(self.submits) {
+            bail!(
+                "GPU validation error while scoring a batch of {}: injected failure of submit {} \
+                 (TRAVPRO_TEST_FAIL_SUBMIT)",
+                key.0,
+                self.submits
+            );
+        }
         let plan = self.plans.get_mut(&key).expect("plan was built");
         let g = &self.gpu;
         let batch = key.0;
@@ -1101,6 +1148,20 @@ impl Student {
             .ok_or_else(|| anyhow!("unknown batch"))?;
         plan.busy = false;
         let data = self.gpu.read_mapped(&plan.readback, len)?;
+        if self.gpu.unified_memory {
+            // the batch is done with the frame buffer: map it for the slot's next frames now,
+            // so that submit_frames finds it mapped and does not wait
+            if let Some(st) = plan.staging.as_mut() {
+                if !st.mapped.load(Ordering::Acquire) && !st.map_requested {
+                    map_for_writing(st);
+                    st.map_requested = true;
+                    self.gpu
+                        .device
+                        .poll(wgpu::PollType::Poll)
+                        .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+                }
+            }
+        }
         let (gh, gw) = (self.config.heads.grid_h, self.config.heads.grid_w);
         Ok((0..batch)
             .map(|i| Maps {
@@ -1117,6 +1178,12 @@ impl Student {
 }
 
 impl Student {
+    /// Unified memory: `(batches staged through the mapped frame buffer, of them those whose
+    /// submit had to wait on the queue for the mapping)`. (0, 0) on the copy path.
+    pub fn unified_uploads(&self) -> (usize, usize) {
+        (self.mapped_uploads, self.queue_waits)
+    }
+
     /// Seconds [`Student::new`] spent compiling kernels (through the pipeline cache, if any).
     pub fn compile_seconds(&self) -> f64 {
         self.compile_s
