@@ -13,7 +13,7 @@ use travpro::model::{
 };
 use travpro::pipeline::evaluate::{self, Request};
 use travpro::pipeline::pairs;
-use travpro::pipeline::{bench, inputs, output::SaveSet, score, teacher, tokens};
+use travpro::pipeline::{bag, bench, inputs, output::SaveSet, score, teacher, tokens};
 
 #[derive(Parser)]
 #[command(
@@ -72,6 +72,52 @@ enum TeacherSave {
     Alpha,
 }
 
+/// `score`'s options for ROS 2 bags (.mcap inputs).
+#[derive(clap::Args, Debug)]
+struct BagArgs {
+    /// bag topic to score (repeatable; default: every sensor_msgs/msg/Image and
+    /// CompressedImage topic)
+    #[arg(long = "topic", value_name = "TOPIC")]
+    topics: Vec<String>,
+    /// score every N-th message of each topic
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    every: usize,
+    /// skip messages logged less than this many seconds after the bag's first message
+    #[arg(long, value_name = "SECONDS")]
+    start: Option<f64>,
+    /// stop at messages logged this many seconds after the bag's first message
+    #[arg(long, value_name = "SECONDS")]
+    end: Option<f64>,
+    /// also write the maps (32FC1 Image) and overlays (png CompressedImage) of every bag message
+    /// into this MCAP file, with the camera message's header
+    #[arg(long, value_name = "FILE")]
+    mcap_out: Option<PathBuf>,
+}
+
+impl BagArgs {
+    fn options(&self) -> Result<bag::BagOptions> {
+        if self.every == 0 {
+            anyhow::bail!("--every must be at least 1");
+        }
+        for (name, v) in [("--start", self.start), ("--end", self.end)] {
+            if v.is_some_and(|v| !v.is_finite() || v < 0.0) {
+                anyhow::bail!("{name} must be a number of seconds >= 0");
+            }
+        }
+        if let (Some(s), Some(e)) = (self.start, self.end) {
+            if e <= s {
+                anyhow::bail!("--end ({e}) must be after --start ({s})");
+            }
+        }
+        Ok(bag::BagOptions {
+            topics: self.topics.clone(),
+            every: self.every,
+            start: self.start,
+            end: self.end,
+        })
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// List GPU adapters with their backend, features and limits (honours WGPU_BACKEND, WGPU_ADAPTER_NAME).
@@ -125,7 +171,10 @@ enum Command {
         /// stop at the first image that fails
         #[arg(long)]
         fail_fast: bool,
-        /// image files or directories (walked recursively for .png, .jpg, .jpeg)
+        #[command(flatten)]
+        bags: BagArgs,
+        /// image files or directories (walked recursively for .png, .jpg, .jpeg), and ROS 2
+        /// bags (.mcap files)
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
     },
@@ -571,12 +620,22 @@ fn run(cli: Cli) -> Result<(), Failure> {
             skip_existing,
             shard,
             fail_fast,
+            bags: bag_args,
             inputs,
         } => {
             if batch == 0 {
                 return Err(anyhow::anyhow!("--batch must be at least 1").into());
             }
-            let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
+            let (bag_paths, inputs): (Vec<PathBuf>, Vec<PathBuf>) =
+                inputs.into_iter().partition(|p| bag::is_bag(p));
+            if bag_args.mcap_out.is_some() && bag_paths.is_empty() {
+                return Err(anyhow::anyhow!("--mcap-out needs a .mcap input").into());
+            }
+            let (mut jobs, mut walk_problems) = inputs::collect(&inputs, &output)?;
+            let (bag_jobs, bags, bag_problems) =
+                bag::collect(&bag_paths, &output, &bag_args.options()?);
+            jobs.extend(bag_jobs);
+            walk_problems.extend(bag_problems);
             let kinds = save.kinds();
             let jobs = inputs::select(jobs, &output, shard, skip_existing.then_some(&kinds[..]));
             let weights = model.load()?;
@@ -602,7 +661,21 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 progress: !quiet,
                 fail_fast,
             };
-            let summary = score::score(&mut student, &jobs, &opts);
+            let mut writer = bag_args
+                .mcap_out
+                .as_deref()
+                .map(|p| bag::BagWriter::create(p, &bags))
+                .transpose()?;
+            let summary = score::score_with(
+                &mut student,
+                &jobs,
+                &opts,
+                &mut bag::BagDecoder::new(&bags),
+                writer.as_mut().map(|w| w as &mut dyn score::Sink),
+            );
+            if let Some(w) = writer {
+                w.finish()?;
+            }
             let failed = summary.failed.len() + walk_problems.len();
             println!(
                 "scored {} images in {:.2} s ({:.2} images/s) on {}{}",

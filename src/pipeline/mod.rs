@@ -4,7 +4,9 @@
 //! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`; the benchmark ([`bench`])
 //! behind `travpro bench`.
 
+pub mod bag;
 pub mod bench;
+pub mod cdr;
 pub mod engine;
 pub mod evaluate;
 pub mod inputs;

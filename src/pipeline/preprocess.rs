@@ -43,14 +43,10 @@ pub fn decode(path: &Path) -> Result<RgbImage> {
             ))
         }
     };
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(MAX_SIDE);
-    limits.max_image_height = Some(MAX_SIDE);
-    limits.max_alloc = Some(MAX_DECODE_BYTES);
     let mut reader =
         image::ImageReader::open(path).with_context(|| format!("{name}: cannot open"))?;
     reader.set_format(format);
-    reader.limits(limits);
+    reader.limits(limits());
     let img = reader.decode().map_err(|e| match e {
         image::ImageError::Limits(l) => anyhow!(
             "{name}: too large to decode ({l}; at most {MAX_SIDE} pixels a side and {} MiB)",
@@ -59,6 +55,37 @@ pub fn decode(path: &Path) -> Result<RgbImage> {
         e => anyhow!("{name}: cannot decode: {e}"),
     })?;
     Ok(img.to_rgb8())
+}
+
+/// Decodes PNG or JPEG bytes in memory (a bag's CompressedImage) to 8-bit RGB with at least one
+/// pixel, with the limits of [`decode`].
+pub fn decode_bytes(bytes: &[u8]) -> Result<RgbImage> {
+    let format = match image::guess_format(bytes) {
+        Ok(f @ (image::ImageFormat::Png | image::ImageFormat::Jpeg)) => f,
+        _ => return Err(anyhow!("not a PNG or JPEG image (no PNG/JPEG signature)")),
+    };
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(bytes), format);
+    reader.limits(limits());
+    let img = reader.decode().map_err(|e| match e {
+        image::ImageError::Limits(l) => anyhow!(
+            "too large to decode ({l}; at most {MAX_SIDE} pixels a side and {} MiB)",
+            MAX_DECODE_BYTES >> 20
+        ),
+        e => anyhow!("cannot decode: {e}"),
+    })?;
+    let img = img.to_rgb8();
+    if img.width() == 0 || img.height() == 0 {
+        return Err(anyhow!("image has no pixels"));
+    }
+    Ok(img)
+}
+
+fn limits() -> image::Limits {
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_SIDE);
+    limits.max_image_height = Some(MAX_SIDE);
+    limits.max_alloc = Some(MAX_DECODE_BYTES);
+    limits
 }
 
 /// Decodes an image file to 8-bit RGB with at least one pixel: what the GPU frame op takes.

@@ -49,17 +49,38 @@ struct Decoded {
     failed: Vec<(PathBuf, String)>,
 }
 
-fn decode_batch(jobs: &[Job]) -> Decoded {
-    let results: Vec<_> = jobs
-        .par_iter()
-        .map(|j| (j.clone(), preprocess::decode_rgb(&j.input)))
-        .collect();
+/// Where a batch's pixels come from: image files ([`Files`]) or, for bags, their messages
+/// (`pipeline::bag::BagDecoder`). Runs on the decoding thread, one batch ahead of the GPU.
+pub trait Decode: Send {
+    /// Each job's 8-bit RGB (at least one pixel) or why not, in job order.
+    fn decode(&mut self, jobs: &[Job]) -> Vec<Result<RgbImage>>;
+}
+
+/// Decodes image files on CPU threads.
+pub struct Files;
+
+impl Decode for Files {
+    fn decode(&mut self, jobs: &[Job]) -> Vec<Result<RgbImage>> {
+        jobs.par_iter()
+            .map(|j| preprocess::decode_rgb(&j.input))
+            .collect()
+    }
+}
+
+/// Receives every scored image after its files were written (`--mcap-out`); an error fails that
+/// image.
+pub trait Sink {
+    fn scored(&mut self, job: &Job, original: &RgbImage, maps: &Maps) -> Result<()>;
+}
+
+fn decode_batch(decoder: &mut dyn Decode, jobs: &[Job]) -> Decoded {
+    let results = decoder.decode(jobs);
     let mut d = Decoded {
         jobs: vec![],
         originals: vec![],
         failed: vec![],
     };
-    for (job, r) in results {
+    for (job, r) in jobs.iter().cloned().zip(results) {
         match r {
             Ok(orig) => {
                 d.jobs.push(job);
@@ -78,18 +99,25 @@ fn deliver(
     summary: &mut Summary,
     report: &dyn Fn(&ProgressBar, &PathBuf, &str),
     pb: &ProgressBar,
-    opts: &ScoreOptions,
-    channels: usize,
+    w: &mut Writers<'_, '_>,
 ) {
+    let (opts, channels) = (w.opts, w.channels);
     match maps {
         Ok(maps) => {
-            let written: Vec<_> = d
+            let mut written: Vec<_> = d
                 .jobs
                 .par_iter()
                 .zip(&d.originals)
                 .zip(&maps)
                 .map(|((j, orig), m)| (j, write_all(&j.output_stem, opts.save, orig, m, channels)))
                 .collect();
+            if let Some(sink) = w.sink.as_mut() {
+                for (i, (j, r)) in written.iter_mut().enumerate() {
+                    if r.is_ok() {
+                        *r = sink.scored(j, &d.originals[i], &maps[i]);
+                    }
+                }
+            }
             for (j, r) in written {
                 match r {
                     Ok(()) => summary.scored += 1,
@@ -119,16 +147,34 @@ fn land(
     summary: &mut Summary,
     report: &dyn Fn(&ProgressBar, &PathBuf, &str),
     pb: &ProgressBar,
-    opts: &ScoreOptions,
-    channels: usize,
+    w: &mut Writers<'_, '_>,
 ) {
     let maps = submitted.and_then(|p| student.finish(p));
-    deliver(&d, maps, summary, report, pb, opts, channels);
+    deliver(&d, maps, summary, report, pb, w);
 }
 
-/// Scores `jobs` in batches of `opts.batch`. Never stops at a bad image: failures (decode, write)
-/// are collected with their path and the rest are scored. A GPU error fails the remaining images.
+/// Where a scored batch goes: its files (`opts.save`) and the sink, if any.
+struct Writers<'a, 's> {
+    opts: &'a ScoreOptions,
+    channels: usize,
+    sink: Option<&'s mut dyn Sink>,
+}
+
+/// Scores image files: [`score_with`] decoding with [`Files`] and no sink.
 pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summary {
+    score_with(student, jobs, opts, &mut Files, None)
+}
+
+/// Scores `jobs` in batches of `opts.batch`, the pixels from `decoder`, each scored image also
+/// handed to `sink`. Never stops at a bad image: failures (decode, write) are collected with
+/// their path and the rest are scored. A GPU error fails the remaining images.
+pub fn score_with(
+    student: &mut Student,
+    jobs: &[Job],
+    opts: &ScoreOptions,
+    decoder: &mut dyn Decode,
+    sink: Option<&mut dyn Sink>,
+) -> Summary {
     let start = Instant::now();
     let channels = student.config.heads.channels;
     let batch = opts.batch.clamp(1, student.max_batch());
@@ -147,13 +193,18 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
     };
 
     let want_features = opts.save.features;
+    let mut writers = Writers {
+        opts,
+        channels,
+        sink,
+    };
     std::thread::scope(|scope| {
         // one decoded batch in flight ahead of the GPU
         let (tx, rx) = std::sync::mpsc::sync_channel::<Decoded>(1);
         let chunks: Vec<Vec<Job>> = jobs.chunks(batch).map(|c| c.to_vec()).collect();
         scope.spawn(move || {
             for c in chunks {
-                if tx.send(decode_batch(&c)).is_err() {
+                if tx.send(decode_batch(decoder, &c)).is_err() {
                     break;
                 }
             }
@@ -196,7 +247,7 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                     slot = 1 - slot;
                     drop(frames);
                     if let Some(prev) = inflight.replace((d, s)) {
-                        land(student, prev, &mut summary, &report, &pb, opts, channels);
+                        land(student, prev, &mut summary, &report, &pb, &mut writers);
                     }
                 }
                 _ => {
@@ -204,15 +255,15 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
                     // submit, or one slot only: drain, then score it synchronously (in pieces)
                     pipelined &= !second_slot_failed;
                     if let Some(prev) = inflight.take() {
-                        land(student, prev, &mut summary, &report, &pb, opts, channels);
+                        land(student, prev, &mut summary, &report, &pb, &mut writers);
                     }
                     let maps = student.run_frames(&frames, want_features);
-                    deliver(&d, maps, &mut summary, &report, &pb, opts, channels);
+                    deliver(&d, maps, &mut summary, &report, &pb, &mut writers);
                 }
             }
         }
         if let Some(prev) = inflight.take() {
-            land(student, prev, &mut summary, &report, &pb, opts, channels);
+            land(student, prev, &mut summary, &report, &pb, &mut writers);
         }
     });
     pb.finish_and_clear();
