@@ -138,12 +138,12 @@ fn bagged_frames_score_like_their_image_files_and_mcap_out_reads_back() {
             let (shape, values) = npy(&with(stem, kind));
             let hits: Vec<_> = messages
                 .iter()
-                .filter(|m| m.0 == topic && m.2 == f.log_time_ns)
-                .filter(|m| cdr::image(&m.3).unwrap().header.stamp_ns() == f.stamp_ns)
+                .filter(|m| m.topic == topic && m.log_time == f.log_time_ns)
+                .filter(|m| cdr::image(&m.data).unwrap().header.stamp_ns() == f.stamp_ns)
                 .collect();
             assert_eq!(hits.len(), 1, "{topic} at {}", f.log_time_ns);
-            assert_eq!(hits[0].1, "sensor_msgs/msg/Image");
-            let img = cdr::image(&hits[0].3).unwrap();
+            assert_eq!(hits[0].schema, "sensor_msgs/msg/Image");
+            let img = cdr::image(&hits[0].data).unwrap();
             assert_eq!(img.header.frame_id, f.frame_id);
             assert_eq!((img.encoding.as_str(), img.is_bigendian), ("32FC1", 0));
             assert_eq!((img.height as u64, img.width as u64), (shape[0], shape[1]));
@@ -160,12 +160,14 @@ fn bagged_frames_score_like_their_image_files_and_mcap_out_reads_back() {
         }
         let overlay: Vec<_> = messages
             .iter()
-            .filter(|m| m.0 == format!("{}/travpro/overlay", f.topic) && m.2 == f.log_time_ns)
-            .filter(|m| cdr::compressed_image(&m.3).unwrap().header.stamp_ns() == f.stamp_ns)
+            .filter(|m| {
+                m.topic == format!("{}/travpro/overlay", f.topic) && m.log_time == f.log_time_ns
+            })
+            .filter(|m| cdr::compressed_image(&m.data).unwrap().header.stamp_ns() == f.stamp_ns)
             .collect();
         assert_eq!(overlay.len(), 1);
-        assert_eq!(overlay[0].1, "sensor_msgs/msg/CompressedImage");
-        let c = cdr::compressed_image(&overlay[0].3).unwrap();
+        assert_eq!(overlay[0].schema, "sensor_msgs/msg/CompressedImage");
+        let c = cdr::compressed_image(&overlay[0].data).unwrap();
         assert_eq!(
             (c.format.as_str(), c.header.frame_id.as_str()),
             ("png", f.frame_id.as_str())

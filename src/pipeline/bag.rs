@@ -314,7 +314,7 @@ fn name_jobs(
         let f = &found[i];
         let n = seen_per_topic.entry(&f.topic).or_insert(0);
         *n += 1;
-        if (*n - 1) % every != 0 {
+        if !(*n - 1).is_multiple_of(every) {
             continue;
         }
         let dup = taken.entry((&f.topic, f.header.stamp_ns())).or_insert(0);
@@ -653,9 +653,17 @@ impl Sink for BagWriter<'_> {
     }
 }
 
-/// What a reader of `--mcap-out` files needs in tests: (topic, schema, log time, message bytes)
-/// in file order.
-pub fn read_all(path: &Path) -> Result<Vec<(String, String, u64, Vec<u8>)>> {
+/// One message of an MCAP file as [`read_all`] gives it.
+#[derive(Clone, Debug)]
+pub struct Record {
+    pub topic: String,
+    pub schema: String,
+    pub log_time: u64,
+    pub data: Vec<u8>,
+}
+
+/// Every message of an MCAP file (an `--mcap-out` file, say) in file order.
+pub fn read_all(path: &Path) -> Result<Vec<Record>> {
     let bytes = std::fs::read(path).with_context(|| format!("{}: cannot read", path.display()))?;
     let mut out = vec![];
     for m in MessageStream::new(&bytes)? {
@@ -666,12 +674,12 @@ pub fn read_all(path: &Path) -> Result<Vec<(String, String, u64, Vec<u8>)>> {
             .as_ref()
             .map(|s| s.name.clone())
             .unwrap_or_default();
-        out.push((
-            m.channel.topic.clone(),
+        out.push(Record {
+            topic: m.channel.topic.clone(),
             schema,
-            m.log_time,
-            m.data.into_owned(),
-        ));
+            log_time: m.log_time,
+            data: m.data.into_owned(),
+        });
     }
     Ok(out)
 }
