@@ -179,6 +179,21 @@ enum Command {
         inputs: Vec<PathBuf>,
     },
     /// Benchmark the student: startup, latency p50/p90, images/s, GPU time and GFLOP/s per kernel family.
+    /// Check travpro on this adapter: parity with PyTorch on embedded fixtures (f32; f16 and
+    /// cooperative matrices where offered), then a timed forward. Exit 0 only if every check that
+    /// ran passed.
+    Selftest {
+        /// parity checks and a demo-model timing only (seconds, even on a CPU driver)
+        #[arg(long)]
+        quick: bool,
+        /// the model timed: a packed model file, `demo`, or `vitb16-512` (synthetic DINOv3
+        /// ViT-B/16 at 512²; the default without --quick)
+        #[arg(long)]
+        model: Option<String>,
+        /// print the report as JSON
+        #[arg(long)]
+        json: bool,
+    },
     Bench {
         /// a packed model file, `demo` (the embedded one), or a named synthetic configuration
         /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64)
@@ -504,6 +519,28 @@ fn run_teacher_norm(
 
 fn run(cli: Cli) -> Result<(), Failure> {
     match cli.command {
+        Command::Selftest { quick, model, json } => {
+            let model =
+                model.unwrap_or_else(|| if quick { "demo" } else { "vitb16-512" }.to_string());
+            let weights = bench_weights(&model)?;
+            gpu::request_coop_matrix(true);
+            let gpu = Gpu::new()?;
+            let report =
+                travpro::pipeline::selftest::run(&gpu, &weights, &model, if quick { 2 } else { 5 });
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?
+                );
+            } else {
+                print!("{}", travpro::pipeline::selftest::format(&report));
+            }
+            if report.passed() {
+                Ok(())
+            } else {
+                Err(Failure::Inputs)
+            }
+        }
         Command::Bench {
             model,
             batch,

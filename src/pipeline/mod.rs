@@ -14,5 +14,6 @@ pub mod output;
 pub mod pairs;
 pub mod preprocess;
 pub mod score;
+pub mod selftest;
 pub mod teacher;
 pub mod tokens;
