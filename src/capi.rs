@@ -194,7 +194,8 @@ fn engine_mut<'a>(h: *mut TravproEngine) -> Result<&'a mut Engine, Failure> {
 
 /// Loads a packed model file (`model_path`), or the embedded demo model when it is null, on the
 /// adapter the environment selects (WGPU_BACKEND, WGPU_ADAPTER_NAME). Writes the handle to `out`.
-/// GEMM precision from TRAVPRO_PRECISION: f32 (default), f16 or auto (f16 where offered).
+/// GEMM precision from TRAVPRO_PRECISION: f32 (default), f16 or auto (f16 where offered); the
+/// input size from TRAVPRO_INPUT_SIZE (HxW, multiples of the patch size; default the model's).
 ///
 /// # Safety
 /// `model_path` is null or a NUL-terminated string; `out` points to writable storage.
@@ -218,6 +219,12 @@ pub unsafe extern "C" fn travpro_engine_new(
         if let Ok(p) = std::env::var("TRAVPRO_PRECISION") {
             options.precision = crate::model::PrecisionChoice::parse(&p)
                 .map_err(|e| (TRAVPRO_ERR_ARGUMENT, format!("TRAVPRO_PRECISION: {e:#}")))?;
+        }
+        if let Ok(s) = std::env::var("TRAVPRO_INPUT_SIZE") {
+            options.input_size = Some(
+                s.parse()
+                    .map_err(|e| (TRAVPRO_ERR_ARGUMENT, format!("TRAVPRO_INPUT_SIZE: {e:#}")))?,
+            );
         }
         let engine = Engine::from_file(path.as_deref(), options)
             .map_err(|e| (TRAVPRO_ERR_MODEL, format!("{e:#}")))?;

@@ -8,6 +8,7 @@ use travpro::gpu::{self, Gpu};
 use travpro::model::adapt::{self, AdaptOptions};
 use travpro::model::teacher::DEFAULT_CHUNK_TOKENS;
 use travpro::model::weights::Load;
+use travpro::model::InputSize;
 use travpro::model::{
     Bank, GemmPath, PrecisionChoice, Site, Student, StudentOptions, StudentWeights, Teacher, Tile,
 };
@@ -38,6 +39,10 @@ struct ModelArg {
     /// GEMM precision: f32, f16 (f16 weights, f32 accumulation; needs SHADER_F16) or auto
     #[arg(long, default_value = "f32")]
     precision: PrecisionChoice,
+    /// run the student at HxW pixels (multiples of the patch size) instead of the model's own
+    /// input size: the same output grid at another resolution
+    #[arg(long, value_name = "HxW")]
+    input_size: Option<InputSize>,
 }
 
 impl ModelArg {
@@ -51,13 +56,17 @@ impl ModelArg {
         let opts = Load {
             check_finite: !self.no_check_finite,
         };
-        match &self.model {
-            Some(p) => StudentWeights::read_packed_with(p, &opts),
+        let mut w = match &self.model {
+            Some(p) => StudentWeights::read_packed_with(p, &opts)?,
             None => {
                 eprintln!("travpro: no --model given: using the embedded demo model (untrained: its maps mean nothing)");
-                StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model")
+                StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model")?
             }
+        };
+        if let Some(size) = self.input_size {
+            size.apply(&mut w)?;
         }
+        Ok(w)
     }
 }
 
@@ -190,6 +199,9 @@ enum Command {
         /// ViT-B/16 at 512²; the default without --quick)
         #[arg(long)]
         model: Option<String>,
+        /// time the model at HxW pixels instead of its own input size
+        #[arg(long, value_name = "HxW")]
+        input_size: Option<InputSize>,
         /// print the report as JSON
         #[arg(long)]
         json: bool,
@@ -199,6 +211,9 @@ enum Command {
         /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64)
         #[arg(long, default_value = "vitb16-512")]
         model: String,
+        /// time the model at HxW pixels (multiples of the patch size) instead of its own input
+        #[arg(long, value_name = "HxW")]
+        input_size: Option<InputSize>,
         /// batch sizes, comma-separated
         #[arg(long, default_value = "1", value_delimiter = ',')]
         batch: Vec<usize>,
@@ -519,10 +534,15 @@ fn run_teacher_norm(
 
 fn run(cli: Cli) -> Result<(), Failure> {
     match cli.command {
-        Command::Selftest { quick, model, json } => {
+        Command::Selftest {
+            quick,
+            model,
+            input_size,
+            json,
+        } => {
             let model =
                 model.unwrap_or_else(|| if quick { "demo" } else { "vitb16-512" }.to_string());
-            let weights = bench_weights(&model)?;
+            let weights = bench_weights(&model, input_size)?;
             gpu::request_coop_matrix(true);
             let gpu = Gpu::new()?;
             let report =
@@ -543,6 +563,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         }
         Command::Bench {
             model,
+            input_size,
             batch,
             precision,
             gemm,
@@ -553,7 +574,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
             no_startup,
             json,
         } => {
-            let weights = bench_weights(&model)?;
+            let weights = bench_weights(&model, input_size)?;
             if gemm != GemmPath::Portable {
                 gpu::request_coop_matrix(true);
             }
@@ -587,6 +608,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let report = bench::BenchReport {
                 adapter: gpu.describe(),
                 model,
+                input_size: format!(
+                    "{}x{}",
+                    student.config.heads.image_h, student.config.heads.image_w
+                ),
                 precision: student.precision().name().to_string(),
                 gemm: student.gemm_path(),
                 startup,
@@ -1120,7 +1145,15 @@ fn run_teacher(
 }
 
 /// `travpro bench --model`: a file, `demo`, or a named synthetic configuration.
-fn bench_weights(model: &str) -> Result<StudentWeights> {
+fn bench_weights(model: &str, input_size: Option<InputSize>) -> Result<StudentWeights> {
+    let mut w = named_weights(model)?;
+    if let Some(size) = input_size {
+        size.apply(&mut w)?;
+    }
+    Ok(w)
+}
+
+fn named_weights(model: &str) -> Result<StudentWeights> {
     match model {
         "vitb16-512" => {
             let cfg = travpro::model::synthetic::vitb16_512_config(64);

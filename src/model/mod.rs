@@ -4,6 +4,7 @@
 
 pub mod adapt;
 pub mod config;
+pub mod input_size;
 pub mod lora;
 pub mod site;
 pub mod student;
@@ -14,6 +15,7 @@ pub mod weights;
 pub use crate::ops::linear::Tile;
 pub use crate::ops::linear::{Precision, PrecisionChoice};
 pub use config::{BackboneConfig, HeadsConfig, ModelConfig};
+pub use input_size::InputSize;
 pub use site::Site;
 pub use student::{GemmPath, Maps, Student, StudentOptions};
 pub use teacher::{Bank, Teacher};

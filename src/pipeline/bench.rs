@@ -78,6 +78,8 @@ pub struct BatchReport {
 pub struct BenchReport {
     pub adapter: String,
     pub model: String,
+    /// the student's input, HxW pixels (`--input-size` or the model's own)
+    pub input_size: String,
     pub precision: String,
     /// the GEMM kernels: portable (tile) or coop
     pub gemm: String,
@@ -249,8 +251,8 @@ pub fn format(r: &BenchReport) -> String {
     let _ = writeln!(s, "adapter:   {}", r.adapter);
     let _ = writeln!(
         s,
-        "model:     {}  precision {}  GEMM {}",
-        r.model, r.precision, r.gemm
+        "model:     {} at {}  precision {}  GEMM {}",
+        r.model, r.input_size, r.precision, r.gemm
     );
     let _ = writeln!(s, "weights:   {:.1} MiB on the GPU", mib(r.weight_bytes));
     if let Some(n) = &r.note {

@@ -41,6 +41,9 @@ pub struct EngineOptions {
     /// GEMM precision: f32 (the default, what `travpro score` computes), f16, or auto (f16
     /// where the adapter has SHADER_F16). The C API reads `TRAVPRO_PRECISION`.
     pub precision: PrecisionChoice,
+    /// Run the student at this input size instead of the model's own (`--input-size`; the C API
+    /// reads `TRAVPRO_INPUT_SIZE`): same grid, other resolution.
+    pub input_size: Option<crate::model::InputSize>,
 }
 
 impl Default for EngineOptions {
@@ -48,6 +51,7 @@ impl Default for EngineOptions {
         EngineOptions {
             want_features: false,
             precision: PrecisionChoice::Fixed(Precision::F32),
+            input_size: None,
         }
     }
 }
@@ -77,6 +81,16 @@ impl Engine {
         weights: &StudentWeights,
         options: EngineOptions,
     ) -> Result<Engine> {
+        let resized;
+        let weights = match options.input_size {
+            Some(size) => {
+                let mut w = weights.clone();
+                size.apply(&mut w)?;
+                resized = w;
+                &resized
+            }
+            None => weights,
+        };
         Ok(Engine {
             student: Student::with_precision(
                 gpu.clone(),
