@@ -1136,6 +1136,13 @@ impl Student {
         }))
     }
 
+    /// The counted cost of every launch of one batch of `batch`, in launch order (built plan in
+    /// slot 0 needed): the hardware-independent work a roofline model needs.
+    pub fn counted_costs(&self, batch: usize) -> Option<Vec<(Family, Cost)>> {
+        let plan = self.plans.get(&(batch, 0))?;
+        Some(plan.launches().map(|d| (d.family, d.cost)).collect())
+    }
+
     /// GPU time of every launch of the last batch submitted in slot 0 with `batch` images
     /// (frame preprocessing first when that batch came as frames), by timestamp queries:
     /// `(family, seconds, counted cost)` in launch order. Runs the batch once more; blocks.
