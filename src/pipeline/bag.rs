@@ -279,6 +279,7 @@ pub fn collect(paths: &[PathBuf], out: &Path, opts: &BagOptions) -> (Vec<Job>, B
             first_log,
             opts,
             &mut bags.frames,
+            index,
         ));
         bags.bags.push(bag);
     }
@@ -293,6 +294,7 @@ fn name_jobs(
     first_log: u64,
     opts: &BagOptions,
     frames: &mut HashMap<PathBuf, BagFrame>,
+    arg: usize,
 ) -> Vec<Job> {
     let secs = |f: &BagFrame| (f.log_time - first_log.min(f.log_time)) as f64 * 1e-9;
     found.retain(|f| {
@@ -341,6 +343,7 @@ fn name_jobs(
                     f.header.stamp_ns()
                 )),
                 output_stem: output_stem.clone(),
+                arg,
             });
             frames.insert(output_stem, f);
         }

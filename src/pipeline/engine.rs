@@ -44,6 +44,10 @@ pub struct EngineOptions {
     /// Run the student at this input size instead of the model's own (`--input-size`; the C API
     /// reads `TRAVPRO_INPUT_SIZE`): same grid, other resolution.
     pub input_size: Option<crate::model::InputSize>,
+    /// The adapter, by its number in `travpro info` under the same WGPU_BACKEND
+    /// ([`crate::gpu::list_adapters`]); `None`: the environment's choice (WGPU_ADAPTER_NAME,
+    /// WGPU_POWER_PREF). The C API reads `TRAVPRO_GPU`.
+    pub gpu: Option<usize>,
 }
 
 impl Default for EngineOptions {
@@ -52,6 +56,7 @@ impl Default for EngineOptions {
             want_features: false,
             precision: PrecisionChoice::Fixed(Precision::F32),
             input_size: None,
+            gpu: None,
         }
     }
 }
@@ -70,10 +75,14 @@ pub struct Engine {
 }
 
 impl Engine {
-    /// Opens the adapter the environment selects (WGPU_BACKEND, WGPU_ADAPTER_NAME) and uploads
-    /// the model.
+    /// Opens adapter `options.gpu`, or the one the environment selects (WGPU_BACKEND,
+    /// WGPU_ADAPTER_NAME, WGPU_POWER_PREF), and uploads the model.
     pub fn new(weights: &StudentWeights, options: EngineOptions) -> Result<Engine> {
-        Engine::with_gpu(Gpu::new()?, weights, options)
+        let gpu = match options.gpu {
+            Some(i) => Gpu::new_on(Some(i))?,
+            None => Gpu::new()?,
+        };
+        Engine::with_gpu(gpu, weights, options)
     }
 
     pub fn with_gpu(

@@ -5,10 +5,13 @@
 //! behind `travpro bench`.
 
 pub mod bag;
+pub mod bank;
 pub mod bench;
 pub mod cdr;
 pub mod engine;
 pub mod evaluate;
+pub mod fit_teacher;
+pub mod grid_masks;
 pub mod inputs;
 pub mod output;
 pub mod pairs;
