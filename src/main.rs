@@ -828,7 +828,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let mut writer = bag_args
                 .mcap_out
                 .as_deref()
-                .map(|p| bag::BagWriter::create(p, &bags))
+                .map(|p| bag::BagWriter::create(p, &bags, opts.overlay))
                 .transpose()?;
             let summary = score::score_with(
                 &mut student,

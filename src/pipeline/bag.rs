@@ -529,10 +529,17 @@ pub struct BagWriter<'a> {
     schemas: (u16, u16),
     channels: HashMap<String, u16>,
     sequence: u32,
+    overlay: super::output::OverlayOptions,
 }
 
 impl<'a> BagWriter<'a> {
-    pub fn create(path: &Path, bags: &'a Bags) -> Result<BagWriter<'a>> {
+    /// Creates `path` (through a temporary file); overlays are drawn with `overlay`, as the
+    /// `.png` files are.
+    pub fn create(
+        path: &Path,
+        bags: &'a Bags,
+        overlay: super::output::OverlayOptions,
+    ) -> Result<BagWriter<'a>> {
         let dir = path
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
@@ -563,6 +570,7 @@ impl<'a> BagWriter<'a> {
             schemas: (image, compressed),
             channels: HashMap::new(),
             sequence: 0,
+            overlay,
         })
     }
 
@@ -644,9 +652,8 @@ impl Sink for BagWriter<'_> {
             f.log_time,
             &map_image(&f.header, &maps.nonground, h, w),
         )?;
-        let mut png = Vec::new();
-        super::output::overlay(original, maps)
-            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+        let png =
+            super::output::png_bytes(&super::output::overlay_with(original, maps, &self.overlay))?;
         let msg = cdr::write_compressed_image(&cdr::CompressedImage {
             header: f.header.clone(),
             format: "png".into(),

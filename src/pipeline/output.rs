@@ -361,6 +361,11 @@ fn draw_text(out: &mut RgbImage, x: u32, y: u32, u: u32, s: &str) {
 /// Writes an RGB PNG with the overlay mark ([`super::inputs::OVERLAY_MARK`]), so directory walks
 /// never take an overlay for an input photo.
 pub fn write_png(path: &Path, img: &RgbImage) -> Result<()> {
+    write_atomic(path, &png_bytes(img)?)
+}
+
+/// The PNG file [`write_png`] writes, in memory (`--mcap-out` puts it in a bag).
+pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
     let mut buf = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut buf, img.width(), img.height());
@@ -372,7 +377,7 @@ pub fn write_png(path: &Path, img: &RgbImage) -> Result<()> {
         w.write_image_data(img.as_raw())?;
         w.finish()?;
     }
-    write_atomic(path, &buf)
+    Ok(buf)
 }
 
 impl SaveSet {
