@@ -8,13 +8,14 @@ use travpro::gpu::{self, Gpu};
 use travpro::model::adapt::{self, AdaptOptions};
 use travpro::model::teacher::DEFAULT_CHUNK_TOKENS;
 use travpro::model::weights::Load;
+use travpro::model::InputSize;
 use travpro::model::{
     Bank, GemmPath, PrecisionChoice, Site, Student, StudentOptions, StudentWeights, Teacher, Tile,
 };
 use travpro::pipeline::evaluate::{self, Request};
 use travpro::pipeline::output::{self, SaveSet};
 use travpro::pipeline::pairs;
-use travpro::pipeline::{bench, inputs, score, teacher, tokens};
+use travpro::pipeline::{bag, bench, inputs, score, teacher, tokens};
 
 #[derive(Parser)]
 #[command(
@@ -44,6 +45,10 @@ struct ModelArg {
     /// GEMM precision: f32, f16 (f16 weights, f32 accumulation; needs SHADER_F16) or auto
     #[arg(long, default_value = "f32")]
     precision: PrecisionChoice,
+    /// run the student at HxW pixels (multiples of the patch size) instead of the model's own
+    /// input size: the same output grid at another resolution
+    #[arg(long, value_name = "HxW")]
+    input_size: Option<InputSize>,
 }
 
 impl ModelArg {
@@ -57,13 +62,17 @@ impl ModelArg {
         let opts = Load {
             check_finite: !self.no_check_finite,
         };
-        match &self.model {
-            Some(p) => StudentWeights::read_packed_with(p, &opts),
+        let mut w = match &self.model {
+            Some(p) => StudentWeights::read_packed_with(p, &opts)?,
             None => {
                 eprintln!("travpro: no --model given: using the embedded demo model (untrained: its maps mean nothing)");
-                StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model")
+                StudentWeights::parse_packed(travpro::DEMO_MODEL, "embedded demo model")?
             }
+        };
+        if let Some(size) = self.input_size {
+            size.apply(&mut w)?;
         }
+        Ok(w)
     }
 }
 
@@ -76,6 +85,52 @@ enum DType {
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum TeacherSave {
     Alpha,
+}
+
+/// `score`'s options for ROS 2 bags (.mcap inputs).
+#[derive(clap::Args, Debug)]
+struct BagArgs {
+    /// bag topic to score (repeatable; default: every sensor_msgs/msg/Image and
+    /// CompressedImage topic)
+    #[arg(long = "topic", value_name = "TOPIC")]
+    topics: Vec<String>,
+    /// score every N-th message of each topic
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    every: usize,
+    /// skip messages logged less than this many seconds after the bag's first message
+    #[arg(long, value_name = "SECONDS")]
+    start: Option<f64>,
+    /// stop at messages logged this many seconds after the bag's first message
+    #[arg(long, value_name = "SECONDS")]
+    end: Option<f64>,
+    /// also write the maps (32FC1 Image) and overlays (png CompressedImage) of every bag message
+    /// into this MCAP file, with the camera message's header
+    #[arg(long, value_name = "FILE")]
+    mcap_out: Option<PathBuf>,
+}
+
+impl BagArgs {
+    fn options(&self) -> Result<bag::BagOptions> {
+        if self.every == 0 {
+            anyhow::bail!("--every must be at least 1");
+        }
+        for (name, v) in [("--start", self.start), ("--end", self.end)] {
+            if v.is_some_and(|v| !v.is_finite() || v < 0.0) {
+                anyhow::bail!("{name} must be a number of seconds >= 0");
+            }
+        }
+        if let (Some(s), Some(e)) = (self.start, self.end) {
+            if e <= s {
+                anyhow::bail!("--end ({e}) must be after --start ({s})");
+            }
+        }
+        Ok(bag::BagOptions {
+            topics: self.topics.clone(),
+            every: self.every,
+            start: self.start,
+            end: self.end,
+        })
+    }
 }
 
 #[derive(Subcommand)]
@@ -144,9 +199,30 @@ enum Command {
         /// stop at the first image that fails
         #[arg(long)]
         fail_fast: bool,
-        /// image files or directories (walked recursively for .png, .jpg, .jpeg)
+        #[command(flatten)]
+        bags: BagArgs,
+        /// image files or directories (walked recursively for .png, .jpg, .jpeg), and ROS 2
+        /// bags (.mcap files)
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
+    },
+    /// Check travpro on this adapter: parity with PyTorch on embedded fixtures (f32; f16 and
+    /// cooperative matrices where offered), then a timed forward. Exit 0 only if every check that
+    /// ran passed.
+    Selftest {
+        /// parity checks and a demo-model timing only (seconds, even on a CPU driver)
+        #[arg(long)]
+        quick: bool,
+        /// the model timed: a packed model file, `demo`, or `vitb16-512` (synthetic DINOv3
+        /// ViT-B/16 at 512²; the default without --quick)
+        #[arg(long)]
+        model: Option<String>,
+        /// time the model at HxW pixels instead of its own input size
+        #[arg(long, value_name = "HxW")]
+        input_size: Option<InputSize>,
+        /// print the report as JSON
+        #[arg(long)]
+        json: bool,
     },
     /// Benchmark the student: startup, latency p50/p90, images/s, GPU time and GFLOP/s per kernel family.
     ///
@@ -159,6 +235,9 @@ enum Command {
         /// the default)
         #[arg(long)]
         model: Option<String>,
+        /// time the model at HxW pixels (multiples of the patch size) instead of its own input
+        #[arg(long, value_name = "HxW")]
+        input_size: Option<InputSize>,
         /// batch sizes, comma-separated
         #[arg(long, default_value = "1", value_delimiter = ',')]
         batch: Vec<usize>,
@@ -523,8 +602,36 @@ fn run(cli: Cli) -> Result<(), Failure> {
     let gpu_index = cli.gpu;
     gpu::select_gpu(gpu_index);
     match cli.command {
+        Command::Selftest {
+            quick,
+            model,
+            input_size,
+            json,
+        } => {
+            let model =
+                model.unwrap_or_else(|| if quick { "demo" } else { "vitb16-512" }.to_string());
+            let weights = bench_weights(&model, input_size)?;
+            gpu::request_coop_matrix(true);
+            let gpu = Gpu::new()?;
+            let report =
+                travpro::pipeline::selftest::run(&gpu, &weights, &model, if quick { 2 } else { 5 });
+            if json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&report).map_err(anyhow::Error::from)?
+                );
+            } else {
+                print!("{}", travpro::pipeline::selftest::format(&report));
+            }
+            if report.passed() {
+                Ok(())
+            } else {
+                Err(Failure::Inputs)
+            }
+        }
         Command::Bench {
             model,
+            input_size,
             batch,
             precision,
             gemm,
@@ -537,7 +644,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         } => {
             let model_given = model.is_some();
             let model = model.unwrap_or_else(|| "vitb16-512".to_string());
-            let weights = bench_weights(&model)?;
+            let weights = bench_weights(&model, input_size)?;
             if gemm != GemmPath::Portable {
                 gpu::request_coop_matrix(true);
             }
@@ -577,6 +684,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let report = bench::BenchReport {
                 adapter: gpu.describe(),
                 model,
+                input_size: format!(
+                    "{}x{}",
+                    student.config.heads.image_h, student.config.heads.image_w
+                ),
                 precision: student.precision().name().to_string(),
                 gemm: student.gemm_path(),
                 startup,
@@ -661,12 +772,22 @@ fn run(cli: Cli) -> Result<(), Failure> {
             skip_existing,
             shard,
             fail_fast,
+            bags: bag_args,
             inputs,
         } => {
             if batch == 0 {
                 return Err(anyhow::anyhow!("--batch must be at least 1").into());
             }
-            let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
+            let (bag_paths, inputs): (Vec<PathBuf>, Vec<PathBuf>) =
+                inputs.into_iter().partition(|p| bag::is_bag(p));
+            if bag_args.mcap_out.is_some() && bag_paths.is_empty() {
+                return Err(anyhow::anyhow!("--mcap-out needs a .mcap input").into());
+            }
+            let (mut jobs, mut walk_problems) = inputs::collect(&inputs, &output)?;
+            let (bag_jobs, bags, bag_problems) =
+                bag::collect(&bag_paths, &output, &bag_args.options()?);
+            jobs.extend(bag_jobs);
+            walk_problems.extend(bag_problems);
             let kinds = save.kinds();
             inputs::refuse_overwrite(&jobs, &kinds, &[])?;
             let found = jobs.len();
@@ -704,7 +825,21 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 progress: !quiet,
                 fail_fast,
             };
-            let summary = score::score(&mut student, &jobs, &opts);
+            let mut writer = bag_args
+                .mcap_out
+                .as_deref()
+                .map(|p| bag::BagWriter::create(p, &bags, opts.overlay))
+                .transpose()?;
+            let summary = score::score_with(
+                &mut student,
+                &jobs,
+                &opts,
+                &mut bag::BagDecoder::new(&bags),
+                writer.as_mut().map(|w| w as &mut dyn score::Sink),
+            );
+            if let Some(w) = writer {
+                w.finish()?;
+            }
             let failed = summary.failed.len() + walk_problems.len();
             println!(
                 "scored {} in {:.2} s ({:.2} images/s) on {}{}",
@@ -1168,7 +1303,15 @@ fn run_teacher(
 }
 
 /// `travpro bench --model`: a file, `demo`, or a named synthetic configuration.
-fn bench_weights(model: &str) -> Result<StudentWeights> {
+fn bench_weights(model: &str, input_size: Option<InputSize>) -> Result<StudentWeights> {
+    let mut w = named_weights(model)?;
+    if let Some(size) = input_size {
+        size.apply(&mut w)?;
+    }
+    Ok(w)
+}
+
+fn named_weights(model: &str) -> Result<StudentWeights> {
     match model {
         "vitb16-512" => {
             let cfg = travpro::model::synthetic::vitb16_512_config(64);

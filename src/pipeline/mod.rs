@@ -4,8 +4,10 @@
 //! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`; the benchmark ([`bench`])
 //! behind `travpro bench`.
 
+pub mod bag;
 pub mod bank;
 pub mod bench;
+pub mod cdr;
 pub mod engine;
 pub mod evaluate;
 pub mod fit_teacher;
@@ -15,5 +17,6 @@ pub mod output;
 pub mod pairs;
 pub mod preprocess;
 pub mod score;
+pub mod selftest;
 pub mod teacher;
 pub mod tokens;
