@@ -125,7 +125,12 @@ impl Engine {
     /// Several frames (any mix of sizes and formats), one submit per chunk of
     /// [`Student::max_batch`] frames.
     pub fn infer_batch(&mut self, frames: &[Frame]) -> Result<Vec<Maps>> {
-        let want = self.options.want_features;
+        self.infer_batch_with(frames, self.options.want_features)
+    }
+
+    /// As [`Engine::infer_batch`], reading φ back (`Maps::features`) when `want`,
+    /// whatever [`EngineOptions::want_features`] says (the Python `Engine.features`).
+    pub fn infer_batch_with(&mut self, frames: &[Frame], want: bool) -> Result<Vec<Maps>> {
         let mut out = Vec::with_capacity(frames.len());
         for chunk in frames.chunks(self.student.max_batch()) {
             let p = self.student.submit_frames(SYNC_SLOT, chunk, want)?;

@@ -1,0 +1,701 @@
+//! The native part of the `travpro` Python package (`travpro._travpro`): the library's
+//! [`travpro::Engine`], [`travpro::model::Teacher`] and [`travpro::metrics`] over numpy arrays.
+//!
+//! Arrays are checked here (dtype, shape) and a wrong one raises `ValueError` before any GPU
+//! work; engine errors raise `travpro.TravproError` with the engine's message. The GIL is released
+//! while the GPU works (`Python::detach`), so threads with one Engine each run concurrently; an
+//! Engine used from two threads serialises on its lock.
+
+use numpy::ndarray::{ArrayD, IxDyn};
+use numpy::{
+    dtype, IntoPyArray, PyArray3, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyList;
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Mutex;
+use travpro::model::{Bank, Maps, PrecisionChoice};
+use travpro::ops::frame::{Frame, PixelFormat, MAX_SIDE};
+use travpro::{Engine as RsEngine, EngineOptions};
+
+pyo3::create_exception!(
+    travpro,
+    TravproError,
+    PyRuntimeError,
+    "An error from the travpro engine (model or site file, GPU); the message is the engine's."
+);
+
+fn engine_err(e: anyhow::Error) -> PyErr {
+    TravproError::new_err(format!("{e:#}"))
+}
+
+fn poisoned<T>(_: T) -> PyErr {
+    TravproError::new_err("the engine's lock is poisoned (a panic in an earlier call)")
+}
+
+/// The array behind `obj`, or a TypeError naming `what`.
+fn untyped<'a, 'py>(
+    obj: &'a Bound<'py, PyAny>,
+    what: &str,
+) -> PyResult<&'a Bound<'py, PyUntypedArray>> {
+    obj.cast::<PyUntypedArray>().map_err(|_| {
+        PyTypeError::new_err(format!(
+            "{what} must be a numpy.ndarray, not {}",
+            obj.get_type()
+                .name()
+                .map(|n| n.to_string())
+                .unwrap_or_else(|_| "?".into())
+        ))
+    })
+}
+
+fn dtype_name(a: &Bound<'_, PyUntypedArray>) -> String {
+    a.dtype().to_string()
+}
+
+fn shape_str(shape: &[usize]) -> String {
+    format!(
+        "[{}]",
+        shape
+            .iter()
+            .map(|s| s.to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    )
+}
+
+/// A frame's pixels: borrowed from the array when its rows are packed pixels (any row stride),
+/// else a packed copy.
+struct FrameData<'py> {
+    /// keeps the array borrowed (read-only) while `ptr` is in use
+    _guard: numpy::PyReadonlyArray3<'py, u8>,
+    copy: Option<Vec<u8>>,
+    ptr: *const u8,
+    len: usize,
+    width: u32,
+    height: u32,
+    stride: u32,
+    format: PixelFormat,
+}
+
+// SAFETY: without the GIL only `ptr`, `len` and `copy` are read (`FrameData::frame`); `ptr`
+// points into the array that `_guard` keeps alive and borrowed read-only (or into `copy`). The
+// guard itself is only touched (dropped) with the GIL held, after `Python::detach` returns.
+unsafe impl Send for FrameData<'_> {}
+unsafe impl Sync for FrameData<'_> {}
+
+impl FrameData<'_> {
+    fn frame(&self) -> Frame<'_> {
+        let pixels = match &self.copy {
+            Some(c) => &c[..],
+            // SAFETY: `len` bytes at `ptr` lie in the borrowed array (checked in `frame_data`)
+            None => unsafe { std::slice::from_raw_parts(self.ptr, self.len) },
+        };
+        Frame {
+            pixels,
+            width: self.width,
+            height: self.height,
+            stride: self.stride,
+            format: self.format,
+        }
+    }
+}
+
+fn parse_order(order: &str) -> PyResult<PixelFormat> {
+    match order.to_ascii_lowercase().as_str() {
+        "rgb" => Ok(PixelFormat::Rgb8),
+        "bgr" => Ok(PixelFormat::Bgr8),
+        "rgba" => Ok(PixelFormat::Rgba8),
+        _ => Err(PyValueError::new_err(format!(
+            "order must be \"rgb\", \"bgr\" or \"rgba\", not {order:?}"
+        ))),
+    }
+}
+
+/// Checks a frame array ([H, W, 3|4] uint8, channels matching `order`) and makes its pixels
+/// available without the GIL.
+fn frame_data<'py>(
+    obj: &Bound<'py, PyAny>,
+    format: PixelFormat,
+    what: &str,
+) -> PyResult<FrameData<'py>> {
+    let py = obj.py();
+    let a = untyped(obj, what)?;
+    if !a.dtype().is_equiv_to(&dtype::<u8>(py)) {
+        return Err(PyValueError::new_err(format!(
+            "{what} must be uint8, not {}",
+            dtype_name(a)
+        )));
+    }
+    let shape = a.shape().to_vec();
+    let bpp = format.bytes_per_pixel();
+    if shape.len() != 3 || shape[2] != bpp {
+        return Err(PyValueError::new_err(format!(
+            "{what} must have shape [H, W, {bpp}] for order {:?}, not {}",
+            match format {
+                PixelFormat::Rgb8 => "rgb",
+                PixelFormat::Bgr8 => "bgr",
+                PixelFormat::Rgba8 => "rgba",
+            },
+            shape_str(&shape)
+        )));
+    }
+    let (h, w) = (shape[0], shape[1]);
+    if h == 0 || w == 0 || h > MAX_SIDE as usize || w > MAX_SIDE as usize {
+        return Err(PyValueError::new_err(format!(
+            "{what} is {w}×{h} pixels: 1 to {MAX_SIDE} a side"
+        )));
+    }
+    let arr = obj.cast::<PyArray3<u8>>()?.clone();
+    let ro = arr.readonly();
+    let strides = a.strides().to_vec();
+    let row = w * bpp;
+    let packed_rows = strides[2] == 1 && strides[1] == bpp as isize;
+    let row_stride = if h == 1 { row as isize } else { strides[0] };
+    let direct = packed_rows && row_stride >= row as isize && row_stride <= u32::MAX as isize;
+    let (copy, ptr, len, stride) = if direct {
+        let len = (h - 1) * row_stride as usize + row;
+        (None, ro.data() as *const u8, len, row_stride as u32)
+    } else {
+        // any other layout (column steps, reversed axes, Fortran order): a packed copy
+        let v: Vec<u8> = ro.as_array().iter().copied().collect();
+        let p = v.as_ptr();
+        (Some(v), p, h * row, row as u32)
+    };
+    Ok(FrameData {
+        _guard: ro,
+        copy,
+        ptr,
+        len,
+        width: w as u32,
+        height: h as u32,
+        stride,
+        format,
+    })
+}
+
+fn grid_array<'py>(py: Python<'py>, shape: &[usize], v: Vec<f32>) -> PyResult<Bound<'py, PyAny>> {
+    let a = ArrayD::from_shape_vec(IxDyn(shape), v)
+        .map_err(|e| TravproError::new_err(format!("maps of the wrong size: {e}")))?;
+    Ok(a.into_pyarray(py).into_any())
+}
+
+type MapPair<'py> = (Bound<'py, PyAny>, Bound<'py, PyAny>);
+
+fn maps_out<'py>(py: Python<'py>, m: Maps) -> PyResult<MapPair<'py>> {
+    let g = [m.grid_h, m.grid_w];
+    Ok((
+        grid_array(py, &g, m.nonground)?,
+        grid_array(py, &g, m.preference)?,
+    ))
+}
+
+struct Inner {
+    engine: RsEngine,
+    /// site file → id, so switching back and forth does not load a file twice
+    sites: HashMap<PathBuf, usize>,
+}
+
+/// A model on the GPU: camera frames in, maps out.
+///
+/// Engine(model=None, site=None, precision="f32", gpu=None)
+///
+/// model: a packed model file (`travpro convert`), or None for the embedded untrained demo model.
+/// site: a site adapter file (d′ = d + wᵀφ + b), or None.
+/// precision: "f32" (what `travpro score` computes), "f16" (needs SHADER_F16) or "auto".
+/// gpu: the adapter index `travpro info` prints, or None for the environment's choice
+/// (WGPU_BACKEND, WGPU_ADAPTER_NAME).
+///
+/// Frames are numpy uint8 arrays [H, W, 3] ("rgb", "bgr") or [H, W, 4] ("rgba", alpha ignored),
+/// of any size (resized on the GPU) and any strides. Maps are float32 [grid_h, grid_w]. The GIL
+/// is released while the GPU works; one Engine serves one call at a time.
+#[pyclass(frozen, module = "travpro")]
+struct Engine {
+    inner: Mutex<Inner>,
+    grid: (usize, usize),
+    input_size: (u32, u32),
+    adapter: String,
+}
+
+fn activate(inner: &mut Inner, path: Option<PathBuf>) -> anyhow::Result<()> {
+    let id = match path {
+        None => None,
+        Some(p) => Some(match inner.sites.get(&p) {
+            Some(&id) => id,
+            None => {
+                let id = inner.engine.load_site(&p)?;
+                inner.sites.insert(p, id);
+                id
+            }
+        }),
+    };
+    inner.engine.set_site(id)
+}
+
+impl Engine {
+    fn lock(&self) -> PyResult<std::sync::MutexGuard<'_, Inner>> {
+        self.inner.lock().map_err(poisoned)
+    }
+
+    /// Scores frames synchronously without the GIL.
+    fn run(&self, py: Python<'_>, frames: &[FrameData], features: bool) -> PyResult<Vec<Maps>> {
+        py.detach(|| {
+            let fs: Vec<Frame> = frames.iter().map(FrameData::frame).collect();
+            let mut inner = self.inner.lock().map_err(poisoned)?;
+            inner
+                .engine
+                .infer_batch_with(&fs, features)
+                .map_err(engine_err)
+        })
+    }
+}
+
+#[pymethods]
+impl Engine {
+    #[new]
+    #[pyo3(signature = (model=None, site=None, precision="f32", gpu=None))]
+    fn new(
+        py: Python<'_>,
+        model: Option<PathBuf>,
+        site: Option<PathBuf>,
+        precision: &str,
+        gpu: Option<usize>,
+    ) -> PyResult<Engine> {
+        let precision = PrecisionChoice::parse(precision)
+            .map_err(|e| PyValueError::new_err(format!("precision: {e:#}")))?;
+        if let Some(i) = gpu {
+            // TODO(gpu): map to `EngineOptions::gpu = Some(i)` once main has it (issue 17).
+            return Err(PyValueError::new_err(format!(
+                "gpu={i}: choosing the adapter by index is not available in this build yet; \
+                 select it with WGPU_ADAPTER_NAME (a substring of the name `travpro info` prints)"
+            )));
+        }
+        let options = EngineOptions {
+            precision,
+            ..EngineOptions::default()
+        };
+        let inner = py.detach(|| -> anyhow::Result<Inner> {
+            let engine = RsEngine::from_file(model.as_deref(), options)?;
+            let mut inner = Inner {
+                engine,
+                sites: HashMap::new(),
+            };
+            activate(&mut inner, site)?;
+            Ok(inner)
+        });
+        let inner = inner.map_err(engine_err)?;
+        let grid = inner.engine.grid();
+        let input_size = inner.engine.input_size();
+        let adapter = inner.engine.student().gpu().info.name.clone();
+        Ok(Engine {
+            inner: Mutex::new(inner),
+            grid,
+            input_size,
+            adapter,
+        })
+    }
+
+    /// The output grid (grid_h, grid_w).
+    #[getter]
+    fn grid(&self) -> (usize, usize) {
+        self.grid
+    }
+
+    /// The model's input size (width, height); frames of another size are resized on the GPU.
+    #[getter]
+    fn input_size(&self) -> (u32, u32) {
+        self.input_size
+    }
+
+    /// The GPU adapter's name.
+    #[getter]
+    fn adapter(&self) -> String {
+        self.adapter.clone()
+    }
+
+    /// infer(frame, order="rgb") -> (pi, d)
+    ///
+    /// Scores one frame: pi (non-ground probability) and d (preference; d′ with a site), float32
+    /// [grid_h, grid_w].
+    #[pyo3(signature = (frame, order="rgb"))]
+    fn infer<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+        order: &str,
+    ) -> PyResult<MapPair<'py>> {
+        let f = frame_data(frame, parse_order(order)?, "frame")?;
+        let mut maps = self.run(py, std::slice::from_ref(&f), false)?;
+        let m = maps
+            .pop()
+            .ok_or_else(|| TravproError::new_err("no maps came back"))?;
+        maps_out(py, m)
+    }
+
+    /// infer_batch(frames, order="rgb") -> list[(pi, d)]
+    ///
+    /// Several frames (a sequence of arrays of any sizes, or one [N, H, W, C] array), scored in
+    /// as few GPU submits as the model's batch allows.
+    #[pyo3(signature = (frames, order="rgb"))]
+    fn infer_batch<'py>(
+        &self,
+        py: Python<'py>,
+        frames: &Bound<'py, PyAny>,
+        order: &str,
+    ) -> PyResult<Vec<MapPair<'py>>> {
+        let format = parse_order(order)?;
+        let items: Vec<Bound<'py, PyAny>> = if let Ok(a) = frames.cast::<PyUntypedArray>() {
+            if a.ndim() != 4 {
+                return Err(PyValueError::new_err(format!(
+                    "frames as one array must have shape [N, H, W, C], not {}",
+                    shape_str(a.shape())
+                )));
+            }
+            frames.try_iter()?.collect::<PyResult<_>>()?
+        } else if frames.cast::<PyList>().is_ok() || frames.hasattr("__len__")? {
+            frames.try_iter()?.collect::<PyResult<_>>()?
+        } else {
+            return Err(PyTypeError::new_err(
+                "frames must be a sequence of numpy arrays or one [N, H, W, C] array",
+            ));
+        };
+        let data = items
+            .iter()
+            .enumerate()
+            .map(|(i, f)| frame_data(f, format, &format!("frames[{i}]")))
+            .collect::<PyResult<Vec<_>>>()?;
+        let maps = self.run(py, &data, false)?;
+        maps.into_iter().map(|m| maps_out(py, m)).collect()
+    }
+
+    /// features(frame, order="rgb") -> phi
+    ///
+    /// The head features φ of one frame, float32 [grid_h, grid_w, C′] (what the site adapter
+    /// reads; `travpro score --save features`).
+    #[pyo3(signature = (frame, order="rgb"))]
+    fn features<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+        order: &str,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let f = frame_data(frame, parse_order(order)?, "frame")?;
+        let mut maps = self.run(py, std::slice::from_ref(&f), true)?;
+        let m = maps
+            .pop()
+            .ok_or_else(|| TravproError::new_err("no maps came back"))?;
+        let phi = m
+            .features
+            .ok_or_else(|| TravproError::new_err("the engine returned no features"))?;
+        let c = phi.len() / (m.grid_h * m.grid_w).max(1);
+        grid_array(py, &[m.grid_h, m.grid_w, c], phi)
+    }
+
+    /// push(frame, order="rgb") -> (pi, d) | None
+    ///
+    /// Streaming (double buffered): submits the frame and returns the maps of the frame pushed
+    /// before it (None for the first), so frame i + 1 is on the GPU before frame i is read back.
+    /// The pixels are copied to the GPU before push returns: the array may be reused at once.
+    #[pyo3(signature = (frame, order="rgb"))]
+    fn push<'py>(
+        &self,
+        py: Python<'py>,
+        frame: &Bound<'py, PyAny>,
+        order: &str,
+    ) -> PyResult<Option<MapPair<'py>>> {
+        let f = frame_data(frame, parse_order(order)?, "frame")?;
+        let maps = py.detach(|| {
+            let mut inner = self.inner.lock().map_err(poisoned)?;
+            inner.engine.push(&f.frame()).map_err(engine_err)
+        })?;
+        maps.map(|m| maps_out(py, m)).transpose()
+    }
+
+    /// flush() -> (pi, d) | None
+    ///
+    /// The maps of the last pushed frame, or None when no frame is in flight.
+    fn flush<'py>(&self, py: Python<'py>) -> PyResult<Option<MapPair<'py>>> {
+        let maps = py.detach(|| {
+            let mut inner = self.inner.lock().map_err(poisoned)?;
+            inner.engine.flush().map_err(engine_err)
+        })?;
+        maps.map(|m| maps_out(py, m)).transpose()
+    }
+
+    /// Stream frames pushed and not yet returned (0 or 1).
+    #[getter]
+    fn in_flight(&self) -> PyResult<usize> {
+        Ok(self.lock()?.engine.in_flight())
+    }
+
+    /// set_site(path) -> None
+    ///
+    /// Activates a site adapter file (read once, then cached by path), or none with None, for
+    /// every frame submitted after this call. No model reload.
+    #[pyo3(signature = (path))]
+    fn set_site(&self, py: Python<'_>, path: Option<PathBuf>) -> PyResult<()> {
+        py.detach(|| {
+            let mut inner = self.inner.lock().map_err(poisoned)?;
+            activate(&mut inner, path).map_err(engine_err)
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "travpro.Engine(grid={:?}, input_size={:?}, adapter={:?})",
+            self.grid, self.input_size, self.adapter
+        )
+    }
+}
+
+/// Checks a float32 array of at least `min_ndim` dimensions and returns its shape and its values
+/// in C order (copied; any strides).
+fn f32_values(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<f32>)> {
+    let py = obj.py();
+    let a = untyped(obj, what)?;
+    if !a.dtype().is_equiv_to(&dtype::<f32>(py)) {
+        return Err(PyValueError::new_err(format!(
+            "{what} must be float32, not {}",
+            dtype_name(a)
+        )));
+    }
+    let arr = obj.cast::<PyArrayDyn<f32>>()?;
+    let ro = arr.readonly();
+    let v = match ro.as_slice() {
+        Ok(s) => s.to_vec(),
+        Err(_) => ro.as_array().iter().copied().collect(),
+    };
+    Ok((a.shape().to_vec(), v))
+}
+
+fn bool_values(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<bool>)> {
+    let py = obj.py();
+    let a = untyped(obj, what)?;
+    if !a.dtype().is_equiv_to(&dtype::<bool>(py)) {
+        return Err(PyValueError::new_err(format!(
+            "{what} must be bool, not {}",
+            dtype_name(a)
+        )));
+    }
+    let arr = obj.cast::<PyArrayDyn<bool>>()?;
+    let ro = arr.readonly();
+    Ok((a.shape().to_vec(), ro.as_array().iter().copied().collect()))
+}
+
+/// The teacher readout through a prototype bank file (`bank.safetensors`).
+///
+/// Teacher(bank)
+///
+/// run(tokens) reads d̂ for every token: z = (t − token_mean) / token_std, z /= ‖z‖,
+/// α = softmax(Bz / τ), d̂ = (Σ α·scores − map_mean) / map_std.
+#[pyclass(frozen, module = "travpro")]
+struct Teacher {
+    inner: Mutex<travpro::model::Teacher>,
+    k: usize,
+    c: usize,
+}
+
+#[pymethods]
+impl Teacher {
+    #[new]
+    fn new(py: Python<'_>, bank: PathBuf) -> PyResult<Teacher> {
+        let t = py
+            .detach(|| -> anyhow::Result<travpro::model::Teacher> {
+                let b = Bank::read(&bank)?;
+                let gpu = travpro::gpu::Gpu::new()?;
+                travpro::model::Teacher::new(gpu, &b, travpro::model::teacher::DEFAULT_CHUNK_TOKENS)
+            })
+            .map_err(engine_err)?;
+        let (k, c) = (t.k(), t.c());
+        Ok(Teacher {
+            inner: Mutex::new(t),
+            k,
+            c,
+        })
+    }
+
+    /// K, the number of prototypes.
+    #[getter]
+    fn k(&self) -> usize {
+        self.k
+    }
+
+    /// C, the token width.
+    #[getter]
+    fn c(&self) -> usize {
+        self.c
+    }
+
+    /// run(tokens, alpha=False) -> dhat | (dhat, alpha)
+    ///
+    /// tokens: float32 [..., C] (any strides). Returns d̂ float32 [...] and, with alpha=True,
+    /// α float32 [..., K].
+    #[pyo3(signature = (tokens, alpha=false))]
+    fn run<'py>(
+        &self,
+        py: Python<'py>,
+        tokens: &Bound<'py, PyAny>,
+        alpha: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let (shape, v) = f32_values(tokens, "tokens")?;
+        if shape.is_empty() || *shape.last().unwrap() != self.c {
+            return Err(PyValueError::new_err(format!(
+                "tokens must have shape [..., {}] (the bank's C), not {}",
+                self.c,
+                shape_str(&shape)
+            )));
+        }
+        let n = v.len() / self.c;
+        let (dhat, a) = py.detach(|| {
+            let mut t = self.inner.lock().map_err(poisoned)?;
+            t.run(&v, n, alpha).map_err(engine_err)
+        })?;
+        let lead = &shape[..shape.len() - 1];
+        let d = grid_array(py, lead, dhat)?;
+        match a {
+            Some(a) => {
+                let mut ashape = lead.to_vec();
+                ashape.push(self.k);
+                let a = grid_array(py, &ashape, a)?;
+                Ok((d, a).into_pyobject(py)?.into_any())
+            }
+            None => Ok(d),
+        }
+    }
+}
+
+/// auroc(scores, labels) -> float
+///
+/// Exact AUROC (Mann–Whitney U, ties counted half) of float32 scores against bool labels of the
+/// same shape (True: positive, e.g. non-ground). ValueError when either class is empty.
+#[pyfunction]
+fn auroc(py: Python<'_>, scores: &Bound<'_, PyAny>, labels: &Bound<'_, PyAny>) -> PyResult<f64> {
+    let (ss, s) = f32_values(scores, "scores")?;
+    let (ls, l) = bool_values(labels, "labels")?;
+    if ss != ls {
+        return Err(PyValueError::new_err(format!(
+            "scores {} and labels {} differ in shape",
+            shape_str(&ss),
+            shape_str(&ls)
+        )));
+    }
+    py.detach(|| travpro::metrics::auroc(&s, &l))
+        .map_err(|e| PyValueError::new_err(format!("{e:#}")))
+}
+
+/// coverage(mask, grid) -> c
+///
+/// A pixel mask (bool [H, W]) pooled to the grid (grid_h, grid_w) by adaptive average pooling:
+/// float64 [grid_h, grid_w], each cell the fraction of its pixels inside the mask.
+#[pyfunction]
+fn coverage<'py>(
+    py: Python<'py>,
+    mask: &Bound<'py, PyAny>,
+    grid: (usize, usize),
+) -> PyResult<Bound<'py, PyAny>> {
+    let (shape, m) = bool_values(mask, "mask")?;
+    if shape.len() != 2 || shape[0] == 0 || shape[1] == 0 {
+        return Err(PyValueError::new_err(format!(
+            "mask must have shape [H, W], not {}",
+            shape_str(&shape)
+        )));
+    }
+    let (gh, gw) = grid;
+    if gh == 0 || gw == 0 || gh > shape[0] || gw > shape[1] {
+        return Err(PyValueError::new_err(format!(
+            "grid {grid:?} must be 1 ≤ grid ≤ the mask's {}",
+            shape_str(&shape)
+        )));
+    }
+    let c = travpro::metrics::coverage(&m, shape[0], shape[1], gh, gw);
+    let a = ArrayD::from_shape_vec(IxDyn(&[gh, gw]), c)
+        .map_err(|e| TravproError::new_err(e.to_string()))?;
+    Ok(a.into_pyarray(py).into_any())
+}
+
+/// region_score(d, mask) -> float | None
+///
+/// The coverage-weighted mean Σ c·d / Σ c of a map d (float32 [grid_h, grid_w]) over a pixel
+/// mask (bool [H, W], any size ≥ the grid), as `travpro eval` scores a region; None when the
+/// mask selects no pixel.
+#[pyfunction]
+fn region_score(d: &Bound<'_, PyAny>, mask: &Bound<'_, PyAny>) -> PyResult<Option<f64>> {
+    let (ds, dv) = f32_values(d, "d")?;
+    if ds.len() != 2 {
+        return Err(PyValueError::new_err(format!(
+            "d must have shape [grid_h, grid_w], not {}",
+            shape_str(&ds)
+        )));
+    }
+    let c = coverage(d.py(), mask, (ds[0], ds[1]))?;
+    let c: Vec<f64> = c
+        .cast::<PyArrayDyn<f64>>()?
+        .readonly()
+        .as_array()
+        .iter()
+        .copied()
+        .collect();
+    Ok(travpro::metrics::region_score(&c, &dv))
+}
+
+/// pairwise_accuracy(pos, neg) -> float
+///
+/// The fraction of pairs whose preferred region scores strictly higher (ties are wrong), from
+/// region scores pos[i], neg[i] (float arrays of one shape, e.g. from region_score).
+#[pyfunction]
+fn pairwise_accuracy(pos: &Bound<'_, PyAny>, neg: &Bound<'_, PyAny>) -> PyResult<f64> {
+    let f64s = |obj: &Bound<'_, PyAny>, what: &str| -> PyResult<(Vec<usize>, Vec<f64>)> {
+        let a = untyped(obj, what)?;
+        let kind = a.dtype().kind();
+        if kind != b'f' {
+            return Err(PyValueError::new_err(format!(
+                "{what} must be a float array, not {}",
+                dtype_name(a)
+            )));
+        }
+        let shape = a.shape().to_vec();
+        // float16/32/64 → float64 is exact
+        let as64 = obj.call_method1("astype", ("float64",))?;
+        let arr = as64.cast::<PyArrayDyn<f64>>()?;
+        let v: Vec<f64> = arr.readonly().as_array().iter().copied().collect();
+        Ok((shape, v))
+    };
+    let (ps, p) = f64s(pos, "pos")?;
+    let (ns, n) = f64s(neg, "neg")?;
+    if ps != ns {
+        return Err(PyValueError::new_err(format!(
+            "pos {} and neg {} differ in shape",
+            shape_str(&ps),
+            shape_str(&ns)
+        )));
+    }
+    if p.is_empty() {
+        return Err(PyValueError::new_err("no pairs"));
+    }
+    if p.iter().chain(&n).any(|v| v.is_nan()) {
+        return Err(PyValueError::new_err(
+            "a region score is NaN (skip empty regions)",
+        ));
+    }
+    let correct = p
+        .iter()
+        .zip(&n)
+        .filter(|(&a, &b)| travpro::metrics::pair_correct(a, b))
+        .count();
+    Ok(correct as f64 / p.len() as f64)
+}
+
+#[pymodule]
+fn _travpro(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Engine>()?;
+    m.add_class::<Teacher>()?;
+    m.add("TravproError", m.py().get_type::<TravproError>())?;
+    m.add_function(wrap_pyfunction!(auroc, m)?)?;
+    m.add_function(wrap_pyfunction!(coverage, m)?)?;
+    m.add_function(wrap_pyfunction!(region_score, m)?)?;
+    m.add_function(wrap_pyfunction!(pairwise_accuracy, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,86 @@
+"""Type stubs of the native module travpro._travpro (python/src/lib.rs)."""
+
+import os
+from typing import Literal, Optional, Sequence, Tuple, Union, overload
+
+import numpy as np
+import numpy.typing as npt
+
+_Path = Union[str, "os.PathLike[str]"]
+_Order = Literal["rgb", "bgr", "rgba"]
+_Frame = npt.NDArray[np.uint8]
+_Map = npt.NDArray[np.float32]
+
+class TravproError(RuntimeError):
+    """An error from the engine (model or site file, GPU); the message is the engine's."""
+
+class Engine:
+    """A model on the GPU: camera frames in, maps out.
+
+    model: a packed model file, or None for the embedded demo model. site: a site adapter
+    file or None. precision: "f32", "f16" or "auto". gpu: the adapter index of `travpro info`
+    (None: WGPU_BACKEND / WGPU_ADAPTER_NAME decide).
+    """
+
+    def __init__(
+        self,
+        model: Optional[_Path] = None,
+        site: Optional[_Path] = None,
+        precision: Literal["f32", "f16", "auto"] = "f32",
+        gpu: Optional[int] = None,
+    ) -> None: ...
+    @property
+    def grid(self) -> Tuple[int, int]:
+        """The output grid (grid_h, grid_w)."""
+    @property
+    def input_size(self) -> Tuple[int, int]:
+        """The model's input size (width, height)."""
+    @property
+    def adapter(self) -> str:
+        """The GPU adapter's name."""
+    @property
+    def in_flight(self) -> int:
+        """Stream frames pushed and not yet returned (0 or 1)."""
+    def infer(self, frame: _Frame, order: _Order = "rgb") -> Tuple[_Map, _Map]:
+        """One frame -> (pi, d), float32 [grid_h, grid_w]."""
+    def infer_batch(
+        self, frames: Union[Sequence[_Frame], _Frame], order: _Order = "rgb"
+    ) -> list[Tuple[_Map, _Map]]:
+        """Several frames (a sequence, or one [N, H, W, C] array) -> [(pi, d), ...]."""
+    def features(self, frame: _Frame, order: _Order = "rgb") -> _Map:
+        """The head features phi, float32 [grid_h, grid_w, C']."""
+    def push(self, frame: _Frame, order: _Order = "rgb") -> Optional[Tuple[_Map, _Map]]:
+        """Streaming: submits frame, returns the previous frame's maps (None for the first)."""
+    def flush(self) -> Optional[Tuple[_Map, _Map]]:
+        """The last pushed frame's maps, or None when none is in flight."""
+    def set_site(self, path: Optional[_Path]) -> None:
+        """Activates a site adapter file (cached by path), or none with None."""
+
+class Teacher:
+    """The teacher readout through a prototype bank file."""
+
+    def __init__(self, bank: _Path) -> None: ...
+    @property
+    def k(self) -> int:
+        """K, the number of prototypes."""
+    @property
+    def c(self) -> int:
+        """C, the token width."""
+    @overload
+    def run(self, tokens: npt.NDArray[np.float32], alpha: Literal[False] = False) -> _Map: ...
+    @overload
+    def run(
+        self, tokens: npt.NDArray[np.float32], alpha: Literal[True]
+    ) -> Tuple[_Map, _Map]: ...
+
+def auroc(scores: npt.NDArray[np.float32], labels: npt.NDArray[np.bool_]) -> float:
+    """Exact AUROC (ties counted half); ValueError when a class is empty."""
+
+def coverage(mask: npt.NDArray[np.bool_], grid: Tuple[int, int]) -> npt.NDArray[np.float64]:
+    """A pixel mask pooled to the grid (adaptive average pooling), float64."""
+
+def region_score(d: _Map, mask: npt.NDArray[np.bool_]) -> Optional[float]:
+    """Sum(c*d)/Sum(c) over the mask's coverage c; None for an empty region."""
+
+def pairwise_accuracy(pos: npt.NDArray[np.floating], neg: npt.NDArray[np.floating]) -> float:
+    """Fraction of pairs with pos > neg (ties are wrong)."""
