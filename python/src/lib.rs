@@ -464,9 +464,10 @@ fn f32_values(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<(Vec<usize>, Vec<f
     }
     let arr = obj.cast::<PyArrayDyn<f32>>()?;
     let ro = arr.readonly();
+    // C order whatever the layout (`as_slice` would also take a Fortran array in memory order)
     let v = match ro.as_slice() {
-        Ok(s) => s.to_vec(),
-        Err(_) => ro.as_array().iter().copied().collect(),
+        Ok(s) if a.is_c_contiguous() => s.to_vec(),
+        _ => ro.as_array().iter().copied().collect(),
     };
     Ok((a.shape().to_vec(), v))
 }
