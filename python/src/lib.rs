@@ -689,6 +689,124 @@ fn pairwise_accuracy(pos: &Bound<'_, PyAny>, neg: &Bound<'_, PyAny>) -> PyResult
     Ok(correct as f64 / p.len() as f64)
 }
 
+/// jobs(inputs, output, shard=None) -> list[(input, stem)]
+///
+/// The images `travpro score INPUTS -o OUTPUT [--shard K/N]` would score, with the output stem
+/// of each (outputs are stem + ".preference.npy", ".nonground.npy", ".png", ".features.npy"):
+/// directories walked recursively for .png/.jpg/.jpeg in name order, the same stable FNV-1a split
+/// by output path for shard=(K, N).
+#[pyfunction]
+#[pyo3(signature = (inputs, output, shard=None))]
+fn jobs(
+    inputs: Vec<PathBuf>,
+    output: PathBuf,
+    shard: Option<(u64, u64)>,
+) -> PyResult<Vec<(PathBuf, PathBuf)>> {
+    use travpro::pipeline::inputs;
+    let shard = match shard {
+        Some((k, n)) => Some(
+            format!("{k}/{n}")
+                .parse::<inputs::Shard>()
+                .map_err(|e| PyValueError::new_err(format!("{e:#}")))?,
+        ),
+        None => None,
+    };
+    let (found, problems) = inputs::collect(&inputs, &output).map_err(engine_err)?;
+    if let Some(p) = problems.first() {
+        return Err(TravproError::new_err(p.clone()));
+    }
+    let selected = match shard {
+        Some(sh) => found.into_iter().filter(|j| sh.keeps(j, &output)).collect(),
+        None => found,
+    };
+    Ok(selected
+        .into_iter()
+        .map(|j| (j.input, j.output_stem))
+        .collect())
+}
+
+/// read_image(path) -> uint8 [H, W, 3]
+///
+/// Decodes a PNG or JPEG file to RGB as `travpro score` does (the same decoder and size limits),
+/// so its maps equal the CLI's.
+#[pyfunction]
+fn read_image<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyAny>> {
+    let img = py
+        .detach(|| travpro::pipeline::preprocess::decode_rgb(&path))
+        .map_err(engine_err)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let a = numpy::ndarray::Array3::from_shape_vec((h, w, 3), img.into_raw())
+        .map_err(|e| TravproError::new_err(e.to_string()))?;
+    Ok(a.into_pyarray(py).into_any())
+}
+
+/// write_outputs(stem, image, pi, d, features=None, save="preference,nonground,png") -> None
+///
+/// Writes what `travpro score --save SAVE` writes for one image, with the same writer: stem +
+/// ".preference.npy" (d), ".nonground.npy" (π), ".features.npy" (φ, needs `features`), ".png"
+/// (the overlay on `image`, uint8 [H, W, 3] RGB). Files are written atomically; directories are
+/// created.
+#[pyfunction]
+#[pyo3(signature = (stem, image, pi, d, features=None, save="preference,nonground,png"))]
+fn write_outputs(
+    py: Python<'_>,
+    stem: PathBuf,
+    image: &Bound<'_, PyAny>,
+    pi: &Bound<'_, PyAny>,
+    d: &Bound<'_, PyAny>,
+    features: Option<&Bound<'_, PyAny>>,
+    save: &str,
+) -> PyResult<()> {
+    use travpro::pipeline::output::{write_all, SaveSet};
+    let save = SaveSet::parse(save).map_err(|e| PyValueError::new_err(format!("{e:#}")))?;
+    let f = frame_data(image, PixelFormat::Rgb8, "image")?;
+    let fr = f.frame();
+    let mut rgb = Vec::with_capacity(fr.width as usize * fr.height as usize * 3);
+    for y in 0..fr.height as usize {
+        let row = &fr.pixels[y * fr.stride as usize..][..fr.width as usize * 3];
+        rgb.extend_from_slice(row);
+    }
+    let original = image::RgbImage::from_raw(fr.width, fr.height, rgb)
+        .ok_or_else(|| TravproError::new_err("image buffer of the wrong size"))?;
+    let (ps, pv) = f32_values(pi, "pi")?;
+    let (ds, dv) = f32_values(d, "d")?;
+    if ps.len() != 2 || ps != ds {
+        return Err(PyValueError::new_err(format!(
+            "pi {} and d {} must be one [grid_h, grid_w] shape",
+            shape_str(&ps),
+            shape_str(&ds)
+        )));
+    }
+    let (feat, channels) = match features {
+        Some(x) => {
+            let (fs, fv) = f32_values(x, "features")?;
+            if fs.len() != 3 || fs[..2] != ps[..] {
+                return Err(PyValueError::new_err(format!(
+                    "features {} must be [grid_h, grid_w, C′] with the grid of pi {}",
+                    shape_str(&fs),
+                    shape_str(&ps)
+                )));
+            }
+            (Some(fv), fs[2])
+        }
+        None if save.features => {
+            return Err(PyValueError::new_err(
+                "save includes features but no features were given",
+            ))
+        }
+        None => (None, 0),
+    };
+    let maps = Maps {
+        grid_h: ps[0],
+        grid_w: ps[1],
+        nonground: pv,
+        preference: dv,
+        features: feat,
+    };
+    py.detach(|| write_all(&stem, save, &original, &maps, channels))
+        .map_err(engine_err)
+}
+
 #[pymodule]
 fn _travpro(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Engine>()?;
@@ -698,5 +816,8 @@ fn _travpro(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(coverage, m)?)?;
     m.add_function(wrap_pyfunction!(region_score, m)?)?;
     m.add_function(wrap_pyfunction!(pairwise_accuracy, m)?)?;
+    m.add_function(wrap_pyfunction!(jobs, m)?)?;
+    m.add_function(wrap_pyfunction!(read_image, m)?)?;
+    m.add_function(wrap_pyfunction!(write_outputs, m)?)?;
     Ok(())
 }

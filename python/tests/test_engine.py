@@ -28,12 +28,22 @@ def scored(tmp_path_factory):
     for i, f in enumerate(fs):
         write_png(imgs / f"f{i}.png", f)
     out = d / "out"
-    cli("score", imgs, "-o", out, "--save", "preference,nonground,features", "-q")
+    # --batch 1: what Engine.infer computes (other batch sizes may tile the GEMMs differently)
+    cli("score", imgs, "-o", out, "--save", "preference,nonground,features", "--batch", "1", "-q")
     ref = [
         tuple(read_npy(out / f"f{i}.{k}.npy") for k in ("nonground", "preference", "features"))
         for i in range(len(fs))
     ]
     return fs, ref, d
+
+
+@pytest.fixture(scope="module")
+def scored_batch(scored):
+    """The same frames scored by the CLI in one batch of all of them, as infer_batch does."""
+    fs, _, d = scored
+    out = d / "out-batch"
+    cli("score", d / "in", "-o", out, "--save", "preference,nonground", "--batch", str(len(fs)), "-q")
+    return [tuple(read_npy(out / f"f{i}.{k}.npy") for k in ("nonground", "preference")) for i in range(len(fs))]
 
 
 def test_infer_equals_cli_bit_for_bit(engine, scored):
@@ -48,11 +58,11 @@ def test_infer_equals_cli_bit_for_bit(engine, scored):
         assert pi.tobytes() == pi_ref.tobytes() and d.tobytes() == d_ref.tobytes()
 
 
-def test_infer_batch_and_features_equal_cli(engine, scored):
+def test_infer_batch_and_features_equal_cli(engine, scored, scored_batch):
     fs, ref, _ = scored
     out = engine.infer_batch(fs)
     assert len(out) == len(fs)
-    for (pi, d), (pi_ref, d_ref, phi_ref) in zip(out, ref):
+    for (pi, d), (pi_ref, d_ref) in zip(out, scored_batch):
         assert pi.tobytes() == pi_ref.tobytes() and d.tobytes() == d_ref.tobytes()
     for f, (_, _, phi_ref) in zip(fs, ref):
         phi = engine.features(f)
@@ -62,8 +72,9 @@ def test_infer_batch_and_features_equal_cli(engine, scored):
     # one [N, H, W, C] array
     same = np.stack([fs[1], fs[1][::-1]])
     a, b = engine.infer_batch(same)
-    assert a[1].tobytes() == engine.infer(fs[1])[1].tobytes()
-    assert b[1].tobytes() == engine.infer(np.ascontiguousarray(fs[1][::-1]))[1].tobytes()
+    a2, b2 = engine.infer_batch([fs[1], np.ascontiguousarray(fs[1][::-1])])
+    assert a[1].tobytes() == a2[1].tobytes() and b[1].tobytes() == b2[1].tobytes()
+    assert a[1].tobytes() != b[1].tobytes()
 
 
 def test_site_equals_cli_and_numpy(engine, scored, tmp_path):
@@ -74,7 +85,7 @@ def test_site_equals_cli_and_numpy(engine, scored, tmp_path):
     site = tmp_path / "site.safetensors"
     write_safetensors(site, {"residual.weight": w, "residual.bias": b})
     out = tmp_path / "out"
-    cli("score", d / "in", "-o", out, "--save", "preference", "--adapter", site, "-q")
+    cli("score", d / "in", "-o", out, "--save", "preference", "--adapter", site, "--batch", "1", "-q")
     e = travpro.Engine(site=site)
     for i, f in enumerate(fs):
         _, dp = e.infer(f)

@@ -12,6 +12,6 @@ maps are float32 [grid_h, grid_w]. Wrong dtypes or shapes raise ValueError; erro
 """
 
 from . import metrics
-from ._travpro import Engine, Teacher, TravproError
+from ._travpro import Engine, Teacher, TravproError, jobs, read_image, write_outputs
 
-__all__ = ["Engine", "Teacher", "TravproError", "metrics"]
+__all__ = ["Engine", "Teacher", "TravproError", "jobs", "metrics", "read_image", "write_outputs"]

@@ -1,6 +1,7 @@
 """Type stubs of the native module travpro._travpro (python/src/lib.rs)."""
 
 import os
+import pathlib
 from typing import Literal, Optional, Sequence, Tuple, Union, overload
 
 import numpy as np
@@ -84,3 +85,21 @@ def region_score(d: _Map, mask: npt.NDArray[np.bool_]) -> Optional[float]:
 
 def pairwise_accuracy(pos: npt.NDArray[np.floating], neg: npt.NDArray[np.floating]) -> float:
     """Fraction of pairs with pos > neg (ties are wrong)."""
+
+def jobs(
+    inputs: Sequence[_Path], output: _Path, shard: Optional[Tuple[int, int]] = None
+) -> list[Tuple[pathlib.Path, pathlib.Path]]:
+    """The (input, output stem) pairs `travpro score INPUTS -o OUTPUT [--shard K/N]` scores."""
+
+def read_image(path: _Path) -> _Frame:
+    """A PNG/JPEG decoded to RGB uint8 [H, W, 3] with the CLI's decoder."""
+
+def write_outputs(
+    stem: _Path,
+    image: _Frame,
+    pi: _Map,
+    d: _Map,
+    features: Optional[_Map] = None,
+    save: str = "preference,nonground,png",
+) -> None:
+    """Writes what `travpro score --save SAVE` writes for one image (the same writer)."""
