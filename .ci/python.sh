@@ -15,5 +15,15 @@ trap 'rm -rf "$tmp"' EXIT
 "$VENV/bin/maturin" build --release --locked --quiet -m python/Cargo.toml -i "$VENV/bin/python" --out "$tmp/wheel"
 echo "ci: python wheel built after $((SECONDS - start)) s: $(basename "$tmp"/wheel/*.whl)"
 "$VENV/bin/pip" install --quiet --disable-pip-version-check --no-deps --no-index --target "$tmp/site" "$tmp"/wheel/*.whl
-PYTHONPATH="$tmp/site" "$VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
+# Ray Data for python/tests/test_scale.py, cached beside the CI venv (numpy pinned to the venv's,
+# so the copy pulled in by pandas is the same one); its test fails, not skips, without it
+ray="${TRAVPRO_CI_CACHE:-/var/cache/travpro-ci}/ray-2.60.0"
+if [ ! -f "$ray/.complete" ]; then
+  echo "ci: installing ray[data] 2.60.0 into $ray (first run on this machine)" >&2
+  rm -rf "$ray"
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check --target "$ray" "ray[data]==2.60.0" numpy==2.4.6
+  touch "$ray/.complete"
+fi
+echo "ci: python stage ready after $((SECONDS - start)) s"
+TRAVPRO_REQUIRE_RAY=1 PYTHONPATH="$tmp/site:$ray" "$VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
 echo "ci: python bindings stage took $((SECONDS - start)) s"

@@ -4,6 +4,7 @@ Ray Data (map_batches, one Engine per actor, num_gpus=0 on a CPU-only ray.init) 
 installed."""
 
 import importlib.util
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -104,10 +105,16 @@ def test_read_image_and_write_outputs(folder, reference, engine):
         travpro.read_image(folder / "in" / "broken.png")
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is not installed here")
-def test_ray_data_writes_what_score_writes(folder, reference):
-    import ray
+@pytest.mark.skipif(
+    importlib.util.find_spec("ray") is None and not os.environ.get("TRAVPRO_REQUIRE_RAY"),
+    reason="Ray is not installed here (.ci/python.sh installs it and sets TRAVPRO_REQUIRE_RAY=1)",
+)
+def test_ray_data_writes_what_score_writes(folder, reference, monkeypatch):
+    import ray  # with TRAVPRO_REQUIRE_RAY set, a missing Ray fails here
 
+    # the actors import score_folder (and travpro) in their own processes
+    path = [str(ROOT / "python" / "examples"), *filter(None, [os.environ.get("PYTHONPATH")])]
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(path))
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         out = folder / "ray"
