@@ -12,8 +12,9 @@ use travpro::model::{
     Bank, GemmPath, PrecisionChoice, Site, Student, StudentOptions, StudentWeights, Teacher, Tile,
 };
 use travpro::pipeline::evaluate::{self, Request};
+use travpro::pipeline::output::{self, SaveSet};
 use travpro::pipeline::pairs;
-use travpro::pipeline::{bench, inputs, output::SaveSet, score, teacher, tokens};
+use travpro::pipeline::{bench, inputs, score, teacher, tokens};
 
 #[derive(Parser)]
 #[command(
@@ -24,6 +25,11 @@ use travpro::pipeline::{bench, inputs, output::SaveSet, score, teacher, tokens};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// GPU adapter number, as `travpro info` numbers them under the same WGPU_BACKEND
+    /// (default: WGPU_ADAPTER_NAME, else the first discrete, integrated, other, virtual, CPU
+    /// adapter by WGPU_POWER_PREF)
+    #[arg(long, global = true, value_name = "N")]
+    gpu: Option<usize>,
 }
 
 /// Where the model comes from, and how it is checked.
@@ -74,7 +80,9 @@ enum TeacherSave {
 
 #[derive(Subcommand)]
 enum Command {
-    /// List GPU adapters with their backend, features and limits (honours WGPU_BACKEND, WGPU_ADAPTER_NAME).
+    /// List GPU adapters (numbered as --gpu takes them) with their backend, features and limits,
+    /// and mark the one a command would use (honours --gpu, WGPU_BACKEND, WGPU_ADAPTER_NAME,
+    /// WGPU_POWER_PREF).
     Info,
     /// Pack a transformers backbone + PEFT LoRA (merged) + heads file into one model file.
     Convert {
@@ -110,6 +118,17 @@ enum Command {
         /// comma-separated outputs: preference, nonground, png, features
         #[arg(long, default_value = "preference,nonground,png")]
         save: SaveSet,
+        /// overlay colour scale: per-image (each image's min..max of d) or fixed:LO,HI (one
+        /// scale for every image, so overlays compare)
+        #[arg(
+            long,
+            default_value = "per-image",
+            value_name = "per-image|fixed:LO,HI"
+        )]
+        scale: output::Scale,
+        /// no legend band (colour bar and π ramp) below the overlay
+        #[arg(long)]
+        no_legend: bool,
         /// images per GPU batch
         #[arg(long, default_value_t = 4)]
         batch: usize,
@@ -130,15 +149,21 @@ enum Command {
         inputs: Vec<PathBuf>,
     },
     /// Benchmark the student: startup, latency p50/p90, images/s, GPU time and GFLOP/s per kernel family.
+    ///
+    /// Defaults: the ViT-B/16 model at 512² (`--model vitb16-512`: minutes on a CPU adapter such
+    /// as lavapipe; `--model demo` for a quick look) and `--precision auto` (f16 where the
+    /// adapter has SHADER_F16, lavapipe included), unlike score/eval/adapt, which default to f32.
     Bench {
         /// a packed model file, `demo` (the embedded one), or a named synthetic configuration
-        /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64)
-        #[arg(long, default_value = "vitb16-512")]
-        model: String,
+        /// with seeded random weights: `vitb16-512` (DINOv3 ViT-B/16 at 512², grid 15×28, C′ 64;
+        /// the default)
+        #[arg(long)]
+        model: Option<String>,
         /// batch sizes, comma-separated
         #[arg(long, default_value = "1", value_delimiter = ',')]
         batch: Vec<usize>,
-        /// f32, f16 (needs SHADER_F16) or auto (f16 where the adapter has it)
+        /// f32, f16 (needs SHADER_F16) or auto (f16 where the adapter has it; the bench's
+        /// default, where score/eval/adapt default to f32)
         #[arg(long, default_value = "auto")]
         precision: PrecisionChoice,
         /// GEMM kernels: portable, coop (cooperative matrices, f16) or auto (coop where offered
@@ -285,6 +310,13 @@ enum Command {
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
     },
+    /// Cluster ground tokens into a prototype bank (Lloyd's k-means on the GPU): a partial bank
+    /// that fit-teacher completes.
+    Bank(BankArgs),
+    /// Fit the teacher's readout (u, log τ) to ordered region pairs, then m, σ_f: a complete bank.
+    FitTeacher(FitTeacherArgs),
+    /// Non-ground PNG masks → ground .npy masks at a token grid (majority vote, ties non-ground).
+    GridMasks(GridMasksArgs),
 }
 
 /// Usage or model error: exit 2. Some inputs failed: exit 1.
@@ -317,6 +349,8 @@ fn load_site(path: &std::path::Path, weights: &StudentWeights) -> Result<Site> {
 fn print_errors(errors: &[pairs::LineError]) {
     let mut sorted: Vec<&pairs::LineError> = errors.iter().collect();
     sorted.sort_by(|a, b| (&a.file, a.line).cmp(&(&b.file, b.line)));
+    // one file read twice (the same --pairs and --val) reports each bad line once
+    sorted.dedup_by(|a, b| a.file == b.file && a.line == b.line && a.message == b.message);
     for e in sorted {
         eprintln!("travpro: skipped {e}");
     }
@@ -340,6 +374,19 @@ fn token_jobs(
     Ok((jobs, problems))
 }
 
+/// Whether `teacher-norm --bank` keeps the bank's token statistics: yes when the bank records
+/// the hash of the statistics it was clustered with (`travpro bank`); a bank whose statistics
+/// no longer match that hash is refused.
+fn keep_bank_stats(b: &Bank) -> Result<bool> {
+    match b.metadata.get("stats_hash") {
+        None => Ok(false),
+        Some(h) if *h == travpro::model::bank::stats_hash(&b.token_mean, &b.token_std) => Ok(true),
+        Some(h) => anyhow::bail!(
+            "the bank's token_mean/token_std do not match the stats_hash {h} it was clustered with"
+        ),
+    }
+}
+
 fn run_teacher_norm(
     output: PathBuf,
     bank: Option<PathBuf>,
@@ -354,6 +401,11 @@ fn run_teacher_norm(
     let (jobs, problems) = token_jobs(&inputs, std::path::Path::new(""), ground_masks.as_ref())?;
     if let Some(p) = problems.first() {
         bail!("{p}");
+    }
+    {
+        let mut read: Vec<&std::path::Path> = jobs.iter().map(|j| j.input.as_path()).collect();
+        read.extend(bank.as_deref());
+        inputs::refuse_output_is_input(&output, &read)?;
     }
     if jobs.is_empty() {
         bail!("no token files found in the inputs");
@@ -403,8 +455,22 @@ fn run_teacher_norm(
             if let Some(i) = std.iter().position(|&s| s <= 0.0) {
                 bail!("channel {i} is constant over the corpus (token_std 0): the teacher divides by token_std");
             }
-            b.token_mean = mean;
-            b.token_std = std;
+            // a bank from `travpro bank` was clustered in its statistics: keep them (new ones
+            // would move B's space); any other bank takes the corpus's
+            let kept = keep_bank_stats(&b)?;
+            if kept {
+                eprintln!(
+                    "travpro: {} carries the statistics it was clustered with (stats_hash): kept; map_mean and map_std are computed in that space",
+                    bank.as_ref().map_or(String::new(), |p| p.display().to_string())
+                );
+                meta.insert(
+                    "stats_hash".to_string(),
+                    travpro::model::bank::stats_hash(&b.token_mean, &b.token_std),
+                );
+            } else {
+                b.token_mean = mean;
+                b.token_std = std;
+            }
             b.map_mean = 0.0;
             b.map_std = 1.0;
             let mut ground = Vec::new();
@@ -454,6 +520,8 @@ fn run_teacher_norm(
 }
 
 fn run(cli: Cli) -> Result<(), Failure> {
+    let gpu_index = cli.gpu;
+    gpu::select_gpu(gpu_index);
     match cli.command {
         Command::Bench {
             model,
@@ -467,6 +535,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             no_startup,
             json,
         } => {
+            let model_given = model.is_some();
+            let model = model.unwrap_or_else(|| "vitb16-512".to_string());
             let weights = bench_weights(&model)?;
             if gemm != GemmPath::Portable {
                 gpu::request_coop_matrix(true);
@@ -497,6 +567,12 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 let (s, g, st) = r?;
                 (Some(s), g, st)
             };
+            if !model_given && gpu.info.device_type == wgpu::DeviceType::Cpu {
+                eprintln!(
+                    "travpro: benchmarking ViT-B/16 at 512² (the default --model vitb16-512) on a CPU adapter: \
+                     minutes per run; `travpro bench --model demo` is a quick look"
+                );
+            }
             let runs = bench::run(&mut student, &opts)?;
             let report = bench::BenchReport {
                 adapter: gpu.describe(),
@@ -519,7 +595,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
         Command::Info => {
-            print!("{}", gpu::info_report());
+            let (report, chosen) = gpu::info_report(gpu_index)?;
+            print!("{report}");
+            chosen.context("no adapter would be used")?;
             Ok(())
         }
         Command::Convert {
@@ -533,6 +611,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let load = Load {
                 check_finite: !no_check_finite,
             };
+            {
+                let mut read: Vec<PathBuf> = vec![heads.clone()];
+                for d in std::iter::once(&backbone).chain(lora.as_ref()) {
+                    if let Ok(entries) = std::fs::read_dir(d) {
+                        read.extend(entries.flatten().map(|e| e.path()));
+                    }
+                }
+                let read: Vec<&std::path::Path> = read.iter().map(|p| p.as_path()).collect();
+                inputs::refuse_output_is_input(&output, &read)?;
+            }
             let w = StudentWeights::from_parts_with(&backbone, lora.as_deref(), &heads, &load)?;
             let dt = match dtype {
                 DType::F32 => safetensors::Dtype::F32,
@@ -566,6 +654,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             adapter,
             output,
             save,
+            scale,
+            no_legend,
             batch,
             quiet,
             skip_existing,
@@ -578,7 +668,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
             }
             let (jobs, walk_problems) = inputs::collect(&inputs, &output)?;
             let kinds = save.kinds();
-            let jobs = inputs::select(jobs, &output, shard, skip_existing.then_some(&kinds[..]));
+            inputs::refuse_overwrite(&jobs, &kinds, &[])?;
+            let found = jobs.len();
+            let jobs = inputs::select(
+                jobs,
+                &output,
+                shard,
+                skip_existing.then_some(&kinds[..]),
+                "score",
+            );
             let weights = model.load()?;
             let site = adapter
                 .as_deref()
@@ -593,11 +691,15 @@ fn run(cli: Cli) -> Result<(), Failure> {
             for p in &walk_problems {
                 eprintln!("travpro: skipped {p}");
             }
-            if jobs.is_empty() {
+            if found == 0 {
                 eprintln!("travpro: no images found in the inputs");
             }
             let opts = score::ScoreOptions {
                 save,
+                overlay: output::OverlayOptions {
+                    scale,
+                    legend: !no_legend,
+                },
                 batch,
                 progress: !quiet,
                 fail_fast,
@@ -605,8 +707,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let summary = score::score(&mut student, &jobs, &opts);
             let failed = summary.failed.len() + walk_problems.len();
             println!(
-                "scored {} images in {:.2} s ({:.2} images/s) on {}{}",
-                summary.scored,
+                "scored {} in {:.2} s ({:.2} images/s) on {}{}",
+                inputs::count(summary.scored, "image"),
                 summary.seconds,
                 summary.images_per_second(),
                 gpu.describe(),
@@ -617,13 +719,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 }
             );
             if failed > 0 {
-                eprintln!("travpro: {failed} failed:");
-                for p in &walk_problems {
-                    eprintln!("  {p}");
-                }
-                for (p, e) in &summary.failed {
-                    eprintln!("  {}: {e}", p.display());
-                }
+                // each failure was printed once, as it happened
+                eprintln!("travpro: {failed} failed: each is listed above as \"skipped\"");
                 if fail_fast {
                     eprintln!("travpro: stopped at the first failure (--fail-fast)");
                 }
@@ -710,15 +807,16 @@ fn run(cli: Cli) -> Result<(), Failure> {
             } else {
                 if pairs_file.is_some() {
                     println!(
-                        "pairs: {} scored, {skipped} skipped, {} images",
-                        rep.pairs, ev.frames
+                        "pairs: {} scored, {skipped} skipped, {}",
+                        rep.pairs,
+                        inputs::count(ev.frames, "image")
                     );
-                    println!(
-                        "accuracy: {:.4} ({}/{})",
-                        rep.accuracy(),
-                        rep.correct,
-                        rep.pairs
-                    );
+                    match rep.accuracy() {
+                        Some(a) => {
+                            println!("accuracy: {a:.4} ({}/{})", rep.correct, rep.pairs)
+                        }
+                        None => println!("accuracy: n/a (no pair was scored)"),
+                    }
                     let width = rep.relations.keys().map(|k| k.len()).max().unwrap_or(0);
                     for (k, &(n, c)) in &rep.relations {
                         println!("  {k:width$}  {n:6} pairs  {:.4}", c as f64 / n as f64);
@@ -754,10 +852,41 @@ fn run(cli: Cli) -> Result<(), Failure> {
             batch,
             root,
         } => {
-            let weights = model.load()?;
+            let opts = AdaptOptions {
+                beta,
+                lr,
+                steps,
+                weight_decay,
+                batch_pairs,
+                seed,
+            };
+            opts.check()?;
+            if batch == 0 {
+                return Err(anyhow::anyhow!("--batch must be at least 1").into());
+            }
             let (train, mut errors) = pairs::read_pairs_in(&train_file, root.as_deref())?;
             let (valp, val_errors) = pairs::read_pairs_in(&val, root.as_deref())?;
             errors.extend(val_errors);
+            {
+                let mut read: Vec<&std::path::Path> = vec![&train_file, &val];
+                read.extend(model.model.as_deref());
+                for p in train.iter().chain(&valp) {
+                    read.push(&p.pos.image);
+                    read.push(&p.neg.image);
+                }
+                inputs::refuse_output_is_input(&output, &read)?;
+            }
+            if train_file
+                .canonicalize()
+                .ok()
+                .is_some_and(|t| val.canonicalize().ok() == Some(t))
+            {
+                eprintln!(
+                    "travpro: warning: --pairs and --val are the same file ({}): the VAL accuracy then measures fit, not generalisation",
+                    val.display()
+                );
+            }
+            let weights = model.load()?;
             let mut student = model.student(Gpu::new()?, &weights)?;
             let req = Request {
                 sets: vec![&train, &valp],
@@ -785,14 +914,6 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 .into());
             }
             let moments = ev.moments.expect("moments were requested");
-            let opts = AdaptOptions {
-                beta,
-                lr,
-                steps,
-                weight_decay,
-                batch_pairs,
-                seed,
-            };
             let fit = adapt::fit(&train_d, &val_d, &moments, &opts);
             let mut meta = std::collections::HashMap::new();
             for (k, v) in [
@@ -834,10 +955,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 );
             } else {
                 println!(
-                    "{} TRAIN pairs, {} VAL pairs, {} frames",
-                    train_d.len(),
-                    val_d.len(),
-                    ev.frames
+                    "TRAIN: {}, VAL: {}, {}",
+                    inputs::count(train_d.len(), "pair"),
+                    inputs::count(val_d.len(), "pair"),
+                    inputs::count(ev.frames, "frame")
                 );
                 let every = (steps / 10).max(1);
                 println!("  step      loss   VAL acc");
@@ -915,6 +1036,9 @@ fn run(cli: Cli) -> Result<(), Failure> {
             chunk_tokens,
             inputs,
         )?),
+        Command::Bank(a) => run_bank(a),
+        Command::FitTeacher(a) => run_fit_teacher(a),
+        Command::GridMasks(a) => run_grid_masks(a),
     }
 }
 
@@ -944,11 +1068,23 @@ fn run_teacher(
     if save.contains(&TeacherSave::Alpha) {
         kinds.push(".alpha.npy");
     }
+    let stats_path = output.join("stats.json");
+    inputs::refuse_overwrite(
+        &jobs,
+        &kinds,
+        if stats {
+            std::slice::from_ref(&stats_path)
+        } else {
+            &[]
+        },
+    )?;
+    let found = jobs.len();
     let jobs = inputs::select(
         jobs,
         &output,
         choice.shard,
         choice.skip_existing.then_some(&kinds[..]),
+        "do",
     );
     let bank = Bank::read(&bank_path)?;
     let gpu = Gpu::new()?;
@@ -959,8 +1095,14 @@ fn run_teacher(
     for p in &walk_problems {
         eprintln!("travpro: skipped {p}");
     }
-    if jobs.is_empty() {
+    if found == 0 {
         eprintln!("travpro: no token files found in the inputs");
+    }
+    if t.chunk_tokens() != chunk_tokens {
+        eprintln!(
+            "travpro: --chunk-tokens {chunk_tokens}: using {} (a multiple of the kernel's 64-token block that fits one storage binding)",
+            t.chunk_tokens()
+        );
     }
     let opts = teacher::TeacherOptions {
         save_alpha: save.contains(&TeacherSave::Alpha),
@@ -969,25 +1111,41 @@ fn run_teacher(
         fail_fast: choice.fail_fast,
     };
     let summary = teacher::teacher_all(&mut t, &jobs, &output, &opts, |p, msg| {
-        eprintln!("travpro: skipped {}: {msg}", p.display())
+        eprintln!("travpro: skipped {}", inputs::with_path(p, msg))
     });
+    let failed = summary.failed.len() + walk_problems.len();
     if stats {
-        let json = teacher::stats_json(
+        // with failures: "complete": false, every input in its place (exit 1)
+        let json = teacher::stats_json_full(
             &bank_path.display().to_string(),
             bank.k,
             ground_masks.is_some(),
-            &summary.stats,
+            &summary,
+            &inputs,
+            &walk_problems,
         );
-        let path = output.join("stats.json");
         let text = serde_json::to_string_pretty(&json).context("encoding stats.json")?;
-        travpro::util::write_atomic(&path, text.as_bytes())?;
+        travpro::util::write_atomic(&stats_path, text.as_bytes())?;
         print!("{}", teacher::stats_table(&summary.stats));
-        println!("wrote {}", path.display());
+        if inputs.len() > 1 {
+            println!("by input argument:");
+            print!(
+                "{}",
+                teacher::stats_table(&teacher::arg_stats(&summary, &inputs, bank.k))
+            );
+        }
+        if failed > 0 {
+            eprintln!(
+                "travpro: {} is incomplete (\"complete\": false): {} failed",
+                stats_path.display(),
+                inputs::count(failed, "input")
+            );
+        }
+        println!("wrote {}", stats_path.display());
     }
-    let failed = summary.failed.len() + walk_problems.len();
     println!(
-        "teacher: {} files, {} tokens in {:.2} s ({:.0} tokens/s, {:.1} MB/s of token data) on {}, K = {}, C = {}, {} tokens per chunk{}",
-        summary.done,
+        "teacher: {}, {} tokens in {:.2} s ({:.0} tokens/s, {:.1} MB/s of token data) on {}, K = {}, C = {}, {} tokens per chunk{}",
+        inputs::count(summary.done, "file"),
         summary.tokens,
         summary.seconds,
         summary.tokens_per_second(),
@@ -1045,5 +1203,302 @@ fn main() -> ExitCode {
             eprintln!("travpro: error: {e:#}");
             ExitCode::from(2)
         }
+    }
+}
+
+/// `--missing-mask`: what a missing ground mask means.
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum MissingMaskArg {
+    /// every token of the file is ground (close-up images)
+    Ground,
+    /// exit 2, nothing written
+    Error,
+}
+
+impl From<MissingMaskArg> for travpro::pipeline::bank::MissingMask {
+    fn from(m: MissingMaskArg) -> Self {
+        match m {
+            MissingMaskArg::Ground => Self::Ground,
+            MissingMaskArg::Error => Self::Error,
+        }
+    }
+}
+
+#[derive(clap::Args)]
+struct BankArgs {
+    /// token statistics (teacher-norm's output: token_mean, token_std)
+    #[arg(long)]
+    stats: PathBuf,
+    /// output partial bank (bank, token_mean, token_std, scores = 0, log_tau = ln 0.1, counts)
+    #[arg(short, long)]
+    output: PathBuf,
+    /// number of prototypes K (default 256, or the K of --init FILE)
+    #[arg(long)]
+    k: Option<usize>,
+    /// Lloyd iterations at most
+    #[arg(long, default_value_t = 100)]
+    iters: usize,
+    /// stop when inertia's relative decrease is below this (0: run every iteration)
+    #[arg(long, default_value_t = 1e-4)]
+    tol: f64,
+    /// kmeans++ (scikit-learn's greedy seeding on --sample tokens) or a safetensors with bank [K, C]
+    #[arg(long, default_value = "kmeans++")]
+    init: String,
+    /// seed of the sample and of k-means++
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// tokens sampled for k-means++
+    #[arg(long, default_value_t = 262_144)]
+    sample: usize,
+    /// directory of ground masks (teacher-norm's naming rule): only ground tokens are clustered
+    #[arg(long)]
+    ground_masks: Option<PathBuf>,
+    /// a token file without its ground mask: error, or count every token as ground
+    #[arg(long, value_enum, default_value = "error")]
+    missing_mask: MissingMaskArg,
+    /// tokens per GPU chunk (bounds memory)
+    #[arg(long, default_value_t = DEFAULT_CHUNK_TOKENS)]
+    chunk_tokens: usize,
+    /// print the result as JSON
+    #[arg(long)]
+    json: bool,
+    /// token files or directories
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct FitTeacherArgs {
+    /// bank's output (a partial bank): u starts at its scores, log τ at its log_tau
+    #[arg(long)]
+    bank: PathBuf,
+    /// token directory: the tokens of image P (JSONL-relative) are DIR/P with .safetensors or .npy
+    #[arg(long)]
+    tokens: PathBuf,
+    /// TRAIN pairs (eval's JSONL format)
+    #[arg(long)]
+    pairs: PathBuf,
+    /// pairs whose accuracy is only reported (no step is selected)
+    #[arg(long)]
+    report_pairs: Option<PathBuf>,
+    /// refuse image and mask paths outside this directory
+    #[arg(long)]
+    root: Option<PathBuf>,
+    /// ground masks: DIR/P with .npy (m, σ_f over ground tokens)
+    #[arg(long)]
+    ground_masks: Option<PathBuf>,
+    /// a token file without its ground mask: error, or count every token as ground
+    #[arg(long, value_enum, default_value = "error")]
+    missing_mask: MissingMaskArg,
+    /// token files or directories for m, σ_f (default: every image the TRAIN pairs use, once)
+    #[arg(long, num_args = 1..)]
+    norm_tokens: Vec<PathBuf>,
+    /// output teacher (a complete bank file)
+    #[arg(short, long)]
+    output: PathBuf,
+    /// AdamW steps
+    #[arg(long, default_value_t = 2000)]
+    steps: usize,
+    /// pairs per step, sampled without replacement within an epoch (the loss is their sum)
+    #[arg(long, default_value_t = 48, conflicts_with = "full_batch")]
+    batch_pairs: usize,
+    /// every pair every step (deterministic)
+    #[arg(long)]
+    full_batch: bool,
+    /// AdamW learning rate
+    #[arg(long, default_value_t = 3e-2)]
+    lr: f64,
+    /// AdamW decoupled weight decay (on u and log τ)
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    /// seed of the pair sampling
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// tokens per GPU chunk
+    #[arg(long, default_value_t = DEFAULT_CHUNK_TOKENS)]
+    chunk_tokens: usize,
+    /// print the result as JSON
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(clap::Args)]
+struct GridMasksArgs {
+    /// token grid HxW (rows x columns), e.g. 15x28
+    #[arg(long)]
+    grid: String,
+    /// output directory (mirrors the masks' relative paths, .npy)
+    #[arg(short, long)]
+    output: PathBuf,
+    /// non-ground PNG masks (non-zero = non-ground) or directories of them
+    #[arg(required = true)]
+    masks: Vec<PathBuf>,
+}
+
+/// A bar over `len` steps on stderr (hidden when stderr is not a terminal).
+fn step_bar(len: usize, what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len as u64);
+    if let Ok(style) = indicatif::ProgressStyle::with_template(&format!(
+        "{what} {{bar:30}} {{pos}}/{{len}} {{msg}}"
+    )) {
+        pb.set_style(style);
+    }
+    pb
+}
+
+fn run_bank(a: BankArgs) -> Result<(), Failure> {
+    use travpro::pipeline::bank::{run_bank, BankRequest};
+    let init_file = (a.init != "kmeans++").then(|| PathBuf::from(&a.init));
+    let req = BankRequest {
+        stats: a.stats,
+        output: a.output.clone(),
+        k: a.k,
+        iters: a.iters,
+        tol: a.tol,
+        init_file,
+        seed: a.seed,
+        sample: a.sample,
+        ground_masks: a.ground_masks,
+        missing_mask: a.missing_mask.into(),
+        chunk_tokens: a.chunk_tokens,
+        inputs: a.inputs,
+    };
+    let gpu = Gpu::new()?;
+    let pb = step_bar(a.iters, "k-means");
+    let o = run_bank(gpu, &req, &mut |it, inertia| {
+        pb.set_position(it as u64);
+        pb.set_message(format!("inertia {inertia:.6}"));
+    });
+    pb.finish_and_clear();
+    let o = o?;
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&o.json(&a.output)).unwrap_or_default()
+        );
+    } else {
+        let r = &o.result;
+        println!(
+            "wrote {}: K = {}, C = {}, {} tokens from {} files, {} iterations, inertia {:.6} → {:.6} \
+             (final {:.6}), {} empty clusters re-seeded, {:.0} tokens/s per iteration",
+            a.output.display(),
+            o.bank.k,
+            o.bank.c,
+            r.tokens,
+            o.files,
+            r.iterations,
+            r.inertia.first().copied().unwrap_or(f64::NAN),
+            r.inertia.last().copied().unwrap_or(f64::NAN),
+            r.final_inertia,
+            r.reseeded.len(),
+            o.tokens_per_second()
+        );
+    }
+    Ok(())
+}
+
+fn run_fit_teacher(a: FitTeacherArgs) -> Result<(), Failure> {
+    use travpro::model::readout::ReadoutOptions;
+    use travpro::pipeline::fit_teacher::{run_fit, FitRequest};
+    let req = FitRequest {
+        bank: a.bank,
+        tokens: a.tokens,
+        pairs: a.pairs,
+        report_pairs: a.report_pairs,
+        root: a.root,
+        ground_masks: a.ground_masks,
+        missing_mask: a.missing_mask.into(),
+        norm_tokens: a.norm_tokens,
+        output: a.output.clone(),
+        opts: ReadoutOptions {
+            steps: a.steps,
+            batch_pairs: (!a.full_batch).then_some(a.batch_pairs),
+            lr: a.lr,
+            weight_decay: a.weight_decay,
+            seed: a.seed,
+            report_every: (a.steps / 20).max(1),
+        },
+        chunk_tokens: a.chunk_tokens,
+    };
+    if !a.full_batch && a.batch_pairs == 0 {
+        return Err(anyhow::anyhow!("--batch-pairs must be at least 1").into());
+    }
+    let gpu = Gpu::new()?;
+    let pb = step_bar(a.steps, "fit");
+    let o = run_fit(
+        gpu,
+        &req,
+        &mut |w| pb.suspend(|| eprintln!("travpro: warning: {w}")),
+        &mut |step, loss| {
+            pb.set_position(step as u64);
+            pb.set_message(format!("batch loss {loss:.4}"));
+        },
+    );
+    pb.finish_and_clear();
+    let o = o?;
+    print_errors(&o.errors);
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&o.json(&a.output)).unwrap_or_default()
+        );
+    } else {
+        let f = &o.fit;
+        println!(
+            "wrote {}: {} pairs used ({} skipped), {} steps, loss {:.4}, train accuracy {:.4}{}, τ = {:.4}, \
+             {} of {} prototypes got gradient, m = {:.6}, σ_f = {:.6} over {} tokens",
+            a.output.display(),
+            o.pairs_used,
+            o.errors.len(),
+            f.step_loss.len(),
+            f.final_loss,
+            f.train_accuracy,
+            f.report_curve
+                .last()
+                .map_or(String::new(), |(_, acc)| format!(", report accuracy {acc:.4}")),
+            f.readout.log_tau.exp(),
+            f.prototypes_with_gradient,
+            o.bank.k,
+            o.bank.map_mean,
+            o.bank.map_std,
+            o.norm_tokens
+        );
+    }
+    if o.errors.is_empty() {
+        Ok(())
+    } else {
+        Err(Failure::Inputs)
+    }
+}
+
+fn run_grid_masks(a: GridMasksArgs) -> Result<(), Failure> {
+    let (h, w) = a
+        .grid
+        .split_once(['x', 'X'])
+        .and_then(|(h, w)| {
+            Some((
+                h.trim().parse::<usize>().ok()?,
+                w.trim().parse::<usize>().ok()?,
+            ))
+        })
+        .ok_or_else(|| anyhow::anyhow!("--grid {:?}: expected HxW, e.g. 15x28", a.grid))?;
+    let o = travpro::pipeline::grid_masks::grid_masks(&a.masks, &a.output, h, w)?;
+    for (p, e) in &o.failed {
+        eprintln!("travpro: {}: {e}", p.display());
+    }
+    println!(
+        "wrote {} ground masks at {h}x{w} to {}{}",
+        o.written.len(),
+        a.output.display(),
+        if o.failed.is_empty() {
+            String::new()
+        } else {
+            format!(" ({} failed)", o.failed.len())
+        }
+    );
+    if o.failed.is_empty() {
+        Ok(())
+    } else {
+        Err(Failure::Inputs)
     }
 }
