@@ -266,15 +266,9 @@ impl Engine {
     ) -> PyResult<Engine> {
         let precision = PrecisionChoice::parse(precision)
             .map_err(|e| PyValueError::new_err(format!("precision: {e:#}")))?;
-        if let Some(i) = gpu {
-            // TODO(gpu): map to `EngineOptions::gpu = Some(i)` once main has it (issue 17).
-            return Err(PyValueError::new_err(format!(
-                "gpu={i}: choosing the adapter by index is not available in this build yet; \
-                 select it with WGPU_ADAPTER_NAME (a substring of the name `travpro info` prints)"
-            )));
-        }
         let options = EngineOptions {
             precision,
+            gpu,
             ..EngineOptions::default()
         };
         let inner = py.detach(|| -> anyhow::Result<Inner> {
@@ -757,7 +751,7 @@ fn write_outputs(
     features: Option<&Bound<'_, PyAny>>,
     save: &str,
 ) -> PyResult<()> {
-    use travpro::pipeline::output::{write_all, SaveSet};
+    use travpro::pipeline::output::{write_all, OverlayOptions, SaveSet};
     let save = SaveSet::parse(save).map_err(|e| PyValueError::new_err(format!("{e:#}")))?;
     let f = frame_data(image, PixelFormat::Rgb8, "image")?;
     let fr = f.frame();
@@ -803,7 +797,9 @@ fn write_outputs(
         preference: dv,
         features: feat,
     };
-    py.detach(|| write_all(&stem, save, &original, &maps, channels))
+    // the overlay as `score` draws it by default (per-image scale, legend)
+    let overlay = OverlayOptions::default();
+    py.detach(|| write_all(&stem, save, &original, &maps, channels, &overlay))
         .map_err(engine_err)
 }
 

@@ -243,6 +243,12 @@ def test_gil_released_during_gpu_work(engine):
 
 
 def test_gpu_argument(engine):
-    # TODO(gpu): once EngineOptions::gpu is merged, Engine(gpu=0) opens adapter 0
-    with pytest.raises(ValueError, match="WGPU_ADAPTER_NAME"):
-        travpro.Engine(gpu=0)
+    # adapter 0 of `travpro info` (the only one under lavapipe): the same maps as the default
+    f = frames(15)[0]
+    want = engine.infer(f)
+    got = travpro.Engine(gpu=0).infer(f)
+    assert got[0].tobytes() == want[0].tobytes() and got[1].tobytes() == want[1].tobytes()
+    with pytest.raises(travpro.TravproError, match="99"):
+        travpro.Engine(gpu=99)
+    with pytest.raises(OverflowError):
+        travpro.Engine(gpu=-1)
