@@ -7,6 +7,8 @@ cd "$(dirname "$0")/.."
 start=$SECONDS
 # shellcheck source=venv.sh
 source .ci/venv.sh
+"$VENV/bin/ruff" check python/
+"$VENV/bin/ruff" format --check python/
 export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
 export TRAVPRO_BIN=${TRAVPRO_BIN:-$PWD/target/release/travpro}
 [ -x "$TRAVPRO_BIN" ] || cargo build --release --locked

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+
 import travpro
 from conftest import cli, read_npy, write_png, write_safetensors
 
@@ -31,8 +32,7 @@ def scored(tmp_path_factory):
     # --batch 1: what Engine.infer computes (other batch sizes may tile the GEMMs differently)
     cli("score", imgs, "-o", out, "--save", "preference,nonground,features", "--batch", "1", "-q")
     ref = [
-        tuple(read_npy(out / f"f{i}.{k}.npy") for k in ("nonground", "preference", "features"))
-        for i in range(len(fs))
+        tuple(read_npy(out / f"f{i}.{k}.npy") for k in ("nonground", "preference", "features")) for i in range(len(fs))
     ]
     return fs, ref, d
 

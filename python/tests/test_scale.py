@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 import travpro
 from conftest import ROOT, travpro_bin, write_png
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 import travpro
 from conftest import write_safetensors
 

@@ -1,10 +1,20 @@
 from . import metrics as metrics
 from ._travpro import (
     Engine as Engine,
+)
+from ._travpro import (
     Teacher as Teacher,
+)
+from ._travpro import (
     TravproError as TravproError,
+)
+from ._travpro import (
     jobs as jobs,
+)
+from ._travpro import (
     read_image as read_image,
+)
+from ._travpro import (
     write_outputs as write_outputs,
 )
 

@@ -2,7 +2,8 @@
 
 import os
 import pathlib
-from typing import Literal, Optional, Sequence, Tuple, Union, overload
+from collections.abc import Sequence
+from typing import Literal, Union, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -25,16 +26,16 @@ class Engine:
 
     def __init__(
         self,
-        model: Optional[_Path] = None,
-        site: Optional[_Path] = None,
+        model: _Path | None = None,
+        site: _Path | None = None,
         precision: Literal["f32", "f16", "auto"] = "f32",
-        gpu: Optional[int] = None,
+        gpu: int | None = None,
     ) -> None: ...
     @property
-    def grid(self) -> Tuple[int, int]:
+    def grid(self) -> tuple[int, int]:
         """The output grid (grid_h, grid_w)."""
     @property
-    def input_size(self) -> Tuple[int, int]:
+    def input_size(self) -> tuple[int, int]:
         """The model's input size (width, height)."""
     @property
     def adapter(self) -> str:
@@ -42,19 +43,17 @@ class Engine:
     @property
     def in_flight(self) -> int:
         """Stream frames pushed and not yet returned (0 or 1)."""
-    def infer(self, frame: _Frame, order: _Order = "rgb") -> Tuple[_Map, _Map]:
+    def infer(self, frame: _Frame, order: _Order = "rgb") -> tuple[_Map, _Map]:
         """One frame -> (pi, d), float32 [grid_h, grid_w]."""
-    def infer_batch(
-        self, frames: Union[Sequence[_Frame], _Frame], order: _Order = "rgb"
-    ) -> list[Tuple[_Map, _Map]]:
+    def infer_batch(self, frames: Sequence[_Frame] | _Frame, order: _Order = "rgb") -> list[tuple[_Map, _Map]]:
         """Several frames (a sequence, or one [N, H, W, C] array) -> [(pi, d), ...]."""
     def features(self, frame: _Frame, order: _Order = "rgb") -> _Map:
         """The head features phi, float32 [grid_h, grid_w, C']."""
-    def push(self, frame: _Frame, order: _Order = "rgb") -> Optional[Tuple[_Map, _Map]]:
+    def push(self, frame: _Frame, order: _Order = "rgb") -> tuple[_Map, _Map] | None:
         """Streaming: submits frame, returns the previous frame's maps (None for the first)."""
-    def flush(self) -> Optional[Tuple[_Map, _Map]]:
+    def flush(self) -> tuple[_Map, _Map] | None:
         """The last pushed frame's maps, or None when none is in flight."""
-    def set_site(self, path: Optional[_Path]) -> None:
+    def set_site(self, path: _Path | None) -> None:
         """Activates a site adapter file (cached by path), or none with None."""
 
 class Teacher:
@@ -70,25 +69,23 @@ class Teacher:
     @overload
     def run(self, tokens: npt.NDArray[np.float32], alpha: Literal[False] = False) -> _Map: ...
     @overload
-    def run(
-        self, tokens: npt.NDArray[np.float32], alpha: Literal[True]
-    ) -> Tuple[_Map, _Map]: ...
+    def run(self, tokens: npt.NDArray[np.float32], alpha: Literal[True]) -> tuple[_Map, _Map]: ...
 
 def auroc(scores: npt.NDArray[np.float32], labels: npt.NDArray[np.bool_]) -> float:
     """Exact AUROC (ties counted half); ValueError when a class is empty."""
 
-def coverage(mask: npt.NDArray[np.bool_], grid: Tuple[int, int]) -> npt.NDArray[np.float64]:
+def coverage(mask: npt.NDArray[np.bool_], grid: tuple[int, int]) -> npt.NDArray[np.float64]:
     """A pixel mask pooled to the grid (adaptive average pooling), float64."""
 
-def region_score(d: _Map, mask: npt.NDArray[np.bool_]) -> Optional[float]:
+def region_score(d: _Map, mask: npt.NDArray[np.bool_]) -> float | None:
     """Sum(c*d)/Sum(c) over the mask's coverage c; None for an empty region."""
 
 def pairwise_accuracy(pos: npt.NDArray[np.floating], neg: npt.NDArray[np.floating]) -> float:
     """Fraction of pairs with pos > neg (ties are wrong)."""
 
 def jobs(
-    inputs: Sequence[_Path], output: _Path, shard: Optional[Tuple[int, int]] = None
-) -> list[Tuple[pathlib.Path, pathlib.Path]]:
+    inputs: Sequence[_Path], output: _Path, shard: tuple[int, int] | None = None
+) -> list[tuple[pathlib.Path, pathlib.Path]]:
     """The (input, output stem) pairs `travpro score INPUTS -o OUTPUT [--shard K/N]` scores."""
 
 def read_image(path: _Path) -> _Frame:
@@ -99,7 +96,7 @@ def write_outputs(
     image: _Frame,
     pi: _Map,
     d: _Map,
-    features: Optional[_Map] = None,
+    features: _Map | None = None,
     save: str = "preference,nonground,png",
 ) -> None:
     """Writes what `travpro score --save SAVE` writes for one image (the same writer)."""
