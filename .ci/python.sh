@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# CI stage: the Python bindings (python/, module `travpro`). Builds the abi3 wheel with maturin,
+# installs it into a throwaway directory (the shared venv is not modified; numpy and pytest come
+# from it) and runs python/tests against the CLI's outputs (TRAVPRO_BIN, built here if missing).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+start=$SECONDS
+# shellcheck source=venv.sh
+source .ci/venv.sh
+"$VENV/bin/ruff" check python/
+"$VENV/bin/ruff" format --check python/
+export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
+export TRAVPRO_BIN=${TRAVPRO_BIN:-$PWD/target/release/travpro}
+[ -x "$TRAVPRO_BIN" ] || cargo build --release --locked
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+"$VENV/bin/maturin" build --release --locked --quiet -m python/Cargo.toml -i "$VENV/bin/python" --out "$tmp/wheel"
+echo "ci: python wheel built after $((SECONDS - start)) s: $(basename "$tmp"/wheel/*.whl)"
+"$VENV/bin/pip" install --quiet --disable-pip-version-check --no-deps --no-index --target "$tmp/site" "$tmp"/wheel/*.whl
+# Ray Data for python/tests/test_scale.py, cached beside the CI venv (numpy pinned to the venv's,
+# so the copy pulled in by pandas is the same one); its test fails, not skips, without it
+ray="${TRAVPRO_CI_CACHE:-/var/cache/travpro-ci}/ray-2.60.0"
+if [ ! -f "$ray/.complete" ]; then
+  echo "ci: installing ray[data] 2.60.0 into $ray (first run on this machine)" >&2
+  rm -rf "$ray"
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check --target "$ray" "ray[data]==2.60.0" numpy==2.4.6
+  touch "$ray/.complete"
+fi
+echo "ci: python stage ready after $((SECONDS - start)) s"
+TRAVPRO_REQUIRE_RAY=1 PYTHONPATH="$tmp/site:$ray" "$VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
+echo "ci: python bindings stage took $((SECONDS - start)) s"
