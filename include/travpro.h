@@ -62,7 +62,8 @@ extern "C" {
 /**
  * Loads a packed model file (`model_path`), or the embedded demo model when it is null, on the
  * adapter the environment selects (WGPU_BACKEND, WGPU_ADAPTER_NAME). Writes the handle to `out`.
- * GEMM precision from TRAVPRO_PRECISION: f32 (default), f16 or auto (f16 where offered).
+ * GEMM precision from TRAVPRO_PRECISION: f32 (default), f16 or auto (f16 where offered); the
+ * input size from TRAVPRO_INPUT_SIZE (HxW, multiples of the patch size; default the model's).
  * The adapter from TRAVPRO_GPU: its number in `travpro info` under the same WGPU_BACKEND
  * (default: WGPU_ADAPTER_NAME, else by WGPU_POWER_PREF).
  *
