@@ -144,7 +144,7 @@ pub struct AdaptResult {
     pub fell_back: bool,
 }
 
-fn log_sigmoid(z: f64) -> f64 {
+pub(crate) fn log_sigmoid(z: f64) -> f64 {
     // log σ(z) = −softplus(−z), stable both ways
     if z >= 0.0 {
         -(-z).exp().ln_1p()
@@ -153,7 +153,7 @@ fn log_sigmoid(z: f64) -> f64 {
     }
 }
 
-fn sigmoid(z: f64) -> f64 {
+pub(crate) fn sigmoid(z: f64) -> f64 {
     if z >= 0.0 {
         1.0 / (1.0 + (-z).exp())
     } else {

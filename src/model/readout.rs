@@ -204,22 +204,7 @@ fn eval_region(p: &Problem, r: &[(usize, f64)], u: &[f64], inv_tau: f64, grad: b
     out
 }
 
-fn log_sigmoid(z: f64) -> f64 {
-    if z >= 0.0 {
-        -(-z).exp().ln_1p()
-    } else {
-        z - z.exp().ln_1p()
-    }
-}
-
-fn sigmoid(z: f64) -> f64 {
-    if z >= 0.0 {
-        1.0 / (1.0 + (-z).exp())
-    } else {
-        let e = z.exp();
-        e / (1.0 + e)
-    }
-}
+use super::adapt::{log_sigmoid, sigmoid};
 
 impl Readout {
     /// f̄ of every region.
