@@ -42,6 +42,12 @@
 #define TRAVPRO_ERR_PANIC -6
 
 /**
+ * The GPU device was lost (driver reset, GPU removed): this engine can score nothing more and
+ * every later call returns this code; free it and create a new engine.
+ */
+#define TRAVPRO_ERR_DEVICE_LOST -7
+
+/**
  * Pixel formats (`format` of `travpro_engine_infer`).
  */
 #define TRAVPRO_FORMAT_RGB8 0

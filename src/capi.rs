@@ -26,6 +26,19 @@ pub const TRAVPRO_ERR_CAPACITY: c_int = -4;
 pub const TRAVPRO_ERR_INFER: c_int = -5;
 /// A panic inside the library (a bug); the handle should be freed.
 pub const TRAVPRO_ERR_PANIC: c_int = -6;
+/// The GPU device was lost (driver reset, GPU removed): this engine can score nothing more and
+/// every later call returns this code; free it and create a new engine.
+pub const TRAVPRO_ERR_DEVICE_LOST: c_int = -7;
+
+/// `TRAVPRO_ERR_DEVICE_LOST` for a lost device, else `TRAVPRO_ERR_INFER`, with the message.
+fn infer_failure(e: anyhow::Error) -> (c_int, String) {
+    let code = if crate::gpu::is_device_lost(&e) {
+        TRAVPRO_ERR_DEVICE_LOST
+    } else {
+        TRAVPRO_ERR_INFER
+    };
+    (code, format!("{e:#}"))
+}
 
 /// Pixel formats (`format` of `travpro_engine_infer`).
 pub const TRAVPRO_FORMAT_RGB8: u32 = 0;
@@ -174,7 +187,7 @@ unsafe fn deliver(
     out_d: *mut f32,
     ready: *mut c_int,
 ) -> Result<(), Failure> {
-    if let Some(maps) = maps.map_err(|e| (TRAVPRO_ERR_INFER, format!("{e:#}")))? {
+    if let Some(maps) = maps.map_err(infer_failure)? {
         // SAFETY: per the contract above
         unsafe {
             write_maps(&maps, out_pi, out_d);
@@ -302,9 +315,7 @@ pub unsafe extern "C" fn travpro_engine_infer(
         check_capacity(capacity, gh * gw)?;
         // SAFETY: forwarded from the caller's contract
         let frame = unsafe { frame_arg(pixels, width, height, stride, format)? };
-        let maps = e
-            .infer(&frame)
-            .map_err(|e| (TRAVPRO_ERR_INFER, format!("{e:#}")))?;
+        let maps = e.infer(&frame).map_err(infer_failure)?;
         // SAFETY: capacity ≥ gh·gw floats at each output (checked above)
         unsafe { write_maps(&maps, out_pi, out_d) };
         Ok(())

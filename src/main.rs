@@ -55,7 +55,12 @@ impl ModelArg {
     /// The student on `gpu` at the asked precision.
     fn student(&self, gpu: std::sync::Arc<Gpu>, weights: &StudentWeights) -> Result<Student> {
         let precision = self.precision.resolve(&gpu);
-        Student::with_precision(gpu, weights, precision).context("loading the model onto the GPU")
+        let what = self.model.as_ref().map_or_else(
+            || "the embedded demo model".to_string(),
+            |p| p.display().to_string(),
+        );
+        Student::with_precision(gpu, weights, precision)
+            .with_context(|| format!("{what}: loading the model onto the GPU"))
     }
 
     fn load(&self) -> Result<StudentWeights> {
@@ -853,7 +858,14 @@ fn run(cli: Cli) -> Result<(), Failure> {
                     String::new()
                 }
             );
-            if failed > 0 {
+            if let Some(why) = &summary.device_lost {
+                eprintln!(
+                    "travpro: stopped: {why}; {} not scored (outputs already written are kept: \
+                     run again with --skip-existing for the rest)",
+                    inputs::count(summary.not_scored, "image")
+                );
+            }
+            if failed > 0 || summary.device_lost.is_some() {
                 // each failure was printed once, as it happened
                 eprintln!("travpro: {failed} failed: each is listed above as \"skipped\"");
                 if fail_fast {

@@ -310,8 +310,14 @@ fn a_model_that_cannot_fit_is_refused_before_upload() {
         before,
         "buffers were allocated before the refusal"
     );
-    // (the CLI's message names the step, "loading the model onto the GPU"; main.rs owns it)
-    score_refuses(&p, &["cannot run on this adapter", "loading the model"]);
+    // the CLI's message names the model file and the step
+    score_refuses(
+        &p,
+        &[
+            &format!("{}: loading the model onto the GPU", p.display()),
+            "cannot run on this adapter",
+        ],
+    );
 }
 
 #[test]
@@ -463,7 +469,7 @@ fn bank_sizes_beyond_the_bounds() {
     t.insert("bank".into(), Tensor::new(vec![k, 1], vec![0.0; k]));
     contains_all(
         &bank_err(&t),
-        &["b.safetensors", "tensor bank: K = 1048577", "1..=1048576"],
+        &["b.safetensors", "tensor bank: K = 65537", "1..=65536"],
     );
     let c = bounds::MAX_TOKEN_C + 1;
     let mut t = good.clone();

@@ -65,6 +65,60 @@ fn lib_dir() -> PathBuf {
     }
 }
 
+/// Builds `tests/c/NAME.c` against include/travpro.h and libtravpro.so into DIR/NAME.
+fn build_c(dir: &Path, name: &str) -> PathBuf {
+    let exe = dir.join(name);
+    let lib = lib_dir();
+    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
+    let o = Command::new(&cc)
+        .arg(root().join(format!("tests/c/{name}.c")))
+        .arg("-std=c99")
+        .arg("-Wall")
+        .arg("-Werror")
+        .arg("-I")
+        .arg(root().join("include"))
+        .arg("-L")
+        .arg(&lib)
+        .arg(format!("-Wl,-rpath,{}", lib.display()))
+        .arg("-ltravpro")
+        .arg("-o")
+        .arg(&exe)
+        .output()
+        .unwrap_or_else(|e| panic!("running {cc}: {e}"));
+    assert!(o.status.success(), "building the C test: {}", text(&o));
+    exe
+}
+
+/// The C API under the test-only GPU failure hooks: an injected submit failure is
+/// `TRAVPRO_ERR_INFER` and the engine stays usable; a destroyed device is
+/// `TRAVPRO_ERR_DEVICE_LOST` from then on (tests/c/test_capi_failure.c checks the codes).
+#[test]
+fn c_program_sees_gpu_failures() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (model, _) = packed_a(tmp.path());
+    let img = preprocess::decode(&fixture("a_hd48_reg4").join("img1.png")).unwrap();
+    let raw = tmp.path().join("frame.rgb");
+    std::fs::write(&raw, img.as_raw()).unwrap();
+    let exe = build_c(tmp.path(), "test_capi_failure");
+    for (mode, hook) in [
+        ("fail", "TRAVPRO_TEST_FAIL_SUBMIT"),
+        ("lost", "TRAVPRO_TEST_LOSE_DEVICE"),
+    ] {
+        let o = Command::new(&exe)
+            .env("LD_LIBRARY_PATH", lib_dir())
+            .env(hook, "2")
+            .arg(&model)
+            .arg(&raw)
+            .arg(img.width().to_string())
+            .arg(img.height().to_string())
+            .arg(mode)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{mode}: {}", text(&o));
+        assert!(text(&o).contains("ok"), "{mode}: {}", text(&o));
+    }
+}
+
 #[test]
 fn c_program_matches_the_rust_api() {
     let tmp = tempfile::tempdir().unwrap();
@@ -81,26 +135,8 @@ fn c_program_matches_the_rust_api() {
     let raw = tmp.path().join("frame.rgb");
     std::fs::write(&raw, img.as_raw()).unwrap();
 
-    let exe = tmp.path().join("test_capi");
+    let exe = build_c(tmp.path(), "test_capi");
     let lib = lib_dir();
-    let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
-    let o = Command::new(&cc)
-        .arg(root().join("tests/c/test_capi.c"))
-        .arg("-std=c99")
-        .arg("-Wall")
-        .arg("-Werror")
-        .arg("-I")
-        .arg(root().join("include"))
-        .arg("-L")
-        .arg(&lib)
-        .arg(format!("-Wl,-rpath,{}", lib.display()))
-        .arg("-ltravpro")
-        .arg("-o")
-        .arg(&exe)
-        .output()
-        .unwrap_or_else(|e| panic!("running {cc}: {e}"));
-    assert!(o.status.success(), "building the C test: {}", text(&o));
-
     let out = tmp.path().join("out.bin");
     // cargo's LD_LIBRARY_PATH would win over the rpath and may name a stale copy
     let o = Command::new(&exe)

@@ -27,6 +27,37 @@ pub struct Gpu {
     /// bytes of every buffer created through these helpers (buffers live as long as the model
     /// and its batch plans, so this is the peak)
     bytes: AtomicU64,
+    /// why the device was lost (driver reset, removal, `destroy`), set by wgpu's device-lost
+    /// callback: once set, nothing more can run on this device
+    lost: Arc<std::sync::Mutex<Option<String>>>,
+}
+
+/// The GPU device is gone (driver reset, GPU removed, out of memory past recovery): work
+/// submitted to it never completes and every later call fails. Callers stop (a batch job) or
+/// report it (the Engine, the C ABI's `TRAVPRO_ERR_DEVICE_LOST`) instead of retrying.
+#[derive(Debug, thiserror::Error)]
+#[error("GPU device lost: {0}")]
+pub struct DeviceLost(pub String);
+
+/// Whether `e` (or an error it wraps) is [`DeviceLost`].
+pub fn is_device_lost(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| c.is::<DeviceLost>())
+}
+
+/// Registers wgpu's device-lost callback, which records the reason in the returned cell.
+fn watch_lost(device: &wgpu::Device) -> Arc<std::sync::Mutex<Option<String>>> {
+    let lost = Arc::new(std::sync::Mutex::new(None));
+    let cell = lost.clone();
+    device.set_device_lost_callback(move |reason, msg| {
+        if let Ok(mut l) = cell.lock() {
+            *l = Some(if msg.is_empty() {
+                format!("{reason:?}")
+            } else {
+                format!("{reason:?}: {msg}")
+            });
+        }
+    });
+    lost
 }
 
 /// Where compiled pipelines are kept between runs: `TRAVPRO_PIPELINE_CACHE` (a directory, or
@@ -321,7 +352,6 @@ impl Gpu {
         };
         Ok(Arc::new(Gpu {
             adapter,
-            device,
             queue,
             info,
             limits,
@@ -331,11 +361,15 @@ impl Gpu {
             cache_loaded: data.as_ref().map_or(0, |d| d.len()),
             cache_saved: std::sync::Mutex::new(on_disk),
             bytes: AtomicU64::new(0),
+            lost: watch_lost(&device),
+            device,
         }))
     }
 
     /// Wraps a device the caller opened (an application that already uses wgpu shares its
     /// device): its own features and limits apply; no pipeline cache, no unified-memory staging.
+    /// Its device-lost callback stays the application's: a loss then comes back as the GPU
+    /// errors it causes, not as [`DeviceLost`].
     pub fn from_device(
         adapter: wgpu::Adapter,
         device: wgpu::Device,
@@ -345,7 +379,6 @@ impl Gpu {
         let limits = device.limits();
         Arc::new(Gpu {
             adapter,
-            device,
             queue,
             info,
             limits,
@@ -355,7 +388,23 @@ impl Gpu {
             cache_loaded: 0,
             cache_saved: std::sync::Mutex::new(0),
             bytes: AtomicU64::new(0),
+            // the application owns this device's lost callback (wgpu keeps one): not replaced
+            lost: Arc::new(std::sync::Mutex::new(None)),
+            device,
         })
+    }
+
+    /// Why the device was lost, if it was (wgpu reports it on the next poll after the loss).
+    pub fn lost(&self) -> Option<String> {
+        self.lost.lock().ok().and_then(|l| l.clone())
+    }
+
+    /// `Err(DeviceLost)` once the device is gone.
+    pub fn alive(&self) -> Result<()> {
+        match self.lost() {
+            Some(why) => Err(DeviceLost(why).into()),
+            None => Ok(()),
+        }
     }
 
     /// The pipeline cache every kernel is compiled through, if any.

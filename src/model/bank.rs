@@ -27,10 +27,8 @@ use anyhow::{bail, Result};
 use std::collections::{BinaryHeap, HashMap};
 use std::sync::Arc;
 
-/// The largest K `bank` accepts (labels travel as f32, exact to 2²⁴; this is far below).
-pub const MAX_K: usize = 65_536;
-/// The largest token width C `bank` accepts.
-pub const MAX_C: usize = 65_536;
+/// The largest K and token width C `bank` accepts: the bounds every bank file is read with.
+pub use super::bounds::{MAX_BANK_K as MAX_K, MAX_TOKEN_C as MAX_C};
 
 /// Standardises and ℓ2-normalises tokens [n, C] in f64, appending f32 rows to `out`:
 /// z ← (x − mean) / std; z ← z / max(‖z‖₂, 1e-12) (the teacher's normalisation).

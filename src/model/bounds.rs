@@ -31,8 +31,9 @@ pub const GRID_PER_PATCH: usize = 4;
 pub const MAX_PROJ: usize = 8192;
 /// LoRA r (and every rank_pattern value)
 pub const MAX_LORA_RANK: usize = 4096;
-/// prototype bank K
-pub const MAX_BANK_K: usize = 1 << 20;
+/// prototype bank K (files `teacher` reads and banks `bank` builds: one bound; labels travel
+/// as f32, exact to 2²⁴, far above it)
+pub const MAX_BANK_K: usize = 65_536;
 /// prototype bank C and a token file's C
 pub const MAX_TOKEN_C: usize = 65536;
 /// dimensions of a `.npy` header's shape
@@ -77,7 +78,11 @@ impl PlanSizes {
 }
 
 /// Buffer sizes for `c` (which must pass [`ModelConfig::validate`]) and a batch of `batch`,
-/// in checked arithmetic.
+/// in checked arithmetic. Not listed, because each is sized to fit rather than checked: the
+/// attention kernel's split-key scratch (`attention.partials`: the split count is lowered until
+/// it fits one binding, none at one split), the frame staging buffer (at most
+/// `Student::max_frame_bytes`; larger frames are shrunk on the CPU first) and the site-head
+/// rows (3·C′ + 4 floats, below `phi`'s C′ per cell).
 pub fn plan_sizes(c: &ModelConfig, batch: usize, weight_bytes: u64) -> Result<PlanSizes> {
     let b = &c.backbone;
     let mul = |what: &'static str, parts: &[u64]| -> Result<(&'static str, u64)> {

@@ -7,7 +7,7 @@
 use super::config::ModelConfig;
 use super::site::Site;
 use super::weights::StudentWeights;
-use crate::gpu::Gpu;
+use crate::gpu::{DeviceLost, Gpu};
 use crate::ops::frame::{self, Frame, FrameOp};
 use crate::ops::linear::{Epilogue, Precision, Scatter, Tile};
 use crate::ops::{
@@ -255,6 +255,9 @@ pub struct Student {
     /// `TRAVPRO_TEST_FAIL_SUBMIT=N` (a GPU error mid-run, as a validation error would give)
     submits: usize,
     fail_submit: Option<usize>,
+    /// the submit (1-based) before which the device is destroyed: the test-only device-loss
+    /// hook `TRAVPRO_TEST_LOSE_DEVICE=N`
+    lose_device: Option<usize>,
 }
 
 fn concat(parts: &[&[f32]]) -> Vec<f32> {
@@ -469,6 +472,9 @@ impl Student {
             queue_waits: 0,
             submits: 0,
             fail_submit: std::env::var("TRAVPRO_TEST_FAIL_SUBMIT")
+                .ok()
+                .and_then(|v| v.parse().ok()),
+            lose_device: std::env::var("TRAVPRO_TEST_LOSE_DEVICE")
                 .ok()
                 .and_then(|v| v.parse().ok()),
         };
@@ -865,6 +871,7 @@ impl Student {
     /// Runs a batch. `images` holds `batch` normalized CHW images at the model's input size
     /// ([`Student::input_len`] floats each). One submit; blocks until the maps are read back.
     pub fn run(&mut self, images: &[f32], want_features: bool) -> Result<Vec<Maps>> {
+        self.gpu.alive()?;
         let per = self.input_len();
         if images.is_empty() || !images.len().is_multiple_of(per) {
             bail!(
@@ -889,7 +896,9 @@ impl Student {
         self.gpu
             .queue
             .write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
-        let pending = self.submit(key, want_features, false)?;
+        let pending = self
+            .submit(key, want_features, false)
+            .map_err(|e| self.lost_or(e))?;
         self.finish(pending)
     }
 
@@ -934,6 +943,29 @@ impl Student {
     /// slot holds one batch until [`Student::finish`] reads it. Buffers are allocated on a slot's
     /// first use and when a batch needs more staging bytes than before, never otherwise.
     pub fn submit_frames(
+        &mut self,
+        slot: usize,
+        frames: &[Frame],
+        want_features: bool,
+    ) -> Result<Pending> {
+        self.gpu.alive()?;
+        self.stage_and_submit(slot, frames, want_features)
+            .map_err(|e| self.lost_or(e))
+    }
+
+    /// A failure on a lost device is reported as [`DeviceLost`] (wgpu runs the device-lost
+    /// callback on a poll), whatever error the loss caused first.
+    fn lost_or(&self, e: anyhow::Error) -> anyhow::Error {
+        let _ = self.gpu.device.poll(wgpu::PollType::Poll);
+        match self.gpu.lost() {
+            Some(why) if !crate::gpu::is_device_lost(&e) => {
+                DeviceLost(format!("{why} ({e:#})")).into()
+            }
+            _ => e,
+        }
+    }
+
+    fn stage_and_submit(
         &mut self,
         slot: usize,
         frames: &[Frame],
@@ -1068,6 +1100,10 @@ impl Student {
         frames: bool,
     ) -> Result<Pending> {
         self.submits += 1;
+        if self.lose_device == Some(self.submits) {
+            // what a driver reset or a removed GPU does: every later call on the device fails
+            self.gpu.device.destroy();
+        }
         if self.fail_submit == Some(self.submits) {
             bail!(
                 "GPU validation error while scoring a batch of {}: injected failure of submit {} \
@@ -1134,6 +1170,11 @@ impl Student {
 
     /// Waits for a submitted batch and reads its maps back.
     pub fn finish(&mut self, pending: Pending) -> Result<Vec<Maps>> {
+        self.gpu.alive()?;
+        self.read_back(pending).map_err(|e| self.lost_or(e))
+    }
+
+    fn read_back(&mut self, pending: Pending) -> Result<Vec<Maps>> {
         let (batch, cells) = (pending.key.0, self.config.cells());
         let cp = self.config.heads.channels;
         let total = batch * cells;
@@ -1178,6 +1219,11 @@ impl Student {
 }
 
 impl Student {
+    /// Why the device was lost, once it is (then every call fails with [`DeviceLost`]).
+    pub fn device_lost(&self) -> Option<String> {
+        self.gpu.lost()
+    }
+
     /// Unified memory: `(batches staged through the mapped frame buffer, of them those whose
     /// submit had to wait on the queue for the mapping)`. (0, 0) on the copy path.
     pub fn unified_uploads(&self) -> (usize, usize) {

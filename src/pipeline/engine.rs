@@ -139,6 +139,12 @@ impl Engine {
         (h.grid_h, h.grid_w)
     }
 
+    /// Why the GPU device was lost, once it is: from then on every call fails with
+    /// [`crate::gpu::DeviceLost`] and the engine must be rebuilt (on a new [`Gpu`]).
+    pub fn device_lost(&self) -> Option<String> {
+        self.student.device_lost()
+    }
+
     /// One frame, synchronously: π, d (d′ with a site) and optionally φ.
     pub fn infer(&mut self, frame: &Frame) -> Result<Maps> {
         let mut maps = self.infer_batch(std::slice::from_ref(frame))?;

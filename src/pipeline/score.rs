@@ -32,6 +32,10 @@ pub struct Summary {
     pub scored: usize,
     pub failed: Vec<(PathBuf, String)>,
     pub seconds: f64,
+    /// the device was lost (why): the run stopped there
+    pub device_lost: Option<String>,
+    /// images neither scored nor failed because the run stopped (device lost, `fail_fast`)
+    pub not_scored: usize,
 }
 
 impl Summary {
@@ -137,6 +141,12 @@ fn deliver(
             }
         }
         Err(e) => {
+            if summary.device_lost.is_none() {
+                summary.device_lost = e
+                    .chain()
+                    .find_map(|c| c.downcast_ref::<crate::gpu::DeviceLost>())
+                    .map(|l| l.to_string());
+            }
             for j in &d.jobs {
                 let msg = format!("GPU error: {e:#}");
                 report(pb, &j.input, &msg);
@@ -174,7 +184,8 @@ pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summar
 
 /// Scores `jobs` in batches of `opts.batch`, the pixels from `decoder`, each scored image also
 /// handed to `sink`. Never stops at a bad image: failures (decode, write) are collected with
-/// their path and the rest are scored. A GPU error fails the remaining images.
+/// their path and the rest are scored. A GPU error fails its batch's images (by path) and the
+/// run goes on; a lost device stops it (`Summary::device_lost`, the rest `not_scored`).
 pub fn score_with(
     student: &mut Student,
     jobs: &[Job],
@@ -222,6 +233,9 @@ pub fn score_with(
         let mut slot = 0;
         let mut pipelined = !opts.fail_fast;
         for d in rx {
+            if summary.device_lost.is_some() {
+                break; // nothing more can run; the batch in flight fails below
+            }
             if opts.fail_fast && !summary.failed.is_empty() {
                 break; // dropping the receiver stops the decoder
             }
@@ -274,6 +288,9 @@ pub fn score_with(
         }
     });
     pb.finish_and_clear();
+    summary.not_scored = jobs
+        .len()
+        .saturating_sub(summary.scored + summary.failed.len());
     summary.seconds = start.elapsed().as_secs_f64();
     summary
 }
