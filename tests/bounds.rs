@@ -9,10 +9,10 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::process::Output;
 use std::time::{Duration, Instant};
-use travpro::model::bounds;
 use travpro::model::teacher::Bank;
 use travpro::model::weights::Tensor;
 use travpro::model::StudentWeights;
+use travpro::model::{bounds, sizes};
 
 fn no_panic(o: &Output) {
     let t = text(o);
@@ -288,7 +288,7 @@ fn a_model_that_cannot_fit_is_refused_before_upload() {
     let p = packed_edit(tmp.path(), "cannot_fit", edit);
     let w = StudentWeights::read_packed(&p).unwrap();
     let g = gpu();
-    let sizes = bounds::plan_sizes(&w.config, 1, 4).unwrap();
+    let sizes = sizes::plan_sizes(&w.config, 1, 4).unwrap();
     let x = sizes.activation("x");
     assert_eq!(x, 4096 * 4096 * 96 * 4 + 5 * 96 * 4);
     assert!(
@@ -320,7 +320,7 @@ fn plan_sizes_match_the_buffers_the_student_allocates() {
     // 1 + 4 prefix tokens, D = 96, I = 200, 3 × 4 cells, C′ = 24, batch 3
     let tmp = tempfile::tempdir().unwrap();
     let (_, w) = packed_a(tmp.path());
-    let s = bounds::plan_sizes(&w.config, 3, 4).unwrap();
+    let s = sizes::plan_sizes(&w.config, 3, 4).unwrap();
     let n = 29u64;
     for (name, want) in [
         ("image", 3 * 3 * 64 * 96 * 4),
@@ -337,7 +337,7 @@ fn plan_sizes_match_the_buffers_the_student_allocates() {
     // the input image (3 × 64 × 96) is wider per image than qkv (29 × 288)
     assert_eq!(s.largest_activation(), 3 * 3 * 64 * 96 * 4);
     // overflow is an error, never a wrapped size
-    assert!(bounds::plan_sizes(&w.config, usize::MAX, 4).is_err());
+    assert!(sizes::plan_sizes(&w.config, usize::MAX, 4).is_err());
     // and the student built from it allocates a batch of 3 (its buffers are these sizes)
     let mut st = travpro::model::Student::new(gpu(), &w).unwrap();
     let before = st.gpu().buffer_bytes();

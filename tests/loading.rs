@@ -390,7 +390,7 @@ fn merge_math_is_w_plus_scaled_ba() {
         Tensor::new(vec![96, 1], b),
     );
     let cfg = LoraConfig::from_json(r#"{"r": 1, "lora_alpha": 3}"#).unwrap();
-    lora::merge(&mut w, &cfg, &ab, "test").unwrap();
+    lora::merge(&mut w.tensors, &cfg, &ab, "test").unwrap();
     let after = &w.get(name).data;
     for o in 0..96 {
         for i in 0..96 {

@@ -12,7 +12,7 @@ fuzz_target!(|data: &[u8]| {
     let _ = std::fs::create_dir_all(&dir);
     let p = dir.join("heads.safetensors");
     if std::fs::write(&p, data).is_ok() {
-        if let Ok((h, _)) = travpro::model::weights::read_heads(&p, &backbone) {
+        if let Ok((h, _)) = travpro::model::load::read_heads(&p, &backbone) {
             let _ = h.grid_h * h.grid_w;
         }
     }

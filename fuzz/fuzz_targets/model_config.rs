@@ -2,7 +2,7 @@
 //! the expected-tensor list, and the CPU-side plan sizing that `Student::new` runs before upload.
 #![no_main]
 use libfuzzer_sys::fuzz_target;
-use travpro::model::{bounds, weights, ModelConfig};
+use travpro::model::{sizes, weights, ModelConfig};
 
 fuzz_target!(|data: &[u8]| {
     let (batch, json) = match data.split_first() {
@@ -13,10 +13,10 @@ fuzz_target!(|data: &[u8]| {
         if c.validate().is_ok() {
             let _ = weights::expected_tensors(&c);
             let _ = (c.tokens(), c.cells());
-            if let Ok(s) = bounds::plan_sizes(&c, batch, 4) {
+            if let Ok(s) = sizes::plan_sizes(&c, batch, 4) {
                 let _ = s.largest_activation();
             }
-            let _ = bounds::check_fits(&c, 2, 1 << 27);
+            let _ = sizes::check_fits(&c, 2, 1 << 27);
         }
     }
 });

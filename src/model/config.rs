@@ -197,14 +197,8 @@ pub struct HeadsConfig {
     pub channels: usize,
 }
 
-/// What a LoRA merge did (kept in the packed file for provenance).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct LoraSummary {
-    pub modules: usize,
-    pub r: usize,
-    pub lora_alpha: f64,
-    pub use_rslora: bool,
-}
+/// Declared where it is built, the LoRA merge.
+pub use super::lora::LoraSummary;
 
 /// Everything needed to build the student; stored as JSON under the `travpro` metadata key of a
 /// packed model file.

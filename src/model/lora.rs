@@ -3,9 +3,9 @@
 //! PEFT's `get_pattern_key` does (`re.match(rf"(.*\.)?({key})$", module_name)`, first key wins).
 //! DoRA, `lora_bias`, `fan_in_fan_out` and non-linear targets are refused, never skipped.
 
-use super::config::LoraSummary;
-use super::weights::{find_layer, StudentWeights, Tensor, TensorFile};
+use super::tensor::{find_layer, Tensor, TensorFile};
 use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -144,9 +144,19 @@ fn peft_module_name(module: &str) -> &str {
     module.strip_prefix("base_model.model.").unwrap_or(module)
 }
 
-/// Merges the adapter tensors into `w` in place. Returns what was merged.
+/// What a LoRA merge did (kept in the packed file for provenance).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LoraSummary {
+    pub modules: usize,
+    pub r: usize,
+    pub lora_alpha: f64,
+    pub use_rslora: bool,
+}
+
+/// Merges the adapter tensors into the backbone tensors `base` (canonical names) in place.
+/// Returns what was merged.
 pub fn merge(
-    w: &mut StudentWeights,
+    base: &mut BTreeMap<String, Tensor>,
     cfg: &LoraConfig,
     tensors: &BTreeMap<String, Tensor>,
     what: &str,
@@ -176,7 +186,7 @@ pub fn merge(
             .ok_or_else(|| anyhow!("{what}: {key} has no matching {bkey}"))?;
         let target = target_weight(module)
             .ok_or_else(|| anyhow!("{what}: LoRA on {module} is unsupported (targets: attention q/k/v/o_proj, mlp up/down/gate_proj)"))?;
-        let base = w.tensors.get_mut(&target).ok_or_else(|| {
+        let base = base.get_mut(&target).ok_or_else(|| {
             anyhow!("{what}: {module} adapts {target}, which the backbone does not have")
         })?;
         let (out_f, in_f) = (base.shape[0], base.shape[1]);
@@ -210,16 +220,17 @@ pub fn merge(
     if count == 0 {
         bail!("{what}: no LoRA A/B weights found");
     }
-    Ok(LoraSummary::new(
-        count,
-        cfg.r,
-        cfg.lora_alpha,
-        cfg.use_rslora,
-    ))
+    Ok(LoraSummary {
+        modules: count,
+        r: cfg.r,
+        lora_alpha: cfg.lora_alpha,
+        use_rslora: cfg.use_rslora,
+    })
 }
 
-/// Reads a PEFT adapter directory (`adapter_config.json` + `adapter_model.safetensors`) and merges it.
-pub fn merge_dir(w: &mut StudentWeights, dir: &Path) -> Result<LoraSummary> {
+/// Reads a PEFT adapter directory (`adapter_config.json` + `adapter_model.safetensors`) and merges
+/// it into `base`.
+pub fn merge_dir(base: &mut BTreeMap<String, Tensor>, dir: &Path) -> Result<LoraSummary> {
     let cfg_path = dir.join("adapter_config.json");
     let text = std::fs::read_to_string(&cfg_path)
         .with_context(|| format!("reading {}", cfg_path.display()))?;
@@ -232,5 +243,5 @@ pub fn merge_dir(w: &mut StudentWeights, dir: &Path) -> Result<LoraSummary> {
         bail!("{}: adapter_model.safetensors is missing", dir.display());
     }
     let f = TensorFile::read(&st)?;
-    merge(w, &cfg, &f.tensors, &st.display().to_string())
+    merge(base, &cfg, &f.tensors, &st.display().to_string())
 }

@@ -1,4 +1,5 @@
-//! Layer 3: the model graph. Host weights and configuration ([`config`], [`weights`], [`lora`]),
+//! Layer 3: the model graph. Host tensors ([`tensor`]), weights and configuration ([`config`],
+//! [`weights`]), the PEFT merge ([`lora`]) and loading from transformers/PEFT parts ([`load`]),
 //! the site adapter ([`site`]) and the GPU student ([`student`]), written as the paper's equations;
 //! the teacher readout through a prototype bank ([`teacher`]).
 
@@ -7,12 +8,15 @@ pub mod bank;
 pub mod bounds;
 pub mod config;
 pub mod input_size;
+pub mod load;
 pub mod lora;
 pub mod readout;
 pub mod site;
+pub mod sizes;
 pub mod student;
 pub mod synthetic;
 pub mod teacher;
+pub mod tensor;
 pub mod weights;
 
 pub use crate::ops::linear::Tile;

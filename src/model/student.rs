@@ -307,7 +307,7 @@ impl Student {
             Precision::F32 => 4,
             Precision::F16 => 2,
         };
-        super::bounds::check_fits(&c, weight_bytes, gpu.max_binding())?;
+        super::sizes::check_fits(&c, weight_bytes, gpu.max_binding())?;
         let b = &c.backbone;
         let (d, inter, hd) = (b.hidden_size, b.intermediate_size, b.head_dim());
         let act = b.activation()?;
@@ -532,7 +532,7 @@ impl Student {
     /// Bytes per image of the largest activation buffer (each must fit one storage binding).
     fn largest_per_image(&self) -> u64 {
         // checked in Student::new (check_fits): a batch of one's sizes do not overflow
-        super::bounds::plan_sizes(&self.config, 1, 4)
+        super::sizes::plan_sizes(&self.config, 1, 4)
             .map(|s| s.largest_activation())
             .unwrap_or(u64::MAX)
             .max(1)
@@ -562,7 +562,7 @@ impl Student {
         let cells = batch * c.cells();
         let p = b.patch_size;
         // the sizes Student::new checked, for this batch (checked arithmetic)
-        let sz = super::bounds::plan_sizes(c, batch, 4)?;
+        let sz = super::sizes::plan_sizes(c, batch, 4)?;
         let buf = |name: &str| g.storage(name, sz.activation(name));
         let image = buf("image")?;
         let patches = buf("patches")?;

@@ -113,7 +113,7 @@ pub fn seeded_weights(config: &ModelConfig, lora: Option<(usize, f64)>) -> Resul
             rank_pattern: vec![],
             alpha_pattern: vec![],
         };
-        w.config.lora = Some(merge(&mut w, &cfg, &ab, "seeded LoRA")?);
+        w.config.lora = Some(merge(&mut w.tensors, &cfg, &ab, "seeded LoRA")?);
     }
     w.validate()?;
     Ok(w)

@@ -1,82 +1,18 @@
-//! Weights on the host: reading safetensors (f32/f16/bf16 → f32), the backbone's names, the PEFT
-//! LoRA merge, the heads file, and the packed model file that `travpro convert` writes.
+//! Weights on the host: the student's tensors under canonical names, their validation, and the
+//! packed model file that `travpro convert` writes. Reading safetensors is [`super::tensor`];
+//! assembling a student from a transformers directory, a PEFT LoRA and a heads file is
+//! [`super::load`].
 //!
 //! Canonical tensor names are transformers' without any wrapper prefix
 //! (`embeddings.cls_token`, `layer.3.attention.q_proj.weight`, `norm.weight`) plus the head file's
 //! (`proj.weight`, `nonground.weight`, `preference.weight`, …).
 
-use super::config::{BackboneConfig, HeadsConfig, LoraSummary, ModelConfig, FORMAT};
+use super::config::{ModelConfig, FORMAT};
+pub use super::tensor::{Tensor, TensorFile};
 use anyhow::{anyhow, bail, Context, Result};
-use safetensors::{Dtype, SafeTensors};
+use safetensors::Dtype;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
-
-/// A host tensor in f32.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Tensor {
-    pub shape: Vec<usize>,
-    pub data: Vec<f32>,
-}
-
-impl Tensor {
-    pub fn new(shape: Vec<usize>, data: Vec<f32>) -> Tensor {
-        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
-        Tensor { shape, data }
-    }
-}
-
-/// Named tensors and string metadata of one safetensors file.
-pub struct TensorFile {
-    pub tensors: BTreeMap<String, Tensor>,
-    pub metadata: HashMap<String, String>,
-}
-
-fn to_f32(name: &str, dtype: Dtype, bytes: &[u8]) -> Result<Vec<f32>> {
-    Ok(match dtype {
-        Dtype::F32 => bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect(),
-        Dtype::F16 => bytes
-            .chunks_exact(2)
-            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
-        Dtype::BF16 => bytes
-            .chunks_exact(2)
-            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
-        other => bail!("tensor {name}: dtype {other:?} is not supported (f32, f16, bf16)"),
-    })
-}
-
-impl TensorFile {
-    /// Parses a safetensors file held in memory.
-    pub fn parse(bytes: &[u8], what: &str) -> Result<TensorFile> {
-        let st = SafeTensors::deserialize(bytes)
-            .map_err(|e| anyhow!("{what}: not a valid safetensors file: {e}"))?;
-        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| anyhow!("{what}: {e}"))?;
-        let mut tensors = BTreeMap::new();
-        for (name, view) in st.iter() {
-            let data = to_f32(name, view.dtype(), view.data()).with_context(|| what.to_string())?;
-            tensors.insert(name.to_string(), Tensor::new(view.shape().to_vec(), data));
-        }
-        Ok(TensorFile {
-            tensors,
-            metadata: meta.metadata().clone().unwrap_or_default(),
-        })
-    }
-
-    /// Reads (memory-maps) and parses a safetensors file.
-    pub fn read(path: &Path) -> Result<TensorFile> {
-        let file =
-            std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-        // SAFETY: the map is read-only and dropped before this function returns; a concurrent
-        // truncation of the file is the only hazard, as with any mmap reader.
-        let map = unsafe { memmap2::Mmap::map(&file) }
-            .with_context(|| format!("reading {}", path.display()))?;
-        TensorFile::parse(&map, &path.display().to_string())
-    }
-}
 
 /// How weights are loaded.
 #[derive(Clone, Debug)]
@@ -168,7 +104,7 @@ pub fn expected_tensors(c: &ModelConfig) -> Vec<(String, Vec<usize>, bool)> {
 }
 
 /// Every value of `tensors` finite, else an error naming `what` (the file they came from).
-fn check_finite_in<'a, I>(tensors: I, what: &str) -> Result<()>
+pub(crate) fn check_finite_in<'a, I>(tensors: I, what: &str) -> Result<()>
 where
     I: IntoIterator<Item = (&'a String, &'a Tensor)>,
 {
@@ -239,66 +175,6 @@ impl StudentWeights {
             .get(name)
             .map(|t| t.data.clone())
             .unwrap_or_else(|| vec![0.0; len])
-    }
-
-    /// Assembles a student from a transformers backbone directory (`config.json` and
-    /// `*.safetensors`), an optional PEFT LoRA directory (merged here), and a heads file.
-    pub fn from_parts(
-        backbone_dir: &Path,
-        lora_dir: Option<&Path>,
-        heads_file: &Path,
-    ) -> Result<StudentWeights> {
-        Self::from_parts_with(backbone_dir, lora_dir, heads_file, &Load::default())
-    }
-
-    /// [`Self::from_parts`] with load options.
-    pub fn from_parts_with(
-        backbone_dir: &Path,
-        lora_dir: Option<&Path>,
-        heads_file: &Path,
-        load: &Load,
-    ) -> Result<StudentWeights> {
-        let cfg_path = backbone_dir.join("config.json");
-        let text = std::fs::read_to_string(&cfg_path)
-            .with_context(|| format!("reading {}", cfg_path.display()))?;
-        let backbone =
-            BackboneConfig::from_hf_json(&text).with_context(|| cfg_path.display().to_string())?;
-        // before any tensor is read: the checkpoint's headers hold the layers the config names
-        check_layer_count(backbone_dir, &cfg_path, backbone.num_hidden_layers)?;
-        let mut tensors = read_backbone_tensors(backbone_dir)?;
-        let (heads_cfg, heads_tensors) = read_heads(heads_file, &backbone)?;
-        if load.check_finite {
-            // the scan names the file a bad value came from
-            check_finite_in(&tensors, &backbone_dir.display().to_string())?;
-            check_finite_in(&heads_tensors, &heads_file.display().to_string())?;
-        }
-        tensors.extend(heads_tensors);
-        let mut w = StudentWeights {
-            config: ModelConfig {
-                format: FORMAT.into(),
-                backbone,
-                heads: heads_cfg,
-                lora: None,
-            },
-            tensors,
-        };
-        // Drop the unused mask token (training only) so packed files stay minimal.
-        w.tensors.remove("embeddings.mask_token");
-        w.validate_shapes()?;
-        if let Some(dir) = lora_dir {
-            let summary = super::lora::merge_dir(&mut w, dir)?;
-            w.config.lora = Some(summary);
-            w.validate_shapes().context("after merging LoRA")?;
-        }
-        if load.check_finite {
-            match lora_dir {
-                Some(d) => w
-                    .check_finite()
-                    .with_context(|| format!("after merging the LoRA in {}", d.display()))?,
-                None => w.check_finite()?,
-            }
-        }
-        Ok(w)
     }
 
     /// Reads a packed model file written by [`StudentWeights::write_packed`].
@@ -392,220 +268,6 @@ impl StudentWeights {
             }
         }
         format!("{h:016x}")
-    }
-}
-
-/// Finds the wrapper prefix of a backbone checkpoint (`""`, `"model."`, `"backbone."`, …) from its
-/// CLS token and returns the tensors renamed to canonical names. transformers 5 nests the layers
-/// as `model.layer.N`; older versions as `encoder.layer.N` or `layer.N`: all map to `layer.N`.
-pub fn canonical_backbone_names(
-    raw: BTreeMap<String, Tensor>,
-    what: &str,
-) -> Result<BTreeMap<String, Tensor>> {
-    let cls = raw
-        .keys()
-        .find(|k| k.ends_with("embeddings.cls_token"))
-        .ok_or_else(|| {
-            anyhow!("{what}: no tensor named …embeddings.cls_token; is this a DINOv3 checkpoint?")
-        })?
-        .clone();
-    let prefix = cls.trim_end_matches("embeddings.cls_token").to_string();
-    let mut out = BTreeMap::new();
-    for (k, t) in raw {
-        let Some(rest) = k.strip_prefix(&prefix) else {
-            bail!("{what}: tensor {k} does not start with the checkpoint prefix {prefix:?}");
-        };
-        let name = if let Some(pos) = find_layer(rest) {
-            rest[pos..].to_string()
-        } else {
-            rest.to_string()
-        };
-        if out.insert(name.clone(), t).is_some() {
-            bail!("{what}: two tensors map to {name}");
-        }
-    }
-    Ok(out)
-}
-
-/// Byte offset of `layer.<digits>.` in a name, at its start or after a dot.
-pub(crate) fn find_layer(name: &str) -> Option<usize> {
-    let mut start = 0;
-    while let Some(i) = name[start..].find("layer.") {
-        let pos = start + i;
-        let after = &name[pos + 6..];
-        let digits = after.bytes().take_while(|b| b.is_ascii_digit()).count();
-        if (pos == 0 || name.as_bytes()[pos - 1] == b'.')
-            && digits > 0
-            && after.as_bytes().get(digits) == Some(&b'.')
-        {
-            return Some(pos);
-        }
-        start = pos + 6;
-    }
-    None
-}
-
-/// Reads only the safetensors headers of a backbone directory and refuses a config that names
-/// more layers than the checkpoint holds (so the error comes before gigabytes are converted).
-fn check_layer_count(dir: &Path, cfg_path: &Path, layers: usize) -> Result<()> {
-    let mut held = 0usize;
-    for f in backbone_files(dir)? {
-        let file = std::fs::File::open(&f).with_context(|| format!("opening {}", f.display()))?;
-        // SAFETY: read-only map, dropped at the end of the iteration (as in TensorFile::read)
-        let map = unsafe { memmap2::Mmap::map(&file) }
-            .with_context(|| format!("reading {}", f.display()))?;
-        let (_, meta) = SafeTensors::read_metadata(&map[..])
-            .map_err(|e| anyhow!("{}: not a valid safetensors file: {e}", f.display()))?;
-        for name in meta.tensors().keys() {
-            if let Some(pos) = find_layer(name) {
-                let digits = &name[pos + 6..];
-                let end = digits.find('.').unwrap_or(digits.len());
-                if let Ok(i) = digits[..end].parse::<usize>() {
-                    held = held.max(i.saturating_add(1));
-                }
-            }
-        }
-    }
-    if layers > held {
-        bail!(
-            "{}: num_hidden_layers = {layers}, but the checkpoint in {} holds {held} layers",
-            cfg_path.display(),
-            dir.display()
-        );
-    }
-    Ok(())
-}
-
-fn backbone_files(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
-    let mut files: Vec<_> = std::fs::read_dir(dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
-        .collect();
-    files.sort();
-    if files.is_empty() {
-        bail!(
-            "{}: no .safetensors weights in the backbone directory",
-            dir.display()
-        );
-    }
-    Ok(files)
-}
-
-fn read_backbone_tensors(dir: &Path) -> Result<BTreeMap<String, Tensor>> {
-    let files = backbone_files(dir)?;
-    let mut raw = BTreeMap::new();
-    for f in &files {
-        for (k, t) in TensorFile::read(f)?.tensors {
-            if raw.insert(k.clone(), t).is_some() {
-                bail!("{}: tensor {k} appears in two files", dir.display());
-            }
-        }
-    }
-    canonical_backbone_names(raw, &dir.display().to_string())
-}
-
-fn meta_usize(meta: &HashMap<String, String>, key: &str, what: &str) -> Result<usize> {
-    let v = meta
-        .get(key)
-        .ok_or_else(|| anyhow!("{what}: metadata {key} is missing"))?;
-    v.trim()
-        .parse()
-        .map_err(|_| anyhow!("{what}: metadata {key} = {v:?} is not a positive integer"))
-}
-
-/// The heads metadata within README § Bounds (image side, grid ≤ 4 × the patch grid, C′),
-/// named by the file and key.
-pub fn check_heads(h: &HeadsConfig, backbone: &BackboneConfig, what: &str) -> Result<()> {
-    use super::bounds::*;
-    let p = backbone.patch_size.max(1);
-    check_range(
-        &format!("{what}: metadata image_h"),
-        h.image_h,
-        p,
-        MAX_IMAGE_SIDE,
-    )?;
-    check_range(
-        &format!("{what}: metadata image_w"),
-        h.image_w,
-        p,
-        MAX_IMAGE_SIDE,
-    )?;
-    let (hp, wp) = (h.image_h / p, h.image_w / p);
-    check_range(
-        &format!("{what}: metadata grid_h"),
-        h.grid_h,
-        1,
-        GRID_PER_PATCH * hp,
-    )?;
-    check_range(
-        &format!("{what}: metadata grid_w"),
-        h.grid_w,
-        1,
-        GRID_PER_PATCH * wp,
-    )?;
-    check_range(
-        &format!("{what}: C′ (proj.weight rows)"),
-        h.channels,
-        1,
-        MAX_PROJ,
-    )?;
-    Ok(())
-}
-
-/// Reads `heads.safetensors`: tensors and the grid/image metadata.
-pub fn read_heads(
-    path: &Path,
-    backbone: &BackboneConfig,
-) -> Result<(HeadsConfig, BTreeMap<String, Tensor>)> {
-    let what = path.display().to_string();
-    let f = TensorFile::read(path)?;
-    let proj = f
-        .tensors
-        .get("proj.weight")
-        .ok_or_else(|| anyhow!("{what}: tensor proj.weight is missing"))?;
-    if proj.shape.len() != 2 || proj.shape[1] != backbone.hidden_size {
-        bail!(
-            "{what}: tensor proj.weight: shape {:?}, expected [C′, {}]",
-            proj.shape,
-            backbone.hidden_size
-        );
-    }
-    let cfg = HeadsConfig {
-        grid_h: meta_usize(&f.metadata, "grid_h", &what)?,
-        grid_w: meta_usize(&f.metadata, "grid_w", &what)?,
-        image_h: meta_usize(&f.metadata, "image_h", &what)?,
-        image_w: meta_usize(&f.metadata, "image_w", &what)?,
-        channels: proj.shape[0],
-    };
-    check_heads(&cfg, backbone, &what)?;
-    let known = [
-        "proj.weight",
-        "proj.bias",
-        "nonground.weight",
-        "nonground.bias",
-        "preference.weight",
-        "preference.bias",
-    ];
-    for k in f.tensors.keys() {
-        if !known.contains(&k.as_str()) {
-            bail!(
-                "{what}: unexpected tensor {k} (a heads file holds {})",
-                known.join(", ")
-            );
-        }
-    }
-    Ok((cfg, f.tensors))
-}
-
-impl LoraSummary {
-    pub(crate) fn new(modules: usize, r: usize, lora_alpha: f64, use_rslora: bool) -> LoraSummary {
-        LoraSummary {
-            modules,
-            r,
-            lora_alpha,
-            use_rslora,
-        }
     }
 }
 

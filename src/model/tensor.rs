@@ -1,0 +1,92 @@
+//! Host tensors: reading safetensors files (f32/f16/bf16 → f32) and the layer-index rule of
+//! tensor names. Depends on nothing else in the model layer.
+
+use anyhow::{anyhow, bail, Context, Result};
+use safetensors::{Dtype, SafeTensors};
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+/// A host tensor in f32.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+impl Tensor {
+    pub fn new(shape: Vec<usize>, data: Vec<f32>) -> Tensor {
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        Tensor { shape, data }
+    }
+}
+
+/// Named tensors and string metadata of one safetensors file.
+pub struct TensorFile {
+    pub tensors: BTreeMap<String, Tensor>,
+    pub metadata: HashMap<String, String>,
+}
+
+fn to_f32(name: &str, dtype: Dtype, bytes: &[u8]) -> Result<Vec<f32>> {
+    Ok(match dtype {
+        Dtype::F32 => bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        Dtype::F16 => bytes
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        Dtype::BF16 => bytes
+            .chunks_exact(2)
+            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        other => bail!("tensor {name}: dtype {other:?} is not supported (f32, f16, bf16)"),
+    })
+}
+
+impl TensorFile {
+    /// Parses a safetensors file held in memory.
+    pub fn parse(bytes: &[u8], what: &str) -> Result<TensorFile> {
+        let st = SafeTensors::deserialize(bytes)
+            .map_err(|e| anyhow!("{what}: not a valid safetensors file: {e}"))?;
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| anyhow!("{what}: {e}"))?;
+        let mut tensors = BTreeMap::new();
+        for (name, view) in st.iter() {
+            let data = to_f32(name, view.dtype(), view.data()).with_context(|| what.to_string())?;
+            tensors.insert(name.to_string(), Tensor::new(view.shape().to_vec(), data));
+        }
+        Ok(TensorFile {
+            tensors,
+            metadata: meta.metadata().clone().unwrap_or_default(),
+        })
+    }
+
+    /// Reads (memory-maps) and parses a safetensors file.
+    pub fn read(path: &Path) -> Result<TensorFile> {
+        let file =
+            std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+        // SAFETY: the map is read-only and dropped before this function returns; a concurrent
+        // truncation of the file is the only hazard, as with any mmap reader.
+        let map = unsafe { memmap2::Mmap::map(&file) }
+            .with_context(|| format!("reading {}", path.display()))?;
+        TensorFile::parse(&map, &path.display().to_string())
+    }
+}
+
+/// Byte offset of `layer.<digits>.` in a name, at its start or after a dot.
+pub(crate) fn find_layer(name: &str) -> Option<usize> {
+    let mut start = 0;
+    while let Some(i) = name[start..].find("layer.") {
+        let pos = start + i;
+        let after = &name[pos + 6..];
+        let digits = after.bytes().take_while(|b| b.is_ascii_digit()).count();
+        if (pos == 0 || name.as_bytes()[pos - 1] == b'.')
+            && digits > 0
+            && after.as_bytes().get(digits) == Some(&b'.')
+        {
+            return Some(pos);
+        }
+        start = pos + 6;
+    }
+    None
+}
