@@ -2,12 +2,14 @@
 //! inputs and naming outputs ([`inputs`]), writing maps ([`output`]), and the batch driver
 //! ([`score`]) behind `travpro score`; token files ([`tokens`]) and the teacher drivers
 //! ([`teacher`]) behind `travpro teacher` and `travpro teacher-norm`; the benchmark ([`bench`])
-//! behind `travpro bench`.
+//! behind `travpro bench`; the commands themselves ([`command`]: one function per CLI command,
+//! taking a plain option struct), which `src/main.rs` only parses flags into.
 
 pub mod bag;
 pub mod bank;
 pub mod bench;
 pub mod cdr;
+pub mod command;
 pub mod engine;
 pub mod evaluate;
 pub mod fit_teacher;

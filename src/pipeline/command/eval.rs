@@ -1,0 +1,138 @@
+//! `travpro eval`: pairwise ranking accuracy on ordered region pairs, and the pixel AUROC of π.
+
+use super::{load_site, print_errors, ModelSource, Outcome};
+use crate::gpu::Gpu;
+use crate::pipeline::evaluate::{self, Request};
+use crate::pipeline::{inputs, pairs};
+use anyhow::Result;
+use std::path::{Path, PathBuf};
+
+/// `eval`'s inputs and flags.
+#[derive(Clone, Debug)]
+pub struct EvalRun {
+    pub model: ModelSource,
+    /// site adapter whose d′ is evaluated
+    pub adapter: Option<PathBuf>,
+    /// pair file (JSONL)
+    pub pairs: Option<PathBuf>,
+    /// non-ground file (JSONL)
+    pub nonground: Option<PathBuf>,
+    /// one JSON object instead of the table
+    pub json: bool,
+    /// images per GPU batch
+    pub batch: usize,
+    /// refuse image and mask paths outside this directory
+    pub root: Option<PathBuf>,
+}
+
+/// Runs `eval`: reads the pair and non-ground files, scores every image they name, prints the
+/// accuracy (overall and per relation) and the AUROC. Some lines skipped: [`Outcome::SomeFailed`].
+pub fn run(o: &EvalRun) -> Result<Outcome> {
+    let weights = o.model.load()?;
+    let site = o
+        .adapter
+        .as_deref()
+        .map(|p| load_site(p, &weights))
+        .transpose()?;
+    let (pair_list, mut errors) = match &o.pairs {
+        Some(p) => pairs::read_pairs_in(p, o.root.as_deref())?,
+        None => (vec![], vec![]),
+    };
+    let unparsed = errors.len();
+    let (ng, ng_errors) = match &o.nonground {
+        Some(p) => pairs::read_nonground_in(p, o.root.as_deref())?,
+        None => (vec![], vec![]),
+    };
+    errors.extend(ng_errors);
+    let mut student = o.model.student(Gpu::new()?, &weights)?;
+    student.set_site(site.as_ref())?;
+    let req = Request {
+        sets: vec![&pair_list],
+        nonground: &ng,
+        want_phi: false,
+        moments_of: None,
+        batch: o.batch,
+    };
+    let ev = evaluate::evaluate(&mut student, &req);
+    let pairs_path = o.pairs.clone().unwrap_or_default();
+    let rep = evaluate::report(&pairs_path, &pair_list, &ev.summaries[0]);
+    errors.extend(rep.errors.iter().cloned());
+    errors.extend(evaluate::with_file(
+        ev.nonground_errors,
+        o.nonground.as_deref().unwrap_or(Path::new("")),
+    ));
+    print_errors(&errors);
+    let auroc = match &ev.auroc {
+        Some(Ok(a)) => Some(*a),
+        Some(Err(e)) => {
+            eprintln!("travpro: non-ground AUROC: {e}");
+            errors.push(pairs::LineError {
+                file: o.nonground.clone().unwrap_or_default(),
+                line: 0,
+                message: e.clone(),
+            });
+            None
+        }
+        None => None,
+    };
+    let skipped = rep.skipped + unparsed;
+    if o.json {
+        print_json(&rep, skipped, auroc.as_ref());
+    } else {
+        if o.pairs.is_some() {
+            print_table(&rep, skipped, ev.frames);
+        }
+        if let Some(a) = auroc {
+            println!(
+                "non-ground AUROC: {:.4} over {} pixels ({:.1}% non-ground)",
+                a.auroc,
+                a.positives + a.negatives,
+                100.0 * a.positives as f64 / (a.positives + a.negatives) as f64
+            );
+        }
+    }
+    Ok(Outcome::of(errors.is_empty()))
+}
+
+fn print_json(
+    rep: &evaluate::PairReport,
+    skipped: usize,
+    auroc: Option<&crate::metrics::AurocResult>,
+) {
+    let relations: serde_json::Map<String, serde_json::Value> = rep
+        .relations
+        .iter()
+        .map(|(k, &(n, c))| {
+            (
+                k.clone(),
+                serde_json::json!({"pairs": n, "accuracy": c as f64 / n as f64}),
+            )
+        })
+        .collect();
+    let out = serde_json::json!({
+        "pairs": rep.pairs,
+        "accuracy": rep.accuracy(),
+        "skipped": skipped,
+        "relations": relations,
+        "nonground_auroc": auroc.map(|a| a.auroc),
+    });
+    println!("{out}");
+}
+
+fn print_table(rep: &evaluate::PairReport, skipped: usize, frames: usize) {
+    println!(
+        "pairs: {} scored, {skipped} skipped, {}",
+        rep.pairs,
+        inputs::count(frames, "image")
+    );
+    match rep.accuracy() {
+        Some(a) => {
+            println!("accuracy: {a:.4} ({}/{})", rep.correct, rep.pairs)
+        }
+        None => println!("accuracy: n/a (no pair was scored)"),
+    }
+    let width = rep.relations.keys().map(|k| k.len()).max().unwrap_or(0);
+    for (k, &(n, c)) in &rep.relations {
+        println!("  {k:width$}  {n:6} pairs  {:.4}", c as f64 / n as f64);
+    }
+}
