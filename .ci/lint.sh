@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # CI: lint every tracked Python file with ruff (syntax errors and pyflakes: undefined names,
 # unused imports, redefinitions), and refuse TRAVPRO_UPDATE_HEADER, which turns the C header
-# test (tests/capi.rs) into a rewrite that cannot fail.
+# test (capi/tests/capi.rs) into a rewrite that cannot fail.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ -n "${TRAVPRO_UPDATE_HEADER+x}" ]; then

@@ -1,9 +1,9 @@
 //! travpro: TravPro terrain-preference inference on any GPU through wgpu and WGSL compute shaders.
 //!
 //! Layers (arrows only downward; see ARCHITECTURE.md):
-//! [`gpu`] → [`ops`] → [`model`] → [`pipeline`] → the `travpro` binary.
+//! [`gpu`] → [`ops`] → [`model`] → [`pipeline`] → the `travpro` binary and the C ABI (the
+//! workspace member `capi/`, libtravpro.so).
 
-pub mod capi;
 pub mod gpu;
 pub mod metrics;
 pub mod model;

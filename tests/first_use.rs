@@ -418,7 +418,7 @@ fn unknown_backend_and_power_preference_are_errors_listing_the_valid_values() {
 }
 
 #[test]
-fn engine_options_gpu_and_travpro_gpu_choose_the_adapter() {
+fn engine_options_gpu_chooses_the_adapter() {
     use travpro::pipeline::engine::{Engine, EngineOptions};
     let w = travpro::model::StudentWeights::parse_packed(travpro::DEMO_MODEL, "demo").unwrap();
     let e = Engine::new(
@@ -443,21 +443,7 @@ fn engine_options_gpu_and_travpro_gpu_choose_the_adapter() {
     .expect("adapter 99 does not exist");
     assert!(format!("{err:#}").contains("GPU adapter 99"), "{err:#}");
 
-    // the C API reads TRAVPRO_GPU (this test binary's only use of it)
-    // SAFETY: no other thread of this binary reads TRAVPRO_GPU
-    let code = |v: &str| {
-        std::env::set_var("TRAVPRO_GPU", v);
-        let mut h = std::ptr::null_mut();
-        let c = unsafe { travpro::capi::travpro_engine_new(std::ptr::null(), &mut h) };
-        if !h.is_null() {
-            unsafe { travpro::capi::travpro_engine_free(h) };
-        }
-        c
-    };
-    assert_eq!(code("0"), travpro::capi::TRAVPRO_OK);
-    assert_eq!(code("99"), travpro::capi::TRAVPRO_ERR_MODEL);
-    assert_eq!(code("first"), travpro::capi::TRAVPRO_ERR_ARGUMENT);
-    std::env::remove_var("TRAVPRO_GPU");
+    // TRAVPRO_GPU, the C API's way to choose: capi/src/lib.rs's unit tests
 }
 
 // ---- 4. messages and arguments ----

@@ -1,4 +1,4 @@
-/* The C API from C: built with the system cc and run by tests/capi.rs.
+/* The C API from C: built with the system cc and run by capi/tests/capi.rs.
  * usage: test_capi MODEL PIXELS.rgb WIDTH HEIGHT SITE OUT.bin
  * Scores the RGB8 frame, checks BGR8 / padded RGBA8 copies give the same maps, exercises the
  * errors, switches the site on and off, and writes π, d, π, d′ (grid floats each) to OUT.bin

@@ -1,23 +1,61 @@
-//! The C ABI: the committed header is what cbindgen generates from src/capi.rs, and a C program
-//! (tests/c/test_capi.c, built with the system `cc`) linked against libtravpro.so scores a
-//! fixture image through it with the same π, d and d′ as the Rust API, bit for bit.
+//! The C ABI: the committed header is what cbindgen generates from this crate (capi/src/lib.rs
+//! only), and a C program (capi/tests/c/test_capi.c, built with the system `cc`) linked against
+//! libtravpro.so scores a fixture image through it with the same π, d and d′ as the Rust API,
+//! bit for bit.
 
-mod common;
-use common::*;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::Arc;
+use travpro::gpu::Gpu;
 use travpro::pipeline::preprocess;
 use travpro::{Engine, EngineOptions, Frame};
 
-fn root() -> &'static Path {
+/// This crate's directory (capi/).
+fn here() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
+/// The repository root.
+fn root() -> PathBuf {
+    here().parent().unwrap().to_path_buf()
+}
+
+fn gpu() -> Arc<Gpu> {
+    Gpu::new().expect("a GPU adapter is required for the tests (install mesa-vulkan-drivers)")
+}
+
+fn fixture(name: &str) -> PathBuf {
+    root().join("tests").join("fixtures").join(name)
+}
+
+/// stdout then stderr, as text.
+fn text(o: &std::process::Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+/// Fixture A (LoRA merged) as host weights, and packed into `dir/a.safetensors`.
+fn packed_a(dir: &Path) -> (PathBuf, travpro::model::StudentWeights) {
+    let f = fixture("a_hd48_reg4");
+    let w = travpro::model::StudentWeights::from_parts(
+        &f.join("backbone"),
+        Some(&f.join("lora")),
+        &f.join("heads.safetensors"),
+    )
+    .unwrap();
+    let p = dir.join("a.safetensors");
+    w.write_packed(&p, safetensors::Dtype::F32).unwrap();
+    (p, w)
+}
+
 fn generate_header() -> String {
-    let config = cbindgen::Config::from_file(root().join("cbindgen.toml")).unwrap();
+    let config = cbindgen::Config::from_file(here().join("cbindgen.toml")).unwrap();
     let mut out = Vec::new();
     cbindgen::Builder::new()
-        .with_crate(root())
+        .with_crate(here())
         .with_config(config)
         .generate()
         .expect("cbindgen")
@@ -44,25 +82,37 @@ fn header_is_up_to_date() {
     );
 }
 
-/// The libtravpro.so this `cargo test` built: cargo writes it to target/<profile>/deps/ and
-/// copies it next to the binary only on `cargo build`, so the newer of the two is used.
+/// The directory of a fresh libtravpro.so: cargo builds a cdylib-only crate for no test target
+/// (rust-lang/cargo#8311), so this asks cargo to build it, in this test's profile and target
+/// directory (cargo holds no lock while tests run; up to date, it is a no-op).
 fn lib_dir() -> PathBuf {
-    let dir = Path::new(env!("CARGO_BIN_EXE_travpro"))
-        .parent()
-        .unwrap()
-        .to_path_buf();
-    let modified = |d: &Path| {
-        std::fs::metadata(d.join("libtravpro.so"))
-            .and_then(|m| m.modified())
-            .ok()
-    };
-    let deps = dir.join("deps");
-    match (modified(&dir), modified(&deps)) {
-        (Some(a), Some(b)) if a >= b => dir,
-        (_, Some(_)) => deps,
-        (Some(_), None) => dir,
-        (None, None) => panic!("{}: no libtravpro.so (crate-type cdylib)", dir.display()),
+    let exe = std::env::current_exe().unwrap();
+    // <target>/<profile>/deps/capi-<hash>
+    let profile_dir = exe.parent().unwrap().parent().unwrap().to_path_buf();
+    let target_dir = profile_dir.parent().unwrap();
+    let mut cmd = Command::new(env!("CARGO"));
+    cmd.current_dir(root())
+        .args(["build", "-p", "travpro-capi", "--lib", "--target-dir"])
+        .arg(target_dir);
+    match profile_dir.file_name().and_then(|n| n.to_str()) {
+        Some("debug") => {}
+        Some(p) => {
+            cmd.args(["--profile", p]);
+        }
+        None => panic!("{}: not a cargo profile directory", profile_dir.display()),
     }
+    let o = cmd.output().expect("running cargo");
+    assert!(
+        o.status.success(),
+        "cargo build -p travpro-capi: {}",
+        text(&o)
+    );
+    assert!(
+        profile_dir.join("libtravpro.so").exists(),
+        "{}: no libtravpro.so after cargo build -p travpro-capi",
+        profile_dir.display()
+    );
+    profile_dir
 }
 
 #[test]
@@ -85,7 +135,7 @@ fn c_program_matches_the_rust_api() {
     let lib = lib_dir();
     let cc = std::env::var("CC").unwrap_or_else(|_| "cc".into());
     let o = Command::new(&cc)
-        .arg(root().join("tests/c/test_capi.c"))
+        .arg(here().join("tests/c/test_capi.c"))
         .arg("-std=c99")
         .arg("-Wall")
         .arg("-Werror")
