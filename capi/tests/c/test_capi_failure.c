@@ -1,4 +1,4 @@
-/* The C API's GPU failures from C: built with the system cc and run by tests/capi.rs with one of
+/* The C API's GPU failures from C: built with the system cc and run by capi/tests/capi.rs with one of
  * the test-only hooks set in the environment.
  * usage: test_capi_failure MODEL PIXELS.rgb WIDTH HEIGHT fail|lost
  *   fail (TRAVPRO_TEST_FAIL_SUBMIT=2): the second infer returns TRAVPRO_ERR_INFER naming the
