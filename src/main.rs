@@ -290,6 +290,16 @@ enum Command {
         /// refuse image and mask paths outside this directory
         #[arg(long)]
         root: Option<PathBuf>,
+        /// score precomputed maps instead of a model: the image at JSONL-relative path P has its
+        /// d map at DIR/<P without extension><--suffix>, its π map at <--nonground-suffix>
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["model", "adapter"])]
+        maps: Option<PathBuf>,
+        /// with --maps: the d map's suffix (`.teacher.npy` for `travpro teacher`'s d̂)
+        #[arg(long, default_value = evaluate::DEFAULT_MAP_SUFFIX, requires = "maps")]
+        suffix: String,
+        /// with --maps: the π map's suffix
+        #[arg(long, default_value = evaluate::DEFAULT_NONGROUND_SUFFIX, requires = "maps")]
+        nonground_suffix: String,
     },
     /// Fit a site adapter d′ = d + wᵀφ + b from a few target pairs (the student stays frozen).
     Adapt {
@@ -872,12 +882,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
             json,
             batch,
             root,
+            maps,
+            suffix,
+            nonground_suffix,
         } => {
-            let weights = model.load()?;
-            let site = adapter
-                .as_deref()
-                .map(|p| load_site(p, &weights))
-                .transpose()?;
             let (pair_list, mut errors) = match &pairs_file {
                 Some(p) => pairs::read_pairs_in(p, root.as_deref())?,
                 None => (vec![], vec![]),
@@ -888,8 +896,6 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 None => (vec![], vec![]),
             };
             errors.extend(ng_errors);
-            let mut student = model.student(Gpu::new()?, &weights)?;
-            student.set_site(site.as_ref())?;
             let req = Request {
                 sets: vec![&pair_list],
                 nonground: &ng,
@@ -897,7 +903,32 @@ fn run(cli: Cli) -> Result<(), Failure> {
                 moments_of: None,
                 batch,
             };
-            let ev = evaluate::evaluate(&mut student, &req);
+            let ev = match maps {
+                Some(dir) => {
+                    let src = evaluate::MapSource {
+                        dir,
+                        suffix,
+                        nonground_suffix,
+                    };
+                    let base = |f: &Option<PathBuf>| {
+                        f.as_deref()
+                            .and_then(std::path::Path::parent)
+                            .map(std::path::Path::to_path_buf)
+                            .unwrap_or_default()
+                    };
+                    evaluate::evaluate_maps(&src, &req, &base(&pairs_file), &base(&nonground))
+                }
+                None => {
+                    let weights = model.load()?;
+                    let site = adapter
+                        .as_deref()
+                        .map(|p| load_site(p, &weights))
+                        .transpose()?;
+                    let mut student = model.student(Gpu::new()?, &weights)?;
+                    student.set_site(site.as_ref())?;
+                    evaluate::evaluate(&mut student, &req)
+                }
+            };
             let pairs_path = pairs_file.clone().unwrap_or_default();
             let rep = evaluate::report(&pairs_path, &pair_list, &ev.summaries[0]);
             errors.extend(rep.errors.iter().cloned());

@@ -8,7 +8,7 @@ use super::preprocess;
 use crate::metrics::{self, Auroc, AurocResult};
 use crate::model::adapt::{Moments, PairDiff};
 use crate::model::{Maps, Student};
-use anyhow::Result;
+use anyhow::{Context, Result};
 use rayon::prelude::*;
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -195,26 +195,235 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
                 mo.add(m.features.as_ref().expect("features were requested"));
             }
             for &l in lines {
-                let n = &req.nonground[l];
-                let r = (|| -> Result<()> {
-                    let mask = super::pairs::read_mask(&n.mask)?;
-                    let labels = mask.select(None, &n.mask)?;
-                    let pi = super::output::upsample(
-                        &m.nonground,
-                        m.grid_h,
-                        m.grid_w,
-                        mask.height,
-                        mask.width,
-                    );
-                    if let Some(a) = auroc.as_mut() {
-                        a.add(&pi, &labels)?;
-                    }
-                    Ok(())
-                })();
-                if let Err(e) = r {
+                add_nonground(&req.nonground[l], m, &mut auroc, &mut nonground_errors);
+            }
+        }
+    }
+    let auroc = auroc.map(|a| a.finish().map_err(|e| format!("{e:#}")));
+    Evaluation {
+        summaries,
+        auroc,
+        nonground_errors,
+        moments: moments.map(Moments::finish),
+        frames,
+    }
+}
+
+/// Adds one non-ground line's pixels (π upsampled to its mask) to the AUROC; a failure is
+/// recorded by line.
+fn add_nonground(
+    n: &NonGround,
+    m: &Maps,
+    auroc: &mut Option<Auroc>,
+    nonground_errors: &mut Vec<LineError>,
+) {
+    let r = (|| -> Result<()> {
+        let mask = super::pairs::read_mask(&n.mask)?;
+        let labels = mask.select(None, &n.mask)?;
+        let pi = super::output::upsample(&m.nonground, m.grid_h, m.grid_w, mask.height, mask.width);
+        if let Some(a) = auroc.as_mut() {
+            a.add(&pi, &labels)?;
+        }
+        Ok(())
+    })();
+    if let Err(e) = r {
+        nonground_errors.push(LineError {
+            file: PathBuf::new(),
+            line: n.line,
+            message: format!("{e:#}"),
+        });
+    }
+}
+
+/// Where `travpro eval --maps` finds precomputed maps: the image at JSONL-relative path P (no
+/// `..`, not absolute) has its d map at `DIR/<P without its extension><suffix>` and its π map at
+/// `DIR/<P without its extension><nonground_suffix>`, the names `travpro score` (`.preference.npy`,
+/// `.nonground.npy`) and `travpro teacher` (`.teacher.npy`) write when run on the JSONL's folder.
+/// A map is an f32 or f64 `.npy` shaped [h, w] (or [1, h, w]) at any grid.
+#[derive(Clone, Debug)]
+pub struct MapSource {
+    pub dir: PathBuf,
+    pub suffix: String,
+    pub nonground_suffix: String,
+}
+
+/// The default d suffix of `eval --maps`: `travpro score`'s d map.
+pub const DEFAULT_MAP_SUFFIX: &str = ".preference.npy";
+/// The default π suffix of `eval --maps`: `travpro score`'s π map.
+pub const DEFAULT_NONGROUND_SUFFIX: &str = ".nonground.npy";
+
+impl MapSource {
+    /// The map of `image` (a path as the JSONL resolved it, i.e. below `base`) with `suffix`.
+    pub fn map_path(&self, image: &Path, base: &Path, suffix: &str) -> Result<PathBuf> {
+        let rel = image.strip_prefix(base).unwrap_or(image);
+        if rel.is_absolute()
+            || rel.components().any(|c| {
+                !matches!(
+                    c,
+                    std::path::Component::Normal(_) | std::path::Component::CurDir
+                )
+            })
+        {
+            anyhow::bail!(
+                "image {} is not a plain JSONL-relative path (no `..`, not absolute): its map is found by it",
+                rel.display()
+            );
+        }
+        let mut s = self.dir.join(rel).with_extension("").into_os_string();
+        s.push(suffix);
+        Ok(PathBuf::from(s))
+    }
+}
+
+/// Reads a map `.npy` ([h, w] or [1, h, w], little-endian f32 or f64, C order) as (h, w, values).
+pub fn read_map(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
+    use anyhow::bail;
+    let bytes =
+        std::fs::read(path).with_context(|| format!("map {}: cannot open", path.display()))?;
+    let h = super::tokens::parse_npy_header(&bytes)
+        .with_context(|| format!("map {}", path.display()))?;
+    if h.fortran_order {
+        bail!(
+            "map {}: Fortran-order arrays are not supported",
+            path.display()
+        );
+    }
+    let (gh, gw) = match h.shape[..] {
+        [a, b] | [1, a, b] if a > 0 && b > 0 => (a, b),
+        _ => bail!(
+            "map {}: shape {:?} is not [h, w] (or [1, h, w])",
+            path.display(),
+            h.shape
+        ),
+    };
+    let data = &bytes[h.data_offset..];
+    let n = gh * gw;
+    let values: Vec<f32> = match h.descr.as_str() {
+        "<f4" if data.len() == 4 * n => data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
+        "<f8" if data.len() == 8 * n => data
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32)
+            .collect(),
+        "<f4" | "<f8" => bail!(
+            "map {}: data size does not match shape {:?}",
+            path.display(),
+            h.shape
+        ),
+        other => bail!(
+            "map {}: dtype {other:?} is not supported (little-endian f32 '<f4' or f64 '<f8')",
+            path.display()
+        ),
+    };
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        bail!(
+            "map {}: value {} at index {i} is not finite",
+            path.display(),
+            values[i]
+        );
+    }
+    Ok((gh, gw, values))
+}
+
+/// [`evaluate`] over precomputed maps instead of the student: each distinct image's d map (and,
+/// for the non-ground lines, its π map) is read once from `src`, pooled exactly as `evaluate`
+/// pools the student's maps (coverage at the map's grid, `Σ c·d / Σ c`; π upsampled to the
+/// mask). The image itself is opened only for its size (the header). `pairs_base` and
+/// `nonground_base` are the folders of the two JSONL files, against which paths are relative.
+pub fn evaluate_maps(
+    src: &MapSource,
+    req: &Request<'_>,
+    pairs_base: &Path,
+    nonground_base: &Path,
+) -> Evaluation {
+    let mut users: BTreeMap<PathBuf, Users> = BTreeMap::new();
+    for (s, set) in req.sets.iter().enumerate() {
+        for (i, p) in set.iter().enumerate() {
+            users
+                .entry(p.pos.image.clone())
+                .or_default()
+                .0
+                .push((s, i, 0));
+            users
+                .entry(p.neg.image.clone())
+                .or_default()
+                .0
+                .push((s, i, 1));
+        }
+    }
+    for (i, n) in req.nonground.iter().enumerate() {
+        users.entry(n.image.clone()).or_default().1.push(i);
+    }
+    let pending = || Err::<Summary, String>("not evaluated".into());
+    let mut summaries: Vec<Vec<[Result<Summary, String>; 2]>> = req
+        .sets
+        .iter()
+        .map(|s| (0..s.len()).map(|_| [pending(), pending()]).collect())
+        .collect();
+    let mut auroc = (!req.nonground.is_empty()).then(Auroc::new);
+    let mut nonground_errors = Vec::new();
+    let mut frames = 0;
+    for (image, (regions, lines)) in &users {
+        let d = if regions.is_empty() {
+            Ok(None)
+        } else {
+            (|| -> Result<_> {
+                let (iw, ih) = image::image_dimensions(image)
+                    .with_context(|| format!("image {}: cannot read its size", image.display()))?;
+                let map = read_map(&src.map_path(image, pairs_base, &src.suffix)?)?;
+                Ok(Some((iw as usize, ih as usize, map)))
+            })()
+            .map_err(|e| format!("{e:#}"))
+        };
+        match d {
+            Ok(Some((iw, ih, (gh, gw, preference)))) => {
+                frames += 1;
+                let m = Maps {
+                    grid_h: gh,
+                    grid_w: gw,
+                    nonground: vec![],
+                    preference,
+                    features: None,
+                };
+                for &(s, i, side) in regions {
+                    let set = req.sets[s];
+                    let region = if side == 0 { &set[i].pos } else { &set[i].neg };
+                    summaries[s][i][side] = summarize(region, &m, iw, ih, false);
+                }
+            }
+            Ok(None) => {}
+            Err(msg) => {
+                for &(s, i, side) in regions {
+                    summaries[s][i][side] = Err(msg.clone());
+                }
+            }
+        }
+        if lines.is_empty() {
+            continue;
+        }
+        let pi = src
+            .map_path(image, nonground_base, &src.nonground_suffix)
+            .and_then(|p| read_map(&p));
+        match pi {
+            Ok((gh, gw, nonground)) => {
+                let m = Maps {
+                    grid_h: gh,
+                    grid_w: gw,
+                    nonground,
+                    preference: vec![],
+                    features: None,
+                };
+                for &l in lines {
+                    add_nonground(&req.nonground[l], &m, &mut auroc, &mut nonground_errors);
+                }
+            }
+            Err(e) => {
+                for &l in lines {
                     nonground_errors.push(LineError {
                         file: PathBuf::new(),
-                        line: n.line,
+                        line: req.nonground[l].line,
                         message: format!("{e:#}"),
                     });
                 }
@@ -226,7 +435,7 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
         summaries,
         auroc,
         nonground_errors,
-        moments: moments.map(Moments::finish),
+        moments: None,
         frames,
     }
 }
