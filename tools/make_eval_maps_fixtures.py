@@ -22,7 +22,7 @@ from PIL import Image
 from sklearn.metrics import roc_auc_score
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from make_fixtures import FIX, coverage_np, region_mask_np  # noqa: E402
+from make_fixtures import FIX, coverage_np, region_mask_np
 
 
 def main():
@@ -93,8 +93,7 @@ def main():
         Image.fromarray(v).save(os.path.join(out, k))
     ng_lines = [("imgs/a.png", "ng_a.png"), ("sub/deep/b.png", "ng_b.png")]
     with open(os.path.join(out, "nonground.jsonl"), "w") as f:
-        for im, m in ng_lines:
-            f.write(json.dumps({"image": im, "mask": m}) + "\n")
+        f.writelines(json.dumps({"image": im, "mask": m}) + "\n" for im, m in ng_lines)
     scores, labels = [], []
     for im, m in ng_lines:
         mask = ng[m] != 0

@@ -71,7 +71,7 @@ def test_pairs_follow_the_fixed_relations(mini, split):
         for side in ("pos", "neg"):
             r = p[side]
             assert (png(os.path.join(d, r["mask"])) == r["label"]).sum() >= SIZE[0] * SIZE[1] // 100
-            assert r["mask"] == r["image"].replace(".png", ".labels.png")
+            assert r["mask"] == r["image"].replace("scenes/", "labels/")
     close = {c["image"]: c["label"] for c in rows(os.path.join(d, "closeups.jsonl"))}
     cond = rows(os.path.join(d, "pairs_cond.jsonl"))
     assert {p["relation"] for p in cond} == set(cond_rel) and len(cond) == 4 * len(cond_rel)

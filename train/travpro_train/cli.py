@@ -36,6 +36,14 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("-o", "--out", required=True)
     t.add_argument("images", nargs="+")
 
+    f = sub.add_parser("features", help="a fixed filter bank per patch in the tokens format (see features.py)")
+    f.add_argument("--size", type=_hw("--size"), default=(128, 224), help="HxW the images are resized to")
+    f.add_argument("--patch", type=int, default=16, help="patch side P: the grid is (H/P) × (W/P)")
+    f.add_argument("--skip-existing", action="store_true")
+    f.add_argument("-q", "--quiet", action="store_true")
+    f.add_argument("-o", "--out", required=True)
+    f.add_argument("images", nargs="+")
+
     s = sub.add_parser("student", help="train the student (DINOv3 + LoRA, π and d heads)")
     s.add_argument("--data", required=True, help="the manifest (JSONL; see the README)")
     s.add_argument("-o", "--out", required=True, help="the run directory")
@@ -80,6 +88,10 @@ def main(argv=None) -> int:
             from .export import export
 
             return export(args.run, args.out, args.force)
+        if args.cmd == "features":
+            from .features import run as run_features
+
+            return run_features(args)
         from .tokens import run
 
         return run(args)

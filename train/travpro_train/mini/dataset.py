@@ -21,7 +21,8 @@ C[condition] orders the ground classes; pairs are drawn only from fixed class re
 Layout of OUT:
 
     classes.json, relations.json, meta.json
-    {train,heldout}/scenes/NNNN.png, NNNN.labels.png (8-bit ids), NNNN.nonground.png (255 = non-ground)
+    {train,heldout}/scenes/NNNN.png; labels/NNNN.png (8-bit ids); masks/NNNN.png (255 = non-ground)
+                                    (only images below scenes/ and closeup/: tokens run on those folders)
     {train,heldout}/closeup/NNNN.png
     {train,heldout}/scenes.jsonl     {"image", "labels", "nonground", "classes": [ids present]}
     {train,heldout}/closeups.jsonl   {"image", "class", "label"}
@@ -315,20 +316,22 @@ def make_split(out, split, n_scenes, n_close, size, n_pairs, seed, sem_rel, cond
     d = os.path.join(out, split)
     os.makedirs(os.path.join(d, "scenes"), exist_ok=True)
     os.makedirs(os.path.join(d, "closeup"), exist_ok=True)
+    os.makedirs(os.path.join(d, "labels"), exist_ok=True)
+    os.makedirs(os.path.join(d, "masks"), exist_ok=True)
     counts, scenes_rows, ng_rows = [], [], []
     need = sorted({c for rel in sem_rel for c in relation_classes(rel)})
     for i in range(n_scenes):
         rgb, lab = scene(np.random.default_rng([seed, sid, 0, i]), h, w, dom, force=need[i % len(need)])
         stem = f"scenes/{i:04d}"
         Image.fromarray(rgb).save(os.path.join(d, stem + ".png"))
-        Image.fromarray(lab, mode="L").save(os.path.join(d, stem + ".labels.png"))
+        Image.fromarray(lab, mode="L").save(os.path.join(d, f"labels/{i:04d}.png"))
         ng = np.where(np.isin(lab, [SKY, OBSTACLE]), 255, 0).astype(np.uint8)
-        Image.fromarray(ng, mode="L").save(os.path.join(d, stem + ".nonground.png"))
+        Image.fromarray(ng, mode="L").save(os.path.join(d, f"masks/{i:04d}.png"))
         ids, cnt = np.unique(lab, return_counts=True)
         counts.append({int(a): int(b) for a, b in zip(ids, cnt, strict=True)})
-        scenes_rows.append({"image": stem + ".png", "labels": stem + ".labels.png",
-                            "nonground": stem + ".nonground.png", "classes": [int(a) for a in ids]})
-        ng_rows.append({"image": stem + ".png", "mask": stem + ".nonground.png"})
+        scenes_rows.append({"image": stem + ".png", "labels": f"labels/{i:04d}.png",
+                            "nonground": f"masks/{i:04d}.png", "classes": [int(a) for a in ids]})
+        ng_rows.append({"image": stem + ".png", "mask": f"masks/{i:04d}.png"})
     ground_ids = [k for k, v in CLASSES.items() if v["ground"]]
     close_cls, close_rows = [], []
     for i in range(n_close):

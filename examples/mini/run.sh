@@ -1,0 +1,100 @@
+#!/usr/bin/env bash
+# The paper's pipeline end to end, in miniature (CPU, no GPU needed: wgpu runs on lavapipe):
+#
+#   bash examples/mini/run.sh OUT
+#
+# dataset → features (the fixed filter bank of travpro-train features, in the tokens format) → travpro
+# teacher-norm → bank → fit-teacher → teacher → manifest → travpro-train student (a tiny random DINOv3, frozen;
+# LoRA + heads trained) → export → travpro convert → travpro eval (pairs + --nonground) on the held-out domain;
+# the teacher maps and the SemLk lookup scored with travpro eval --maps; the untrained student; PyTorch's
+# evaluation of the trained student. Writes OUT/report.json and OUT/report.md. Creates its environment when
+# needed (the pinned venv through .ci/venv.sh, cargo build --release); OUT/timings.txt times each stage.
+#
+# Knobs (environment): STEPS (student steps, default 2000), K (prototypes, 48), TOKENS=qwen additionally runs
+# the random tiny Qwen3-VL `tokens` path for comparison (not used by the report).
+set -euo pipefail
+OUT=${1:?usage: bash examples/mini/run.sh OUT}
+ROOT=$(cd "$(dirname "$0")/../.." && pwd)
+mkdir -p "$OUT"
+OUT=$(cd "$OUT" && pwd)
+cd "$ROOT"
+source .ci/venv.sh
+[ -x target/release/travpro ] || cargo build --release
+BIN=$ROOT/target/release/travpro
+PY="env PYTHONPATH=$ROOT/train${PYTHONPATH:+:$PYTHONPATH} $VENV/bin/python"
+TT="$PY -m travpro_train"
+export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
+# one PyTorch thread: on a shared 2-core machine two threads spin against each other (20 steps: 2.0 s vs 75 s)
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+STEPS=${STEPS:-2000}
+K=${K:-48}
+SIZE=128x224
+GRID=8x14
+DS=$OUT/data
+T0=$(date +%s)
+: > "$OUT/timings.txt"
+stage() { echo "$1 $(( $(date +%s) - T0 )) s" | tee -a "$OUT/timings.txt"; }
+
+# 1. the procedural dataset (train domain + held-out domain)
+rm -rf "$DS"
+$PY -m travpro_train.mini.dataset "$DS" --scenes ${SCENES:-120} --closeups ${CLOSEUPS:-60} \
+    --heldout-scenes 60 --heldout-closeups 36 --size $SIZE --pairs 40 >/dev/null
+stage dataset
+
+# 2. tokens: the fixed filter bank (tokens [8, 14, 20] per image) and ground masks at the token grid
+for s in train heldout; do
+  for k in scenes closeup; do $TT features -q --size $SIZE -o "$OUT/tokens/$s/$k" "$DS/$s/$k" >/dev/null; done
+  $BIN grid-masks --grid $GRID -o "$OUT/ground/$s/scenes" "$DS/$s/masks" >/dev/null
+done
+stage features
+
+# 3. the teacher: statistics, prototypes, readout fitted to the training pairs, maps for both domains
+mkdir -p "$OUT/teacher"
+$BIN teacher-norm -o "$OUT/teacher/stats.safetensors" "$OUT/tokens/train" >/dev/null
+$BIN bank --stats "$OUT/teacher/stats.safetensors" --k $K --ground-masks "$OUT/ground/train" --missing-mask ground \
+    -o "$OUT/teacher/bank0.safetensors" "$OUT/tokens/train" >/dev/null
+$BIN fit-teacher --bank "$OUT/teacher/bank0.safetensors" --tokens "$OUT/tokens/train" --pairs "$DS/train/pairs.jsonl" \
+    --ground-masks "$OUT/ground/train" --missing-mask ground --weight-decay 1 \
+    -o "$OUT/teacher/teacher.safetensors" | tail -1
+for s in train heldout; do
+  $BIN teacher --bank "$OUT/teacher/teacher.safetensors" -o "$OUT/maps/$s" "$OUT/tokens/$s" >/dev/null
+done
+$BIN eval --maps "$OUT/maps/heldout" --suffix .teacher.npy --pairs "$DS/heldout/pairs.jsonl" --json > "$OUT/teacher.json"
+stage teacher
+
+# 4. SemLk: one value per class fitted to the training pairs, painted on the held-out class maps
+$PY -m travpro_train.mini.report lookup "$DS" "$OUT/lookup"
+$BIN eval --maps "$OUT/lookup" --pairs "$DS/heldout/pairs.jsonl" --json > "$OUT/lookup.json"
+stage lookup
+
+# 5. the student: a tiny random DINOv3 (frozen), LoRA + heads trained on the teacher maps and P_cond
+$PY -c "from travpro_train.mini.dataset import write_manifest as w; w('$DS/train', '$OUT/maps/train', '$OUT/manifest.jsonl')"
+rm -rf "$OUT/backbone" "$OUT/run" "$OUT/run_untrained"
+$PY -m travpro_train.mini.report backbone "$OUT/backbone"
+$TT student -q --data "$OUT/manifest.jsonl" --backbone "$OUT/backbone" -o "$OUT/run" --steps $STEPS --batch 8 \
+    --lr-lora ${LR_LORA:-1e-3} --lr-heads ${LR_HEADS:-3e-3} --cdim 64 --grid $GRID --size $SIZE \
+    --save-every $STEPS --log-every 50
+stage student
+
+# 6. export → convert → travpro eval, for the trained and the untrained student; PyTorch's eval of the trained one
+$PY -m travpro_train.mini.report untrained "$OUT/run" "$OUT/run_untrained"
+for r in run run_untrained; do
+  $TT export --force "$OUT/$r" -o "$OUT/export_$r" >/dev/null
+  $BIN convert --backbone "$OUT/export_$r/backbone" --lora "$OUT/export_$r/lora" \
+      --heads "$OUT/export_$r/heads.safetensors" -o "$OUT/$r.safetensors" >/dev/null
+done
+$BIN eval --model "$OUT/run.safetensors" --pairs "$DS/heldout/pairs.jsonl" --nonground "$DS/heldout/nonground.jsonl" \
+    --json > "$OUT/student.json"
+$BIN eval --model "$OUT/run_untrained.safetensors" --pairs "$DS/heldout/pairs.jsonl" \
+    --nonground "$DS/heldout/nonground.jsonl" --json > "$OUT/untrained.json"
+$PY -m travpro_train.mini.report torch-eval "$OUT/run" "$DS/heldout" -o "$OUT/student_torch.json"
+stage eval
+
+if [ "${TOKENS:-}" = qwen ]; then  # the random tiny Qwen3-VL path, for comparison only
+  $PY examples/mini/qwen_tokens.py "$OUT" "$DS" "$BIN" $K | tee "$OUT/qwen_teacher.txt"
+  stage qwen
+fi
+
+$PY -m travpro_train.mini.report assemble "$OUT"
+cat "$OUT/report.md"
+stage total
