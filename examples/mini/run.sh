@@ -10,8 +10,8 @@
 # evaluation of the trained student. Writes OUT/report.json and OUT/report.md. Creates its environment when
 # needed (the pinned venv through .ci/venv.sh, cargo build --release); OUT/timings.txt times each stage.
 #
-# Knobs (environment): STEPS (student steps, default 2000), K (prototypes, 48), TOKENS=qwen additionally runs
-# the random tiny Qwen3-VL `tokens` path for comparison (not used by the report).
+# Knobs (environment): STEPS (student steps, default 2000), K (prototypes, 48), HIDDEN/LAYERS/HEADS (the tiny
+# DINOv3: 96/3/3), LR_LORA/LR_HEADS (1e-3/3e-3), SCENES/CLOSEUPS (training split: 120/60).
 set -euo pipefail
 OUT=${1:?usage: bash examples/mini/run.sh OUT}
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -70,7 +70,7 @@ stage lookup
 # 5. the student: a tiny random DINOv3 (frozen), LoRA + heads trained on the teacher maps and P_cond
 $PY -c "from travpro_train.mini.dataset import write_manifest as w; w('$DS/train', '$OUT/maps/train', '$OUT/manifest.jsonl')"
 rm -rf "$OUT/backbone" "$OUT/run" "$OUT/run_untrained"
-$PY -m travpro_train.mini.report backbone "$OUT/backbone"
+$PY -m travpro_train.mini.report backbone "$OUT/backbone" --hidden ${HIDDEN:-96} --layers ${LAYERS:-3} --heads ${HEADS:-3}
 $TT student -q --data "$OUT/manifest.jsonl" --backbone "$OUT/backbone" -o "$OUT/run" --steps $STEPS --batch 8 \
     --lr-lora ${LR_LORA:-1e-3} --lr-heads ${LR_HEADS:-3e-3} --cdim 64 --grid $GRID --size $SIZE \
     --save-every $STEPS --log-every 50
@@ -89,11 +89,6 @@ $BIN eval --model "$OUT/run_untrained.safetensors" --pairs "$DS/heldout/pairs.js
     --nonground "$DS/heldout/nonground.jsonl" --json > "$OUT/untrained.json"
 $PY -m travpro_train.mini.report torch-eval "$OUT/run" "$DS/heldout" -o "$OUT/student_torch.json"
 stage eval
-
-if [ "${TOKENS:-}" = qwen ]; then  # the random tiny Qwen3-VL path, for comparison only
-  $PY examples/mini/qwen_tokens.py "$OUT" "$DS" "$BIN" $K | tee "$OUT/qwen_teacher.txt"
-  stage qwen
-fi
 
 $PY -m travpro_train.mini.report assemble "$OUT"
 cat "$OUT/report.md"
