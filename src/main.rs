@@ -12,8 +12,8 @@ use travpro::model::teacher::DEFAULT_CHUNK_TOKENS;
 use travpro::model::InputSize;
 use travpro::model::{GemmPath, PrecisionChoice, Tile};
 use travpro::pipeline::command::{self, JobChoice, ModelSource, Outcome};
-use travpro::pipeline::inputs;
 use travpro::pipeline::output::{self, SaveSet};
+use travpro::pipeline::{evaluate, inputs};
 
 #[derive(Parser)]
 #[command(
@@ -305,6 +305,16 @@ struct EvalArgs {
     batch: BatchArg,
     #[command(flatten)]
     root: RootArg,
+    /// score precomputed maps instead of a model: the image at JSONL-relative path P has its
+    /// d map at DIR/<P without extension><--suffix>, its π map at <--nonground-suffix>
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["model", "adapter"])]
+    maps: Option<PathBuf>,
+    /// with --maps: the d map's suffix (`.teacher.npy` for `travpro teacher`'s d̂)
+    #[arg(long, default_value = evaluate::DEFAULT_MAP_SUFFIX, requires = "maps")]
+    suffix: String,
+    /// with --maps: the π map's suffix
+    #[arg(long, default_value = evaluate::DEFAULT_NONGROUND_SUFFIX, requires = "maps")]
+    nonground_suffix: String,
 }
 
 #[derive(clap::Args)]
@@ -486,6 +496,11 @@ impl EvalArgs {
             json: self.json,
             batch: self.batch.batch,
             root: self.root.root,
+            maps: self.maps.map(|dir| evaluate::MapSource {
+                dir,
+                suffix: self.suffix,
+                nonground_suffix: self.nonground_suffix,
+            }),
         })
     }
 }

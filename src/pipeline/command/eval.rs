@@ -23,17 +23,13 @@ pub struct EvalRun {
     pub batch: usize,
     /// refuse image and mask paths outside this directory
     pub root: Option<PathBuf>,
+    /// score these precomputed maps instead of a model (`model`, `adapter` unused)
+    pub maps: Option<evaluate::MapSource>,
 }
 
 /// Runs `eval`: reads the pair and non-ground files, scores every image they name, prints the
 /// accuracy (overall and per relation) and the AUROC. Some lines skipped: [`Outcome::SomeFailed`].
 pub fn run(o: &EvalRun) -> Result<Outcome> {
-    let weights = o.model.load()?;
-    let site = o
-        .adapter
-        .as_deref()
-        .map(|p| load_site(p, &weights))
-        .transpose()?;
     let (pair_list, mut errors) = match &o.pairs {
         Some(p) => pairs::read_pairs_in(p, o.root.as_deref())?,
         None => (vec![], vec![]),
@@ -44,8 +40,6 @@ pub fn run(o: &EvalRun) -> Result<Outcome> {
         None => (vec![], vec![]),
     };
     errors.extend(ng_errors);
-    let mut student = o.model.student(Gpu::new()?, &weights)?;
-    student.set_site(site.as_ref())?;
     let req = Request {
         sets: vec![&pair_list],
         nonground: &ng,
@@ -53,7 +47,29 @@ pub fn run(o: &EvalRun) -> Result<Outcome> {
         moments_of: None,
         batch: o.batch,
     };
-    let ev = evaluate::evaluate(&mut student, &req);
+    let ev = match &o.maps {
+        Some(src) => {
+            // map paths are relative to the JSONL file naming the image
+            let base = |f: &Option<PathBuf>| {
+                f.as_deref()
+                    .and_then(Path::parent)
+                    .map(Path::to_path_buf)
+                    .unwrap_or_default()
+            };
+            evaluate::evaluate_maps(src, &req, &base(&o.pairs), &base(&o.nonground))
+        }
+        None => {
+            let weights = o.model.load()?;
+            let site = o
+                .adapter
+                .as_deref()
+                .map(|p| load_site(p, &weights))
+                .transpose()?;
+            let mut student = o.model.student(Gpu::new()?, &weights)?;
+            student.set_site(site.as_ref())?;
+            evaluate::evaluate(&mut student, &req)
+        }
+    };
     let pairs_path = o.pairs.clone().unwrap_or_default();
     let rep = evaluate::report(&pairs_path, &pair_list, &ev.summaries[0]);
     errors.extend(rep.errors.iter().cloned());
