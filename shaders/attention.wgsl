@@ -15,13 +15,13 @@
 // partners of those 4 floats), cs/sn (4 table entries) and st (4 output floats).
 
 struct Params {
-    B: u32,
-    N: u32,
+    b: u32,
+    n: u32,
     heads: u32,
-    D: u32,
+    d: u32,
     scale: f32,
     // prefix tokens (CLS + registers): rows below R1 are not rotated
-    R1: u32,
+    r1: u32,
     // the key tiles are split into `splits` ranges of `tps` tiles, one per workgroup (z = image
     // · splits + split); with splits > 1 each writes its partial (m, l, acc) to `part`, and
     // `merge` combines them (flash-decoding: more workgroups when batch · heads is small)
@@ -107,10 +107,10 @@ fn st(i: u32, v: vec4<f32>) {
 // is a patch token.
 fn load_rope(head: u32, tok: u32, e0: u32) -> vec4<f32> {
     let x = ld(head + e0);
-    if (tok < p.R1) {
+    if (tok < p.r1) {
         return x;
     }
-    let t = (tok - p.R1) * HD + e0;
+    let t = (tok - p.r1) * HD + e0;
     return x * cs(t) + rot(head, e0) * sn(t);
 }
 
@@ -118,7 +118,7 @@ fn load_rope(head: u32, tok: u32, e0: u32) -> vec4<f32> {
 @group(0) @binding(5) var<storage, read_write> part: array<f32>;
 
 fn part_base(b: u32, h: u32, qi: u32, sp: u32) -> u32 {
-    return (((b * p.heads + h) * p.N + qi) * p.splits + sp) * (HD + 2u);
+    return (((b * p.heads + h) * p.n + qi) * p.splits + sp) * (HD + 2u);
 }
 
 // K and V tiles, four head-dim lanes per vec4
@@ -131,9 +131,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
     let b = wg.z / p.splits;
     let sp = wg.z % p.splits;
     let qi = wg.x * WG + li;
-    let valid = qi < p.N;
-    let stride = 3u * p.D;
-    let img = b * p.N;
+    let valid = qi < p.n;
+    let stride = 3u * p.d;
+    let img = b * p.n;
 
     var q: array<vec4<f32>, HD4>;
     var acc: array<vec4<f32>, HD4>;
@@ -151,25 +151,25 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
     var m = -3.0e38;
     var l = 0.0;
 
-    let tiles = (p.N + TK - 1u) / TK;
+    let tiles = (p.n + TK - 1u) / TK;
     let t_end = min(tiles, (sp + 1u) * p.tps);
     for (var t = sp * p.tps; t < t_end; t++) {
         for (var e = li; e < TK * HD4; e += WG) {
             let kj = t * TK + e / HD4;
             var kv = vec4<f32>(0.0);
             var vv = vec4<f32>(0.0);
-            if (kj < p.N) {
-                let kb = (img + kj) * stride + p.D + h * HD;
+            if (kj < p.n) {
+                let kb = (img + kj) * stride + p.d + h * HD;
                 let e0 = 4u * (e % HD4);
                 kv = load_rope(kb, kj, e0);
-                vv = ld(kb + p.D + e0);
+                vv = ld(kb + p.d + e0);
             }
             Ks[e] = kv;
             Vs[e] = vv;
         }
         workgroupBarrier();
         if (valid) {
-            let n_here = min(TK, p.N - t * TK);
+            let n_here = min(TK, p.n - t * TK);
             var mt = m;
             for (var j = 0u; j < n_here; j++) {
                 var dot4 = vec4<f32>(0.0);
@@ -198,7 +198,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
     }
 
     if (valid && p.splits == 1u) {
-        let ob = (img + qi) * p.D + h * HD;
+        let ob = (img + qi) * p.d + h * HD;
         let inv = 1.0 / l;
         for (var c = 0u; c < HD4; c++) {
             st(ob + 4u * c, acc[c] * inv);
@@ -222,12 +222,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_index) l
 @compute @workgroup_size(64)
 fn merge(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = linear_id(gid, nwg, 64u);
-    if (idx >= p.B * p.heads * p.N) {
+    if (idx >= p.b * p.heads * p.n) {
         return;
     }
-    let qi = idx % p.N;
-    let h = (idx / p.N) % p.heads;
-    let b = idx / (p.N * p.heads);
+    let qi = idx % p.n;
+    let h = (idx / p.n) % p.heads;
+    let b = idx / (p.n * p.heads);
     var mx = -3.0e38;
     for (var sp = 0u; sp < p.splits; sp++) {
         mx = max(mx, part[part_base(b, h, qi, sp)]);
@@ -238,7 +238,7 @@ fn merge(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
         l += part[pb + 1u] * exp(part[pb] - mx);
     }
     let inv = 1.0 / l;
-    let ob = (b * p.N + qi) * p.D + h * HD;
+    let ob = (b * p.n + qi) * p.d + h * HD;
     for (var c = 0u; c < HD4; c++) {
         var o = vec4<f32>(0.0);
         for (var sp = 0u; sp < p.splits; sp++) {

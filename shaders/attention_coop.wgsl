@@ -30,12 +30,12 @@ enable wgpu_cooperative_matrix;
 // softmax, the rescaling and the partials run on adapters without cooperative matrices.
 
 struct Params {
-    B: u32,
-    N: u32,
+    b: u32,
+    n: u32,
     heads: u32,
-    D: u32,
+    d: u32,
     scale: f32,
-    R1: u32,
+    r1: u32,
     splits: u32,
     // key tiles (of TK = 16 keys) per split
     tps: u32,
@@ -70,7 +70,7 @@ var<workgroup> Os: array<f32, QW * OS>;
 // every row, head and rotate_half partner starts on a vec4), rotated when `tok` is a patch token
 fn load_rope(head: u32, tok: u32, e0: u32) -> vec4<f32> {
     let x = qkv[(head + e0) / 4u];
-    if (tok < p.R1) {
+    if (tok < p.r1) {
         return x;
     }
     var r: vec4<f32>;
@@ -79,7 +79,7 @@ fn load_rope(head: u32, tok: u32, e0: u32) -> vec4<f32> {
     } else {
         r = qkv[(head + e0 - HALF) / 4u];
     }
-    let t = ((tok - p.R1) * HD + e0) / 4u;
+    let t = ((tok - p.r1) * HD + e0) / 4u;
     return x * cos_t[t] + r * sin_t[t];
 }
 
@@ -93,7 +93,7 @@ fn put4(i: u32, v: vec4<f32>) {
 }
 
 fn part_base(b: u32, h: u32, qi: u32, sp: u32) -> u32 {
-    return (((b * p.heads + h) * p.N + qi) * p.splits + sp) * (HD + 2u);
+    return (((b * p.heads + h) * p.n + qi) * p.splits + sp) * (HD + 2u);
 }
 
 @compute @workgroup_size(WG)
@@ -105,8 +105,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     let b = wg.z / p.splits;
     let sp = wg.z % p.splits;
     let q0 = wg.x * QW;
-    let stride = 3u * p.D;
-    let img = b * p.N;
+    let stride = 3u * p.d;
+    let img = b * p.n;
     // the query row this invocation keeps the softmax state of (li < 64)
     let row = li;
     var m = -3.0e38;
@@ -124,7 +124,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             let qi = q0 + 32u * r + e / HD4;
             let e0 = 4u * (e % HD4);
             var v = vec4<f32>(0.0);
-            if (qi < p.N) {
+            if (qi < p.n) {
                 v = load_rope((img + qi) * stride + h * HD, qi, e0) * p.scale;
             }
             put4((e / HD4) * KS + e0, v);
@@ -150,7 +150,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         Os[e] = 0.0;
     }
 
-    let tiles = (p.N + TK - 1u) / TK;
+    let tiles = (p.n + TK - 1u) / TK;
     let t_end = min(tiles, (sp + 1u) * p.tps);
     for (var t = sp * p.tps; t < t_end; t++) {
         // K (RoPE) and V of 16 keys, zero past the last token
@@ -160,10 +160,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             let e0 = 4u * (e % HD4);
             var kv = vec4<f32>(0.0);
             var vv = vec4<f32>(0.0);
-            if (kj < p.N) {
-                let kb = (img + kj) * stride + p.D + h * HD;
+            if (kj < p.n) {
+                let kb = (img + kj) * stride + p.d + h * HD;
                 kv = load_rope(kb, kj, e0);
-                vv = qkv[(kb + p.D + e0) / 4u];
+                vv = qkv[(kb + p.d + e0) / 4u];
             }
             put4(j * KS + e0, kv);
             put4((TK + j) * KS + e0, vv);
@@ -191,7 +191,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         workgroupBarrier();
         // online softmax, one invocation per query row
         if (row < QW) {
-            let n_here = min(TK, p.N - t * TK);
+            let n_here = min(TK, p.n - t * TK);
             var mt = m;
             for (var j = 0u; j < n_here; j++) {
                 mt = max(mt, Ss[row * SS + j]);
@@ -250,8 +250,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             let r = e / HD;
             let c = e % HD;
             let qi = q0 + r;
-            if (qi < p.N) {
-                out[(img + qi) * p.D + h * HD + c] = Os[r * OS + c] / Ss[r * SS + 1u];
+            if (qi < p.n) {
+                out[(img + qi) * p.d + h * HD + c] = Os[r * OS + c] / Ss[r * SS + 1u];
             }
         }
     } else {
@@ -259,7 +259,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             let r = e / (HD + 2u);
             let c = e % (HD + 2u);
             let qi = q0 + r;
-            if (qi < p.N) {
+            if (qi < p.n) {
                 var v: f32;
                 if (c < 2u) {
                     v = Ss[r * SS + c];

@@ -3,7 +3,7 @@
 
 struct Params {
     rows: u32,
-    I: u32,
+    i: u32,
     _pad0: u32,
     _pad1: u32,
 }
@@ -17,13 +17,13 @@ override ACT: u32 = 1u;
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = linear_id(gid, nwg, 256u);
-    if (idx >= p.rows * p.I) {
+    if (idx >= p.rows * p.i) {
         return;
     }
-    let r = idx / p.I;
-    let i = idx % p.I;
-    let gate = g[r * 2u * p.I + i];
-    let up = g[r * 2u * p.I + p.I + i];
+    let r = idx / p.i;
+    let i = idx % p.i;
+    let gate = g[r * 2u * p.i + i];
+    let up = g[r * 2u * p.i + p.i + i];
     var a = 0.0;
     if (ACT == 0u) {
         a = gelu(gate);

@@ -5,7 +5,7 @@
 
 struct Params {
     cells: u32,
-    C: u32,
+    c: u32,
     _pad0: u32,
     _pad1: u32,
 }
@@ -26,12 +26,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     var n = 0.0;
     var d = 0.0;
     var r = 0.0;
-    let base = cell * p.C;
-    for (var c = 0u; c < p.C; c++) {
+    let base = cell * p.c;
+    for (var c = 0u; c < p.c; c++) {
         let f = phi[base + c];
         n += w[c] * f;
-        d += w[p.C + c] * f;
-        r += w[2u * p.C + c] * f;
+        d += w[p.c + c] * f;
+        r += w[2u * p.c + c] * f;
     }
     pi[cell] = 1.0 / (1.0 + exp(-(n + b[0])));
     pref[cell] = (d + b[1]) + (r + b[2]);

@@ -13,9 +13,9 @@
 // depend on how the tokens are chunked. Ragged N, K, C are zero-padded; padded prototypes never win.
 
 struct Params {
-    N: u32,
-    K: u32,
-    C: u32,
+    n: u32,
+    k: u32,
+    c: u32,
     _pad0: u32,
 }
 
@@ -55,7 +55,7 @@ fn fold(x: vec4<f32>, kb: u32, s: f32, k: u32) -> vec2<u32> {
     var bs = s;
     var bk = k;
     for (var j = 0u; j < 4u; j++) {
-        if (kb + j < p.K && better(x[j], kb + j, bs, bk)) {
+        if (kb + j < p.k && better(x[j], kb + j, bs, bk)) {
             bs = x[j];
             bk = kb + j;
         }
@@ -64,12 +64,12 @@ fn fold(x: vec4<f32>, kb: u32, s: f32, k: u32) -> vec2<u32> {
 }
 
 fn put_scores(n: u32, kb: u32, x: vec4<f32>) {
-    if (n >= p.N) {
+    if (n >= p.n) {
         return;
     }
     for (var j = 0u; j < 4u; j++) {
-        if (kb + j < p.K) {
-            out[n * p.K + kb + j] = x[j];
+        if (kb + j < p.k) {
+            out[n * p.k + kb + j] = x[j];
         }
     }
 }
@@ -80,7 +80,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         @builtin(local_invocation_id) lid: vec3<u32>,
         @builtin(local_invocation_index) li: u32) {
     let n0 = (wg.x + wg.y * nwg.x) * BN;
-    if (n0 >= p.N) {
+    if (n0 >= p.n) {
         return;
     }
     // staging: thread li loads channels lc..lc+3 of token row lr and of prototype row lr
@@ -89,8 +89,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     let zrow = n0 + lr;
     // compute: thread (x, y) owns tokens t0..t0+3 and, in each tile, prototypes kb..kb+3
     let t0 = n0 + lid.y * 4u;
-    let ktiles = (p.K + BK - 1u) / BK;
-    let ctiles = (p.C + BC - 1u) / BC;
+    let ktiles = (p.k + BK - 1u) / BK;
+    let ctiles = (p.c + BC - 1u) / BC;
 
     var best: Best;
     best.s = vec4<f32>(NEG);
@@ -108,12 +108,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
                 let c = c0 + i;
                 var zv = 0.0;
                 var bv = 0.0;
-                if (c < p.C) {
-                    if (zrow < p.N) {
-                        zv = tokens[zrow * p.C + c];
+                if (c < p.c) {
+                    if (zrow < p.n) {
+                        zv = tokens[zrow * p.c + c];
                     }
-                    if (brow < p.K) {
-                        bv = bank[brow * p.C + c];
+                    if (brow < p.k) {
+                        bv = bank[brow * p.c + c];
                     }
                 }
                 Zs[(lc + i) * 16u + lr / 4u][lr % 4u] = zv;
@@ -139,10 +139,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             workgroupBarrier();
         }
         let kb = kt * BK + lid.x * 4u;
-        if (kb < p.K) {
+        if (kb < p.k) {
             var h4 = vec4<f32>(0.0);
             for (var j = 0u; j < 4u; j++) {
-                if (kb + j < p.K) {
+                if (kb + j < p.k) {
                     h4[j] = hn[kb + j];
                 }
             }
@@ -185,7 +185,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
                 }
             }
             for (var i = 0u; i < 4u; i++) {
-                if (t0 + i < p.N) {
+                if (t0 + i < p.n) {
                     out[2u * (t0 + i)] = s[i];
                     out[2u * (t0 + i) + 1u] = f32(k[i]);
                 }

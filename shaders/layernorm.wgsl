@@ -3,7 +3,7 @@
 
 struct Params {
     rows: u32,
-    D: u32,
+    d: u32,
     eps: f32,
     _pad: u32,
 }
@@ -39,19 +39,19 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     if (row >= p.rows) {
         return;
     }
-    let base = row * p.D;
+    let base = row * p.d;
     var s = 0.0;
-    for (var d = li; d < p.D; d += WG) {
+    for (var d = li; d < p.d; d += WG) {
         s += x[base + d];
     }
-    let mean = workgroup_sum(s, li) / f32(p.D);
+    let mean = workgroup_sum(s, li) / f32(p.d);
     var v = 0.0;
-    for (var d = li; d < p.D; d += WG) {
+    for (var d = li; d < p.d; d += WG) {
         let c = x[base + d] - mean;
         v += c * c;
     }
-    let inv = inverseSqrt(workgroup_sum(v, li) / f32(p.D) + p.eps);
-    for (var d = li; d < p.D; d += WG) {
+    let inv = inverseSqrt(workgroup_sum(v, li) / f32(p.d) + p.eps);
+    for (var d = li; d < p.d; d += WG) {
         y[base + d] = (x[base + d] - mean) * inv * weight[d] + bias[d];
     }
 }

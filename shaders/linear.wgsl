@@ -10,9 +10,9 @@
 //      3 = bias + SiLU.
 
 struct Params {
-    M: u32,
-    N: u32,
-    K: u32,
+    m: u32,
+    n: u32,
+    k: u32,
     rows_per_group: u32,
     group_stride: u32,
     group_offset: u32,
@@ -42,13 +42,13 @@ fn out_row(r: u32) -> u32 {
 }
 
 fn store(r: u32, c0: u32, v: vec4<f32>) {
-    if (r >= p.M) {
+    if (r >= p.m) {
         return;
     }
-    let base = out_row(r) * p.N;
+    let base = out_row(r) * p.n;
     for (var j = 0u; j < 4u; j++) {
         let c = c0 + j;
-        if (c < p.N) {
+        if (c < p.n) {
             let t = v[j] + bias[c];
             let idx = base + c;
             if (EPI == 1u) {
@@ -80,19 +80,19 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     let lk = (li % 4u) * 4u;
     let ar = row0 + lr;
     let bc = col0 + lr;
-    let tiles = (p.K + BK - 1u) / BK;
+    let tiles = (p.k + BK - 1u) / BK;
     for (var t = 0u; t < tiles; t++) {
         let k0 = t * BK + lk;
         for (var i = 0u; i < 4u; i++) {
             let k = k0 + i;
             var av = 0.0;
             var bv = 0.0;
-            if (k < p.K) {
-                if (ar < p.M) {
-                    av = x[ar * p.K + k];
+            if (k < p.k) {
+                if (ar < p.m) {
+                    av = x[ar * p.k + k];
                 }
-                if (bc < p.N) {
-                    bv = w[bc * p.K + k];
+                if (bc < p.n) {
+                    bv = w[bc * p.k + k];
                 }
             }
             As[(lk + i) * 16u + lr / 4u][lr % 4u] = av;

@@ -17,16 +17,16 @@ enable wgpu_cooperative_matrix;
 // writes y with bounds checks and the scattered rows of linear.wgsl:
 // row r lands at (r / rows_per_group) * group_stride + group_offset + r % rows_per_group.
 //
-// EPI: 0 = bias, 1 = bias + GELU, 2 = y += gamma ⊙ (acc + bias), 3 = bias + SiLU (substituted).
+// EPI: 0 = bias, 1 = bias + GELU, 2 = y += gamma ⊙ (acc + bias), 3 = bias + SiLU (an override constant).
 //
 // Sections: `coop` is the real kernel; `emul` replaces the three matrix steps (accumulators,
 // multiply-add, store to Cs) by scalar loops over the same As/Bs/Cs layout, so that staging, the
 // f16 unpacking, the epilogue and the scatter are tested on adapters without cooperative matrices.
 
 struct Params {
-    M: u32,
-    N: u32,
-    K: u32,
+    m: u32,
+    n: u32,
+    k: u32,
     rows_per_group: u32,
     group_stride: u32,
     group_offset: u32,
@@ -34,7 +34,7 @@ struct Params {
     _pad1: u32,
 }
 
-const EPI: u32 = {{EPI}}u;
+override EPI: u32 = 0u;
 const WG: u32 = {{WG}}u;
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -89,8 +89,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
 //#end
 
     // rows of w start on 16-byte boundaries when K % 8 == 0: 8 halves per vec4<u32> load
-    let w_vec = p.K % 8u == 0u;
-    let tiles = (p.K + BK - 1u) / BK;
+    let w_vec = p.k % 8u == 0u;
+    let tiles = (p.k + BK - 1u) / BK;
     for (var t = 0u; t < tiles; t++) {
         let k0 = t * BK;
         // A: 64 × 32 floats of x, consecutive invocations on consecutive k
@@ -98,8 +98,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
             let r = e / BK;
             let k = e % BK;
             var v = 0.0;
-            if (row0 + r < p.M && k0 + k < p.K) {
-                v = x[(row0 + r) * p.K + k0 + k];
+            if (row0 + r < p.m && k0 + k < p.k) {
+                v = x[(row0 + r) * p.k + k0 + k];
             }
             // clamped to f16's range, as the portable f16 GEMM stages activations
             As[r * AS + k] = f16(clamp(v, -65504.0, 65504.0));
@@ -110,8 +110,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
                 let n = e / (BK / 8u);
                 let k = (e % (BK / 8u)) * 8u;
                 var u = vec4<u32>(0u);
-                if (col0 + n < p.N && k0 + k < p.K) {
-                    u = w[((col0 + n) * p.K + k0 + k) / 8u];
+                if (col0 + n < p.n && k0 + k < p.k) {
+                    u = w[((col0 + n) * p.k + k0 + k) / 8u];
                 }
                 let b = n * AS + k;
                 for (var j = 0u; j < 4u; j++) {
@@ -125,8 +125,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
                 let n = e / BK;
                 let k = e % BK;
                 var h = f16(0.0);
-                if (col0 + n < p.N && k0 + k < p.K) {
-                    h = w_half((col0 + n) * p.K + k0 + k);
+                if (col0 + n < p.n && k0 + k < p.k) {
+                    h = w_half((col0 + n) * p.k + k0 + k);
                 }
                 Bs[n * AS + k] = h;
             }
@@ -174,9 +174,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     for (var e = li; e < BM * BN; e += WG) {
         let r = row0 + e / BN;
         let c = col0 + e % BN;
-        if (r < p.M && c < p.N) {
+        if (r < p.m && c < p.n) {
             let t = Cs[(e / BN) * CS + e % BN] + bias[c];
-            let idx = out_row(r) * p.N + c;
+            let idx = out_row(r) * p.n + c;
             if (EPI == 1u) {
                 y[idx] = gelu(t);
             } else if (EPI == 2u) {

@@ -3,14 +3,14 @@
 // src: tokens [B·N, D] (patches after R1 prefix tokens, row-major); dst: [B·gh·gw, D].
 
 struct Params {
-    B: u32,
-    N: u32,
-    R1: u32,
-    Hp: u32,
-    Wp: u32,
+    b: u32,
+    n: u32,
+    r1: u32,
+    hp: u32,
+    wp: u32,
     gh: u32,
     gw: u32,
-    D: u32,
+    d: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -21,23 +21,23 @@ struct Params {
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = linear_id(gid, nwg, 256u);
     let cells = p.gh * p.gw;
-    if (idx >= p.B * cells * p.D) {
+    if (idx >= p.b * cells * p.d) {
         return;
     }
-    let d = idx % p.D;
-    let bc = idx / p.D;
+    let d = idx % p.d;
+    let bc = idx / p.d;
     let b = bc / cells;
     let cell = bc % cells;
     let i = cell / p.gw;
     let j = cell % p.gw;
-    let r0 = (i * p.Hp) / p.gh;
-    let r1 = ((i + 1u) * p.Hp + p.gh - 1u) / p.gh;
-    let c0 = (j * p.Wp) / p.gw;
-    let c1 = ((j + 1u) * p.Wp + p.gw - 1u) / p.gw;
+    let r0 = (i * p.hp) / p.gh;
+    let r1 = ((i + 1u) * p.hp + p.gh - 1u) / p.gh;
+    let c0 = (j * p.wp) / p.gw;
+    let c1 = ((j + 1u) * p.wp + p.gw - 1u) / p.gw;
     var s = 0.0;
     for (var r = r0; r < r1; r++) {
         for (var c = c0; c < c1; c++) {
-            s += src[(b * p.N + p.R1 + r * p.Wp + c) * p.D + d];
+            s += src[(b * p.n + p.r1 + r * p.wp + c) * p.d + d];
         }
     }
     dst[idx] = s / f32((r1 - r0) * (c1 - c0));

@@ -3,13 +3,13 @@
 // coordinate, second from the column, tiled twice). out[d] = q[d]·cos[d] + rotate_half(q)[d]·sin[d].
 
 struct Params {
-    B: u32,
-    N: u32,
-    R1: u32,
-    Np: u32,
+    b: u32,
+    n: u32,
+    r1: u32,
+    np: u32,
     heads: u32,
     hd: u32,
-    D: u32,
+    d: u32,
     _pad: u32,
 }
 
@@ -24,18 +24,18 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let half_d = p.hd / 2u;
     // one invocation per (image, pidx, q|k, head, pair)
     let per_patch = 2u * p.heads * half_d;
-    if (idx >= p.B * p.Np * per_patch) {
+    if (idx >= p.b * p.np * per_patch) {
         return;
     }
     let bp = idx / per_patch;
     let e = idx % per_patch;
-    let b = bp / p.Np;
-    let pidx = bp % p.Np;
+    let b = bp / p.np;
+    let pidx = bp % p.np;
     let which = e / (p.heads * half_d);      // 0: q, 1: k
     let h = (e / half_d) % p.heads;
     let j = e % half_d;
-    let row = b * p.N + p.R1 + pidx;
-    let base = row * 3u * p.D + which * p.D + h * p.hd;
+    let row = b * p.n + p.r1 + pidx;
+    let base = row * 3u * p.d + which * p.d + h * p.hd;
     let x1 = qkv[base + j];
     let x2 = qkv[base + j + half_d];
     let t = pidx * p.hd;

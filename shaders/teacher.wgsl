@@ -14,9 +14,9 @@
 // Ragged N, K, C are zero-padded; padded prototypes are masked out of the softmax.
 
 struct Params {
-    N: u32,
-    K: u32,
-    C: u32,
+    n: u32,
+    k: u32,
+    c: u32,
     _pad0: u32,
     inv_tau: f32,
     map_mean: f32,
@@ -60,12 +60,12 @@ fn online(x: vec4<f32>, valid: vec4<bool>, s4: vec4<f32>, st: vec3<f32>) -> vec3
 }
 
 fn put_logits(n: u32, kb: u32, x: vec4<f32>) {
-    if (n >= p.N) {
+    if (n >= p.n) {
         return;
     }
     for (var j = 0u; j < 4u; j++) {
-        if (kb + j < p.K) {
-            alpha[n * p.K + kb + j] = x[j];
+        if (kb + j < p.k) {
+            alpha[n * p.k + kb + j] = x[j];
         }
     }
 }
@@ -76,7 +76,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         @builtin(local_invocation_id) lid: vec3<u32>,
         @builtin(local_invocation_index) li: u32) {
     let n0 = (wg.x + wg.y * nwg.x) * BN;
-    if (n0 >= p.N) {
+    if (n0 >= p.n) {
         return;
     }
     // staging: thread li loads channels lc..lc+3 of token row lr and of prototype row lr
@@ -85,8 +85,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     let zrow = n0 + lr;
     // compute: thread (x, y) owns tokens t0..t0+3 and, in each tile, prototypes kb..kb+3
     let t0 = n0 + lid.y * 4u;
-    let ktiles = (p.K + BK - 1u) / BK;
-    let ctiles = (p.C + BC - 1u) / BC;
+    let ktiles = (p.k + BK - 1u) / BK;
+    let ctiles = (p.c + BC - 1u) / BC;
 
     var st0 = vec3<f32>(NEG, 0.0, 0.0);
     var st1 = vec3<f32>(NEG, 0.0, 0.0);
@@ -107,12 +107,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
                 let c = c0 + i;
                 var zv = 0.0;
                 var bv = 0.0;
-                if (c < p.C) {
-                    if (zrow < p.N) {
-                        zv = (tokens[zrow * p.C + c] - tmean[c]) / tstd[c];
+                if (c < p.c) {
+                    if (zrow < p.n) {
+                        zv = (tokens[zrow * p.c + c] - tmean[c]) / tstd[c];
                     }
-                    if (brow < p.K) {
-                        bv = bank[brow * p.C + c];
+                    if (brow < p.k) {
+                        bv = bank[brow * p.c + c];
                     }
                 }
                 qs += zv * zv;
@@ -152,11 +152,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         }
         let sc = inv_norm[lid.y] * p.inv_tau;
         let kb = kt * BK + lid.x * 4u;
-        if (kb < p.K) {
-            let valid = vec4<u32>(kb, kb + 1u, kb + 2u, kb + 3u) < vec4<u32>(p.K);
+        if (kb < p.k) {
+            let valid = vec4<u32>(kb, kb + 1u, kb + 2u, kb + 3u) < vec4<u32>(p.k);
             var s4 = vec4<f32>(0.0);
             for (var j = 0u; j < 4u; j++) {
-                if (kb + j < p.K) {
+                if (kb + j < p.k) {
                     s4[j] = scores[kb + j];
                 }
             }
@@ -199,7 +199,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
     if (lid.x == 0u) {
         let d = (f / l - vec4<f32>(p.map_mean)) / p.map_std;
         for (var i = 0u; i < 4u; i++) {
-            if (t0 + i < p.N) {
+            if (t0 + i < p.n) {
                 dhat[t0 + i] = d[i];
             }
         }
@@ -208,13 +208,13 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>,
         let inv_l = 1.0 / l;
         for (var i = 0u; i < 4u; i++) {
             let n = t0 + i;
-            if (n < p.N) {
+            if (n < p.n) {
                 for (var kt = 0u; kt < ktiles; kt++) {
                     let kb = kt * BK + lid.x * 4u;
                     for (var j = 0u; j < 4u; j++) {
                         let k = kb + j;
-                        if (k < p.K) {
-                            let idx = n * p.K + k;
+                        if (k < p.k) {
+                            let idx = n * p.k + k;
                             alpha[idx] = exp(alpha[idx] - mx[i]) * inv_l[i];
                         }
                     }

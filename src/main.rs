@@ -396,6 +396,13 @@ enum Command {
     FitTeacher(FitTeacherArgs),
     /// Non-ground PNG masks → ground .npy masks at a token grid (majority vote, ties non-ground).
     GridMasks(GridMasksArgs),
+    /// Write every kernel travpro builds (each op × variant, as the device receives it) into a
+    /// directory, one `<key>.wgsl` each; no GPU needed.
+    Kernels {
+        /// output directory
+        #[arg(long)]
+        dump: PathBuf,
+    },
 }
 
 /// Usage or model error: exit 2. Some inputs failed: exit 1.
@@ -1174,6 +1181,11 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Command::Bank(a) => run_bank(a),
         Command::FitTeacher(a) => run_fit_teacher(a),
         Command::GridMasks(a) => run_grid_masks(a),
+        Command::Kernels { dump } => {
+            let n = travpro::ops::dump_kernels(&dump)?;
+            println!("{n} kernels written to {}", dump.display());
+            Ok(())
+        }
     }
 }
 

@@ -19,7 +19,8 @@ const EPILOGUES: [Epilogue; 4] = [
     Epilogue::Silu,
 ];
 
-fn validate(src: &str) -> naga::Module {
+/// Parses and validates `src`, then writes SPIR-V with the override constant `EPI` set to `epi`.
+fn validate(src: &str, epi: Epilogue) -> naga::Module {
     let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| {
         panic!("coop WGSL does not parse:\n{}", e.emit_to_string(src));
     });
@@ -29,9 +30,24 @@ fn validate(src: &str) -> naga::Module {
     )
     .validate(&module)
     .unwrap_or_else(|e| panic!("coop WGSL does not validate:\n{}", e.emit_to_string(src)));
-    // the SPIR-V backend (what the Vulkan device receives) accepts it too
-    naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None)
-        .expect("coop module writes SPIR-V");
+    // the SPIR-V backend (what the Vulkan device receives) accepts it too, EPI set as the
+    // pipeline sets it
+    let mut constants = naga::back::PipelineConstants::default();
+    constants.insert("EPI".to_string(), coop::source(epi, 64, false).constants()[0].1);
+    let (specialised, info) = naga::back::pipeline_constants::process_overrides(
+        &module,
+        &info,
+        Some((naga::ShaderStage::Compute, "main")),
+        &constants,
+    )
+    .expect("EPI applies");
+    naga::back::spv::write_vec(
+        &specialised,
+        &info,
+        &naga::back::spv::Options::default(),
+        None,
+    )
+    .expect("coop module writes SPIR-V");
     module
 }
 
@@ -40,8 +56,8 @@ fn coop_wgsl_validates_in_naga() {
     // workgroups of 4 subgroups at 32 (NVIDIA, AMD RDNA), 64 (AMD wave64) and 16 (Intel)
     for wg in [128, 256, 64] {
         for e in EPILOGUES {
-            validate(&coop::full_wgsl(e, wg, false));
-            validate(&coop::full_wgsl(e, wg, true));
+            validate(&coop::full_wgsl(e, wg, false), e);
+            validate(&coop::full_wgsl(e, wg, true), e);
         }
     }
     // it really is a cooperative-matrix kernel: without the capability naga refuses it

@@ -27,7 +27,14 @@ pub struct Gpu {
     /// bytes of every buffer created through these helpers (buffers live as long as the model
     /// and its batch plans, so this is the peak)
     bytes: AtomicU64,
+    /// every kernel compiled on this device, by `ops::KernelSource` key
+    kernels: KernelCache,
 }
+
+/// Compiled pipelines and their bind-group layouts, by kernel key (`ops::KernelSource::key`).
+type KernelCache = std::sync::Mutex<
+    std::collections::HashMap<String, (wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
+>;
 
 /// Where compiled pipelines are kept between runs: `TRAVPRO_PIPELINE_CACHE` (a directory, or
 /// `0`/`off` for none), else `$XDG_CACHE_HOME/travpro`, else `~/.cache/travpro`.
@@ -331,6 +338,7 @@ impl Gpu {
             cache_loaded: data.as_ref().map_or(0, |d| d.len()),
             cache_saved: std::sync::Mutex::new(on_disk),
             bytes: AtomicU64::new(0),
+            kernels: Default::default(),
         }))
     }
 
@@ -355,7 +363,27 @@ impl Gpu {
             cache_loaded: 0,
             cache_saved: std::sync::Mutex::new(0),
             bytes: AtomicU64::new(0),
+            kernels: Default::default(),
         })
+    }
+
+    /// The kernel compiled under `key` on this device: from the cache, or made by `build` and
+    /// kept (a failed build is not kept).
+    pub fn kernel_cache(
+        &self,
+        key: &str,
+        build: impl FnOnce() -> Result<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
+    ) -> Result<(wgpu::ComputePipeline, wgpu::BindGroupLayout)> {
+        let mut map = self
+            .kernels
+            .lock()
+            .map_err(|_| anyhow::anyhow!("kernel cache poisoned"))?;
+        if let Some(k) = map.get(key) {
+            return Ok(k.clone());
+        }
+        let k = build()?;
+        map.insert(key.to_string(), k.clone());
+        Ok(k)
     }
 
     /// The pipeline cache every kernel is compiled through, if any.

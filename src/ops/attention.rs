@@ -3,25 +3,25 @@
 //! from [`rope::tables`]; [`rope::cpu`] followed by [`cpu`] is the reference). Kernel:
 //! `shaders/attention.wgsl` (head dim, key-tile size and the access section chosen at build).
 
-use super::{rope, Access, Dispatch, Kernel};
+use super::{rope, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
 
 const SRC: &str = include_str!("../../shaders/attention.wgsl");
 const QUERIES_PER_GROUP: usize = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub b: u32,
-    pub n: u32,
-    pub heads: u32,
-    pub d: u32,
-    pub scale: f32,
-    /// prefix tokens (CLS + registers), never rotated
-    pub r1: u32,
-    pub splits: u32,
-    pub tps: u32,
+crate::uniform! {
+    pub struct Params {
+        pub b: u32,
+        pub n: u32,
+        pub heads: u32,
+        pub d: u32,
+        pub scale: f32,
+        /// prefix tokens (CLS + registers), never rotated
+        pub r1: u32,
+        pub splits: u32,
+        pub tps: u32,
+    }
 }
 
 /// Split the key range until a launch has about this many workgroups (4 per SM of a 132-SM
@@ -35,6 +35,23 @@ const MAX_SPLITS: usize = 8;
 /// The most key ranges [`Attention::splits_for`] picks.
 pub fn max_splits() -> usize {
     MAX_SPLITS
+}
+
+/// The kernel for one head dim and key tile, with vec4 or scalar loads, at `entry` (`main`, or
+/// `merge` for the split key ranges' partials).
+pub fn source(head_dim: usize, tk: usize, vec4: bool, entry: &'static str) -> KernelSource {
+    let access = [
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+    ];
+    KernelSource::new::<Params>("attention", SRC, entry, &access)
+        .trusted()
+        .either("vec4", "scalar", vec4)
+        .define("HD", head_dim)
+        .define("TK", tk)
 }
 
 pub struct Attention {
@@ -66,20 +83,8 @@ impl Attention {
             tk /= 2;
         }
         let vec4 = head_dim.is_multiple_of(8);
-        let src = super::select_section(SRC, "vec4", "scalar", vec4)
-            .replace("{{HD}}", &head_dim.to_string())
-            .replace("{{TK}}", &tk.to_string());
-        let access = [
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            Access::ReadWrite,
-        ];
-        let name = format!("attention_hd{head_dim}");
-        let kernel = Kernel::new_trusted(gpu, &name, &src, "main", &[], &access)?;
-        let merge =
-            Kernel::new_trusted(gpu, &format!("{name}_merge"), &src, "merge", &[], &access)?;
+        let kernel = source(head_dim, tk, vec4, "main").compile(gpu)?;
+        let merge = source(head_dim, tk, vec4, "merge").compile(gpu)?;
         Ok(Attention {
             kernel,
             merge,

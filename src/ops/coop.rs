@@ -11,7 +11,7 @@
 //! f64 accumulation).
 
 use super::linear::{self, Epilogue, Scatter};
-use super::{Access, Dispatch, Kernel};
+use super::{Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
 
@@ -30,19 +30,28 @@ const EPILOGUES: [Epilogue; 4] = [
 /// The uniform: the portable GEMM's (same M, N, K and scatter).
 pub use super::linear::Params;
 
-/// The kernel source for one epilogue and workgroup size, before the shared math is added
-/// (what [`Kernel::new`] compiles). `emulated`: the matrix steps as scalar loops (see
-/// [`CoopLinear::emulated`]).
-pub fn wgsl(epi: Epilogue, workgroup: u32, emulated: bool) -> String {
-    super::select_section(SRC, "emul", "coop", emulated)
-        .replace("{{EPI}}", &epi.code().to_string())
-        .replace("{{WG}}", &workgroup.to_string())
+/// The kernel for one epilogue (override `EPI`) and workgroup size (define `WG`). `emulated`:
+/// the matrix steps as scalar loops (see [`CoopLinear::emulated`]).
+pub fn source(epi: Epilogue, workgroup: u32, emulated: bool) -> KernelSource {
+    let access = [
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+    ];
+    KernelSource::new::<Params>("linear_coop", SRC, "main", &access)
+        .either("emul", "coop", emulated)
+        .define("WG", workgroup)
+        .constant("EPI", epi.code() as f64)
 }
 
-/// The complete module as the device receives it (directives, shared math, kernel): for
-/// validating the WGSL without a device that can run it.
+/// The complete module as the device receives it (directives, shared math, kernel; override
+/// constants at their defaults): for validating the WGSL without a device that can run it.
 pub fn full_wgsl(epi: Epilogue, workgroup: u32, emulated: bool) -> String {
-    super::with_common(&wgsl(epi, workgroup, emulated))
+    source(epi, workgroup, emulated)
+        .full_wgsl()
+        .unwrap_or_else(|e| panic!("{e:#}"))
 }
 
 /// The cooperative-matrix GEMM kernels, one pipeline per epilogue.
@@ -98,19 +107,9 @@ impl CoopLinear {
         if workgroup > gpu.limits.max_compute_invocations_per_workgroup {
             bail!("cooperative-matrix GEMM: {workgroup} invocations per workgroup not allowed");
         }
-        let access = [
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-        ];
         let mut kernels = Vec::new();
         for e in EPILOGUES {
-            let name = format!("linear_coop_{e:?}").to_lowercase();
-            let src = wgsl(e, workgroup, emulated);
-            let k = Kernel::new(gpu, &name, &src, "main", &[], &access)?;
-            kernels.push((e, k));
+            kernels.push((e, source(e, workgroup, emulated).compile(gpu)?));
         }
         Ok(CoopLinear { kernels, workgroup })
     }

@@ -9,7 +9,8 @@
 //! f16, so |x| must stay below 65504; [`cpu_f16`] is the matching reference.
 
 use super::attention::Attention;
-use super::{rope, Access, Dispatch, Kernel};
+use super::attention::Params;
+use super::{rope, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
 
@@ -27,9 +28,11 @@ pub fn workgroup_bytes(head_dim: usize) -> u32 {
     32 * (hd + 8) * 2 + 64 * 20 * 4 + 64 * 24 * 2 + 64 * (hd + 4) * 4
 }
 
-/// The kernel source for one head dim (a multiple of 16) and workgroup size, before the shared
-/// math is added. `emulated`: the matrix steps as scalar loops (see [`CoopAttention::emulated`]).
-pub fn wgsl(head_dim: usize, workgroup: u32, emulated: bool) -> String {
+/// The kernel for one head dim (a multiple of 16) and workgroup size. `emulated`: the matrix
+/// steps as scalar loops (see [`CoopAttention::emulated`]). The matrix steps over the head dim
+/// are unrolled into the defines `QDECL`, `QLOAD` and `QK` (one cooperative matrix per 16 dims:
+/// WGSL has no arrays of them).
+pub fn source(head_dim: usize, workgroup: u32, emulated: bool) -> KernelSource {
     let blocks = head_dim / 16;
     let (mut decl, mut load, mut qk) = (String::new(), String::new(), String::new());
     for i in 0..blocks {
@@ -44,18 +47,33 @@ pub fn wgsl(head_dim: usize, workgroup: u32, emulated: bool) -> String {
             16 * i
         );
     }
-    super::select_section(SRC, "emul", "coop", emulated)
-        .replace("{{HD}}", &head_dim.to_string())
-        .replace("{{WG}}", &workgroup.to_string())
-        .replace("{{QDECL}}", decl.trim_end())
-        .replace("{{QLOAD}}", load.trim_end())
-        .replace("{{QK}}", qk.trim_end())
+    let access = [
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+    ];
+    let mut src = KernelSource::new::<Params>("attention_coop", SRC, "main", &access)
+        .trusted()
+        .either("emul", "coop", emulated)
+        .define("HD", head_dim)
+        .define("WG", workgroup);
+    if !emulated {
+        src = src
+            .define("QDECL", decl.trim_end())
+            .define("QLOAD", load.trim_end())
+            .define("QK", qk.trim_end());
+    }
+    src
 }
 
 /// The complete module as the device receives it (directives, shared math, kernel): for
 /// validating the WGSL without a device that can run it.
 pub fn full_wgsl(head_dim: usize, workgroup: u32, emulated: bool) -> String {
-    super::with_common(&wgsl(head_dim, workgroup, emulated))
+    source(head_dim, workgroup, emulated)
+        .full_wgsl()
+        .unwrap_or_else(|e| panic!("{e:#}"))
 }
 
 /// The cooperative-matrix attention kernel for one head dim, with the portable kernel's merge.
@@ -125,19 +143,7 @@ impl CoopAttention {
                 "cooperative-matrix attention: {workgroup} invocations per workgroup not allowed"
             );
         }
-        let access = [
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            Access::ReadWrite,
-        ];
-        let name = format!(
-            "attention_coop_hd{head_dim}{}",
-            if emulated { "_emul" } else { "" }
-        );
-        let src = wgsl(head_dim, workgroup, emulated);
-        let kernel = Kernel::new_trusted(gpu, &name, &src, "main", &[], &access)?;
+        let kernel = source(head_dim, workgroup, emulated).compile(gpu)?;
         Ok(CoopAttention {
             kernel,
             portable: Attention::new(gpu, head_dim)?,

@@ -1,26 +1,31 @@
 //! Token embedding: unfold the image into patch rows (the patch-embed Conv2d becomes one GEMM,
 //! see [`super::linear`]) and write the CLS and register tokens. Kernel: `shaders/embed.wgsl`.
 
-use super::{grid_1d, Access, Dispatch, Kernel};
+use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
 const SRC: &str = include_str!("../../shaders/embed.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub b: u32,
-    pub c: u32,
-    pub h: u32,
-    pub w: u32,
-    pub p: u32,
-    pub hp: u32,
-    pub wp: u32,
-    pub n: u32,
-    pub r1: u32,
-    pub d: u32,
-    pub _pad: [u32; 2],
+crate::uniform! {
+    pub struct Params {
+        pub b: u32,
+        pub c: u32,
+        pub h: u32,
+        pub w: u32,
+        pub p: u32,
+        pub hp: u32,
+        pub wp: u32,
+        pub n: u32,
+        pub r1: u32,
+        pub d: u32,
+        pub _pad: [u32; 2],
+    }
+}
+
+/// The kernel at `entry` (`patchify` or `prefix`).
+pub fn source(entry: &'static str) -> KernelSource {
+    KernelSource::new::<Params>("embed", SRC, entry, &[Access::Read, Access::ReadWrite])
 }
 
 /// The shapes both kernels need.
@@ -70,10 +75,9 @@ pub struct Embed {
 
 impl Embed {
     pub fn new(gpu: &Gpu) -> Result<Embed> {
-        let access = [Access::Read, Access::ReadWrite];
         Ok(Embed {
-            patchify: Kernel::new(gpu, "patchify", SRC, "patchify", &[], &access)?,
-            prefix: Kernel::new(gpu, "prefix", SRC, "prefix", &[], &access)?,
+            patchify: source("patchify").compile(gpu)?,
+            prefix: source("prefix").compile(gpu)?,
         })
     }
 

@@ -2,7 +2,7 @@
 //! stride, resize like PIL's antialiased BILINEAR when the size differs, normalise with the
 //! ImageNet mean and std into CHW floats. Kernel: `shaders/frame.wgsl`.
 
-use super::{grid_1d, Access, Dispatch, Kernel};
+use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
 
@@ -118,17 +118,17 @@ impl<'a> Frame<'a> {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub src_w: u32,
-    pub src_h: u32,
-    pub stride: u32,
-    pub format: u32,
-    pub src_offset: u32,
-    pub dst_w: u32,
-    pub dst_h: u32,
-    pub dst_offset: u32,
+crate::uniform! {
+    pub struct Params {
+        pub src_w: u32,
+        pub src_h: u32,
+        pub stride: u32,
+        pub format: u32,
+        pub src_offset: u32,
+        pub dst_w: u32,
+        pub dst_h: u32,
+        pub dst_offset: u32,
+    }
 }
 
 impl Params {
@@ -153,15 +153,18 @@ impl Params {
     }
 }
 
+pub fn source() -> KernelSource {
+    KernelSource::new::<Params>("frame", SRC, "main", &[Access::Read, Access::ReadWrite])
+}
+
 pub struct FrameOp {
     kernel: Kernel,
 }
 
 impl FrameOp {
     pub fn new(gpu: &Gpu) -> Result<FrameOp> {
-        let access = [Access::Read, Access::ReadWrite];
         Ok(FrameOp {
-            kernel: Kernel::new(gpu, "frame", SRC, "main", &[], &access)?,
+            kernel: source().compile(gpu)?,
         })
     }
 

@@ -1,18 +1,18 @@
 //! Gated MLP activation `act(gate) · up` (DINOv3's SwiGLU variant, `use_gated_mlp`).
 //! Kernel: `shaders/glu.wgsl`.
 
-use super::{grid_1d, Access, Dispatch, Kernel};
+use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
 const SRC: &str = include_str!("../../shaders/glu.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub rows: u32,
-    pub i: u32,
-    pub _pad: [u32; 2],
+crate::uniform! {
+    pub struct Params {
+        pub rows: u32,
+        pub i: u32,
+        pub _pad: [u32; 2],
+    }
 }
 
 /// The gate's activation.
@@ -22,19 +22,24 @@ pub enum Act {
     Silu,
 }
 
+/// The kernel for one gate activation (override `ACT`).
+pub fn source(act: Act) -> KernelSource {
+    let code = match act {
+        Act::Gelu => 0.0,
+        Act::Silu => 1.0,
+    };
+    KernelSource::new::<Params>("glu", SRC, "main", &[Access::Read, Access::ReadWrite])
+        .constant("ACT", code)
+}
+
 pub struct Glu {
     kernel: Kernel,
 }
 
 impl Glu {
     pub fn new(gpu: &Gpu, act: Act) -> Result<Glu> {
-        let code = match act {
-            Act::Gelu => 0.0,
-            Act::Silu => 1.0,
-        };
-        let access = [Access::Read, Access::ReadWrite];
         Ok(Glu {
-            kernel: Kernel::new(gpu, "glu", SRC, "main", &[("ACT", code)], &access)?,
+            kernel: source(act).compile(gpu)?,
         })
     }
 

@@ -1,18 +1,29 @@
 //! The two heads at every cell: `π = σ(nonground·φ + b)` and `d = preference·φ + b`, plus the
 //! site adapter's `residual·φ + b` when one is active. Kernel: `shaders/heads.wgsl`.
 
-use super::{grid_1d, Access, Dispatch, Kernel};
+use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
 const SRC: &str = include_str!("../../shaders/heads.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub cells: u32,
-    pub c: u32,
-    pub _pad: [u32; 2],
+crate::uniform! {
+    pub struct Params {
+        pub cells: u32,
+        pub c: u32,
+        pub _pad: [u32; 2],
+    }
+}
+
+pub fn source() -> KernelSource {
+    let access = [
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+    ];
+    KernelSource::new::<Params>("heads", SRC, "main", &access)
 }
 
 pub struct Heads {
@@ -21,15 +32,8 @@ pub struct Heads {
 
 impl Heads {
     pub fn new(gpu: &Gpu) -> Result<Heads> {
-        let access = [
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            Access::ReadWrite,
-        ];
         Ok(Heads {
-            kernel: Kernel::new(gpu, "heads", SRC, "main", &[], &access)?,
+            kernel: source().compile(gpu)?,
         })
     }
 

@@ -4,7 +4,7 @@
 //! `MODE` = 1 writes every score (out [N, K]): k-means++ distances and the readout's logits
 //! (hn = 0). Tokens arrive standardised and ℓ2-normalised.
 
-use super::{grid_1d, Access, Dispatch, Kernel};
+use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
@@ -13,13 +13,20 @@ const SRC: &str = include_str!("../../shaders/kmeans.wgsl");
 /// Tokens per workgroup (the kernel's `BN`).
 pub const TOKENS_PER_GROUP: usize = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub n: u32,
-    pub k: u32,
-    pub c: u32,
-    pub _pad0: u32,
+crate::uniform! {
+    pub struct Params {
+        pub n: u32,
+        pub k: u32,
+        pub c: u32,
+        pub _pad0: u32,
+    }
+}
+
+/// The assignment (`all` false: best score and its k) or every score (override `MODE`).
+pub fn source(all: bool) -> KernelSource {
+    let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite];
+    KernelSource::new::<Params>("kmeans", SRC, "main", &access)
+        .constant("MODE", if all { 1.0 } else { 0.0 })
 }
 
 /// Both variants of the kernel.
@@ -30,10 +37,9 @@ pub struct Scores {
 
 impl Scores {
     pub fn new(gpu: &Gpu) -> Result<Scores> {
-        let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite];
         Ok(Scores {
-            assign: Kernel::new(gpu, "kmeans_assign", SRC, "main", &[("MODE", 0.0)], &access)?,
-            all: Kernel::new(gpu, "kmeans_scores", SRC, "main", &[("MODE", 1.0)], &access)?,
+            assign: source(false).compile(gpu)?,
+            all: source(true).compile(gpu)?,
         })
     }
 

@@ -1,18 +1,23 @@
 //! LayerNorm over the last dimension (torch.nn.LayerNorm). Kernel: `shaders/layernorm.wgsl`.
 
-use super::{grid_rows, Access, Dispatch, Kernel};
+use super::{grid_rows, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
 const SRC: &str = include_str!("../../shaders/layernorm.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub rows: u32,
-    pub d: u32,
-    pub eps: f32,
-    pub _pad: u32,
+crate::uniform! {
+    pub struct Params {
+        pub rows: u32,
+        pub d: u32,
+        pub eps: f32,
+        pub _pad: u32,
+    }
+}
+
+pub fn source() -> KernelSource {
+    let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite];
+    KernelSource::new::<Params>("layernorm", SRC, "main", &access)
 }
 
 pub struct LayerNorm {
@@ -21,9 +26,8 @@ pub struct LayerNorm {
 
 impl LayerNorm {
     pub fn new(gpu: &Gpu) -> Result<LayerNorm> {
-        let access = [Access::Read, Access::Read, Access::Read, Access::ReadWrite];
         Ok(LayerNorm {
-            kernel: Kernel::new(gpu, "layernorm", SRC, "main", &[], &access)?,
+            kernel: source().compile(gpu)?,
         })
     }
 

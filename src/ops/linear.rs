@@ -1,32 +1,30 @@
 //! `y = epilogue(x · wᵀ + bias)`: the GEMM behind every projection (QKV, out-proj, MLP, patch
 //! embedding, head projection).
 //!
-//! Kernels: `shaders/linear_tiled.wgsl`, a template expanded here for each tile shape
-//! ([`Tile`]), precision ([`Precision`]) and load path (vec4 when K % 4 == 0 and N % 4 == 0,
-//! scalar otherwise), compiled on first use without runtime bounds checks (every access is
+//! Kernels: `shaders/linear_tiled.wgsl`, specialised by [`source`] for each tile shape
+//! ([`Tile`]: defines), precision ([`Precision`]: section f32 or f16), load path (section vec4
+//! when K % 4 == 0 and N % 4 == 0, scalar otherwise) and epilogue (override `EPI`), compiled
+//! on first use without runtime bounds checks (every access is
 //! guarded in the kernel, buffer sizes are checked here); `shaders/linear.wgsl`, the previous
 //! 64 × 64 kernel ([`Tile::Legacy64`], f32 only), kept for comparison.
 
-use super::{Access, Dispatch, Kernel};
+use super::{Access, Dispatch, KernelSource};
 use crate::gpu::Gpu;
-use anyhow::{anyhow, bail, Result};
-use std::collections::HashMap;
-use std::fmt::Write as _;
-use std::sync::Mutex;
+use anyhow::{bail, Result};
 
 const LEGACY_SRC: &str = include_str!("../../shaders/linear.wgsl");
 const TILED_SRC: &str = include_str!("../../shaders/linear_tiled.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub m: u32,
-    pub n: u32,
-    pub k: u32,
-    pub rows_per_group: u32,
-    pub group_stride: u32,
-    pub group_offset: u32,
-    pub _pad: [u32; 2],
+crate::uniform! {
+    pub struct Params {
+        pub m: u32,
+        pub n: u32,
+        pub k: u32,
+        pub rows_per_group: u32,
+        pub group_stride: u32,
+        pub group_offset: u32,
+        pub _pad: [u32; 2],
+    }
 }
 
 /// What happens to `acc + bias` before it is stored.
@@ -245,240 +243,35 @@ pub fn vec4_path(n: usize, k: usize) -> bool {
     n > 0 && k > 0 && n.is_multiple_of(4) && k.is_multiple_of(4)
 }
 
-/// Expands `shaders/linear_tiled.wgsl` for one tile, precision and load path.
-pub fn tiled_source(tile: Tile, precision: Precision, vec4: bool) -> String {
-    assert!(
-        Tile::tiled().contains(&tile),
-        "{tile:?} is not a template tile"
-    );
+const ACCESS: [Access; 5] = [
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::Read,
+    Access::ReadWrite,
+];
+
+/// The kernel for one tile, precision, epilogue and load path: `shaders/linear_tiled.wgsl`
+/// specialised (or `shaders/linear.wgsl` for [`Tile::Legacy64`], f32 and scalar only).
+pub fn source(tile: Tile, precision: Precision, epi: Epilogue, vec4: bool) -> KernelSource {
+    if tile == Tile::Legacy64 {
+        return KernelSource::new::<Params>("linear_legacy", LEGACY_SRC, "main", &ACCESS)
+            .constant("EPI", epi.code() as f64);
+    }
+    assert!(tile != Tile::Auto, "a concrete tile");
     let Shape { bm, bn, bk, tm, tn } = tile.shape();
-    let (tx, ty) = (bn / tn, bm / tm);
-    assert_eq!(tx * ty, 256, "256 threads per workgroup");
+    assert_eq!((bn / tn) * (bm / tm), 256, "256 threads per workgroup");
     assert!(tm % 4 == 0 && tn % 4 == 0 && bk % 4 == 0);
-    let (rb, cb) = (tm / 4, tn / 4);
-    let f16 = precision == Precision::F16;
-    let st = if f16 { "vec4<f16>" } else { "vec4<f32>" };
-    let (xt, wt, yt) = match (vec4, f16) {
-        (true, false) => ("vec4<f32>", "vec4<f32>", "vec4<f32>"),
-        (true, true) => ("vec4<f32>", "vec4<f16>", "vec4<f32>"),
-        (false, false) => ("f32", "f32", "f32"),
-        (false, true) => ("f32", "f16", "f32"),
-    };
-    const LANES: [&str; 4] = ["x", "y", "z", "w"];
-
-    let mut acc = String::new();
-    for r in 0..tm {
-        for c in 0..cb {
-            let _ = writeln!(acc, "    var acc_{r}_{c} = vec4<f32>(0.0);");
-        }
-    }
-
-    // staging: A from x (rows of the output tile), B from w (columns). Each thread owns fixed
-    // slots of both tiles; the next tile's values are fetched into registers before the
-    // product over the current one (its global latency hidden behind the arithmetic) and
-    // stashed in workgroup memory after it.
-    let (mut decl, mut fetch, mut stash) = (String::new(), String::new(), String::new());
-    for (pre, tile_name, src, len, first, limit, act) in [
-        ("sa", "As", "x", bm, "row0", "p.M", true),
-        ("sb", "Bs", "w", bn, "col0", "p.N", false),
-    ] {
-        // activations are f32 in memory: converted (clamped to the f16 range) when staged
-        let conv = |v: &str| -> String {
-            match (f16 && act, vec4) {
-                (true, true) => {
-                    format!("vec4<f16>(clamp({v}, vec4<f32>(-65504.0), vec4<f32>(65504.0)))")
-                }
-                (true, false) => format!("f16(clamp({v}, -65504.0, 65504.0))"),
-                _ => v.to_string(),
-            }
-        };
-        let zero = match (vec4, f16 && !act) {
-            (true, false) => "vec4<f32>(0.0)",
-            (true, true) => "vec4<f16>(0.0)",
-            (false, false) => "f32(0.0)",
-            (false, true) => "f16(0.0)",
-        };
-        // vec4 path: a slot is 4 consecutive k of one row; scalar path: one k
-        let per_row = if vec4 { bk / 4 } else { bk };
-        let count = len * per_row;
-        for i in 0..count.div_ceil(256) {
-            let v = format!("{pre}{i}");
-            let _ = writeln!(
-                decl,
-                "    let {v}_row = (li + {o}u) / {per_row}u;\n    let {v}_k = (li + {o}u) % {per_row}u;\n    var {v} = {zero};",
-                o = i * 256
-            );
-            // the last slot of a tile smaller than 256 × slots is not every thread's
-            let ok = if (i + 1) * 256 > count {
-                format!("li + {}u < {count}u && ", i * 256)
-            } else {
-                String::new()
-            };
-            let (gk, at) = if vec4 {
-                ("KT + {v}_k * 4u", "g * (p.K / 4u) + gk / 4u")
-            } else {
-                ("KT + {v}_k", "g * p.K + gk")
-            };
-            let gk = gk.replace("{v}", &v);
-            let _ = writeln!(
-                fetch,
-                "    {{\n        let g = {first} + {v}_row;\n        let gk = {gk};\n        {v} = {zero};\n        if ({ok}g < {limit} && gk < p.K) {{\n            {v} = {src}[{at}];\n        }}\n    }}"
-            );
-            let mut body = String::new();
-            if vec4 {
-                let _ = writeln!(
-                    body,
-                    "            let h = {};\n            let base = {v}_k * {len}u + {v}_row / 4u;",
-                    conv(&v)
-                );
-                for (j, lane) in LANES.iter().enumerate() {
-                    let _ = writeln!(
-                        body,
-                        "            {tile_name}[base + {}u][{v}_row % 4u] = h.{lane};",
-                        j * len / 4
-                    );
-                }
-            } else {
-                let _ = writeln!(
-                    body,
-                    "            {tile_name}[{v}_k * {}u + {v}_row / 4u][{v}_row % 4u] = {};",
-                    len / 4,
-                    conv(&v)
-                );
-            }
-            if ok.is_empty() {
-                let _ = write!(stash, "        {{\n{body}        }}\n");
-            } else {
-                let _ = write!(
-                    stash,
-                    "        if (li + {}u < {count}u) {{\n{body}        }}\n",
-                    i * 256
-                );
-            }
-        }
-    }
-    let indent = |s: &str, by: &str| -> String {
-        s.lines().map(|l| format!("{by}{l}\n")).collect::<String>()
-    };
-    let fetch0 = fetch.replace("KT", "0u");
-    let fetch_next = indent(&fetch.replace("KT", "(t + 1u) * BK"), "    ");
-
-    // the product, unrolled over BK
-    let widen = |e: String| {
-        if f16 {
-            format!("vec4<f32>({e})")
-        } else {
-            e
-        }
-    };
-    let mut mma = String::new();
-    for kk in 0..bk {
-        let _ = writeln!(mma, "        {{");
-        for j in 0..rb {
-            let a = widen(format!("As[{}u + lid.y]", kk * bm / 4 + j * ty));
-            let _ = writeln!(mma, "            let a{j} = {a};");
-        }
-        for c in 0..cb {
-            let b = widen(format!("Bs[{}u + lid.x]", kk * bn / 4 + c * tx));
-            let _ = writeln!(mma, "            let b{c} = {b};");
-        }
-        for r in 0..tm {
-            for c in 0..cb {
-                let _ = writeln!(
-                    mma,
-                    "            acc_{r}_{c} += a{}.{} * b{c};",
-                    r / 4,
-                    LANES[r % 4]
-                );
-            }
-        }
-        let _ = writeln!(mma, "        }}");
-    }
-
-    let mut store = String::new();
-    for c in 0..cb {
-        let _ = writeln!(store, "    let c{c} = col0 + ({}u + lid.x) * 4u;", c * tx);
-    }
-    for r in 0..tm {
-        let _ = writeln!(
-            store,
-            "    let r{r} = row0 + ({}u + lid.y) * 4u + {}u;",
-            (r / 4) * ty,
-            r % 4
-        );
-        for c in 0..cb {
-            let _ = writeln!(store, "    store(r{r}, c{c}, acc_{r}_{c});");
-        }
-    }
-
-    let store_fn = if vec4 {
-        "fn store(r: u32, c: u32, acc: vec4<f32>) {
-    if (r >= p.M || c >= p.N) {
-        return;
-    }
-    let t = acc + bias[c / 4u];
-    let idx = (out_row(r) * p.N + c) / 4u;
-    if (idx >= arrayLength(&y)) {
-        return;
-    }
-    if (EPI == 1u) {
-        y[idx] = gelu4(t);
-    } else if (EPI == 2u) {
-        y[idx] = y[idx] + gamma[c / 4u] * t;
-    } else if (EPI == 3u) {
-        y[idx] = silu4(t);
-    } else {
-        y[idx] = t;
-    }
-}"
-    } else {
-        "fn store(r: u32, c0: u32, v: vec4<f32>) {
-    if (r >= p.M) {
-        return;
-    }
-    let base = out_row(r) * p.N;
-    for (var j = 0u; j < 4u; j++) {
-        let c = c0 + j;
-        let idx = base + c;
-        if (c < p.N && idx < arrayLength(&y)) {
-            let t = v[j] + bias[c];
-            if (EPI == 1u) {
-                y[idx] = gelu(t);
-            } else if (EPI == 2u) {
-                y[idx] = y[idx] + gamma[c] * t;
-            } else if (EPI == 3u) {
-                y[idx] = silu(t);
-            } else {
-                y[idx] = t;
-            }
-        }
-    }
-}"
-    };
-
-    let out = TILED_SRC
-        .replace("{{ENABLE}}", if f16 { "enable f16;" } else { "" })
-        .replace("{{XT}}", xt)
-        .replace("{{WT}}", wt)
-        .replace("{{YT}}", yt)
-        .replace("{{ST}}", st)
-        .replace("{{BM}}", &bm.to_string())
-        .replace("{{BN}}", &bn.to_string())
-        .replace("{{BK}}", &bk.to_string())
-        .replace("{{AS_LEN}}", &(bk * bm / 4).to_string())
-        .replace("{{BS_LEN}}", &(bk * bn / 4).to_string())
-        .replace("{{TX}}", &tx.to_string())
-        .replace("{{TY}}", &ty.to_string())
-        .replace("{{STORE_FN}}", store_fn)
-        .replace("{{ACC}}", acc.trim_end())
-        .replace("{{DECL}}", decl.trim_end())
-        .replace("{{FETCH0}}", fetch0.trim_end())
-        .replace("{{STASH}}", stash.trim_end())
-        .replace("{{FETCH}}", fetch_next.trim_end())
-        .replace("{{MMA}}", mma.trim_end())
-        .replace("{{STORE}}", store.trim_end());
-    debug_assert!(!out.contains("{{"), "unexpanded template placeholder");
-    out
+    KernelSource::new::<Params>("linear_tiled", TILED_SRC, "main", &ACCESS)
+        .trusted()
+        .define("BM", bm)
+        .define("BN", bn)
+        .define("BK", bk)
+        .define("TM", tm)
+        .define("TN", tn)
+        .either("f16", "f32", precision == Precision::F16)
+        .either("vec4", "scalar", vec4)
+        .constant("EPI", epi.code() as f64)
 }
 
 /// Where output row `r` lands: `(r / rows_per_group) * group_stride + group_offset + r % rows_per_group`.
@@ -513,14 +306,11 @@ impl Scatter {
     }
 }
 
-type Key = (Tile, Epilogue, bool);
-
 /// The GEMM kernels of one precision and tile choice, compiled on first use (one pipeline per
-/// concrete tile × epilogue × load path).
+/// concrete tile × epilogue × load path, kept in the device's kernel cache).
 pub struct Linear {
     precision: Precision,
     tile: Tile,
-    kernels: Mutex<HashMap<Key, Kernel>>,
 }
 
 impl Linear {
@@ -535,11 +325,7 @@ impl Linear {
         if tile == Tile::Legacy64 && precision != Precision::F32 {
             bail!("the legacy 64×64 GEMM kernel is f32 only");
         }
-        Ok(Linear {
-            precision,
-            tile,
-            kernels: Mutex::new(HashMap::new()),
-        })
+        Ok(Linear { precision, tile })
     }
 
     pub fn precision(&self) -> Precision {
@@ -548,41 +334,6 @@ impl Linear {
 
     pub fn tile(&self) -> Tile {
         self.tile
-    }
-
-    /// The kernel for one concrete tile, epilogue and load path (compiled once).
-    fn kernel(&self, gpu: &Gpu, key: Key) -> Result<Kernel> {
-        let mut map = self
-            .kernels
-            .lock()
-            .map_err(|_| anyhow!("GEMM kernel cache poisoned"))?;
-        if let Some(k) = map.get(&key) {
-            return Ok(k.clone());
-        }
-        let (tile, epi, vec4) = key;
-        let access = [
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-        ];
-        let constants = [("EPI", epi.code() as f64)];
-        let kernel = if tile == Tile::Legacy64 {
-            let name = format!("linear_legacy_{epi:?}").to_lowercase();
-            Kernel::new(gpu, &name, LEGACY_SRC, "main", &constants, &access)?
-        } else {
-            let name = format!(
-                "linear_{tile:?}_{}_{}_{epi:?}",
-                self.precision,
-                if vec4 { "vec4" } else { "scalar" }
-            )
-            .to_lowercase();
-            let src = tiled_source(tile, self.precision, vec4);
-            Kernel::new_trusted(gpu, &name, &src, "main", &constants, &access)?
-        };
-        map.insert(key, kernel.clone());
-        Ok(kernel)
     }
 
     /// Compiles now every pipeline a launch with this epilogue and `n`, `k` may need (each tile
@@ -595,7 +346,7 @@ impl Linear {
         };
         for tile in tiles {
             let vec4 = tile != Tile::Legacy64 && vec4_path(n, k);
-            self.kernel(gpu, (tile, epi, vec4))?;
+            source(tile, self.precision, epi, vec4).compile(gpu)?;
         }
         Ok(())
     }
@@ -645,7 +396,7 @@ impl Linear {
         // bound as vec4 arrays: even an unread gamma must hold one vec4
         let bufs = [x, w, bias, gamma, y];
         let params = launch_params(epi, &bufs, (m, n, k), scatter, n * k * wb, vec4)?;
-        let kernel = self.kernel(gpu, (tile, epi, vec4))?;
+        let kernel = source(tile, self.precision, epi, vec4).compile(gpu)?;
         let s = tile.shape();
         let grid = [n.div_ceil(s.bn) as u32, m.div_ceil(s.bm) as u32, 1];
         Ok(kernel.dispatch(gpu, &params, &bufs, grid))

@@ -1,6 +1,10 @@
 //! Layer 2: ops. One op per file: its WGSL kernel (from `shaders/`), its uniform struct, how it is
 //! dispatched, and a plain CPU reference that the tests hold the GPU to.
 //!
+//! Every kernel is made one way, by a [`KernelSource`] (a `shaders/` file, its uniform, override
+//! constants, defines and sections; see [`source`]); [`catalog`] lists every kernel the crate
+//! builds, for `travpro kernels --dump` and the tests.
+//!
 //! A [`Kernel`] is a compiled pipeline with an explicit bind-group layout: binding 0 is the op's
 //! uniform `Params`, bindings 1.. are storage buffers in the order the kernel declares them.
 //! A [`Dispatch`] is one recorded launch (pipeline, bind group, grid); the model builds all of its
@@ -18,7 +22,10 @@ pub mod layernorm;
 pub mod linear;
 pub mod pool;
 pub mod rope;
+pub mod source;
 pub mod teacher;
+
+pub use source::{KernelSource, Uniform};
 
 use crate::gpu::Gpu;
 use anyhow::Result;
@@ -39,35 +46,15 @@ pub struct Kernel {
     pipeline: wgpu::ComputePipeline,
     layout: wgpu::BindGroupLayout,
     storage: Vec<Access>,
+    /// bytes of the uniform the kernel was declared with
+    uniform_size: usize,
 }
 
 impl Kernel {
-    /// Compiles `source` (with the shared math prepended) at `entry`, specialised by `constants`.
-    pub fn new(
-        gpu: &Gpu,
-        name: &str,
-        source: &str,
-        entry: &str,
-        constants: &[(&str, f64)],
-        storage: &[Access],
-    ) -> Result<Kernel> {
-        Kernel::build(gpu, name, source, entry, constants, storage, false)
-    }
-
-    /// As [`Kernel::new`], compiled without runtime bounds checks: only for kernels that guard
-    /// every buffer access themselves (and whose callers check the buffer sizes).
-    pub fn new_trusted(
-        gpu: &Gpu,
-        name: &str,
-        source: &str,
-        entry: &str,
-        constants: &[(&str, f64)],
-        storage: &[Access],
-    ) -> Result<Kernel> {
-        Kernel::build(gpu, name, source, entry, constants, storage, true)
-    }
-
-    fn build(
+    /// Compiles `source` (with the shared math prepended) at `entry`, specialised by `constants`:
+    /// what [`KernelSource::compile`] calls on a cache miss.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn build(
         gpu: &Gpu,
         name: &str,
         source: &str,
@@ -137,6 +124,7 @@ impl Kernel {
             pipeline,
             layout,
             storage: storage.to_vec(),
+            uniform_size: 0,
         })
     }
 
@@ -153,6 +141,12 @@ impl Kernel {
             buffers.len(),
             self.storage.len(),
             "kernel {} binding count",
+            self.name
+        );
+        assert_eq!(
+            std::mem::size_of::<P>(),
+            self.uniform_size,
+            "kernel {} uniform size",
             self.name
         );
         let uniform = gpu.device.create_buffer(&wgpu::BufferDescriptor {
@@ -412,25 +406,81 @@ pub fn profile(gpu: &Gpu, dispatches: &[&Dispatch]) -> Result<Vec<f64>> {
     Ok(times)
 }
 
-/// Keeps one of two alternative sections of a kernel's source: the lines between `//#<a>` and
-/// `//#end` when `use_a`, those between `//#<b>` and `//#end` otherwise; lines outside both stay.
-pub(crate) fn select_section(src: &str, a: &str, b: &str, use_a: bool) -> String {
-    let (a, b) = (format!("//#{a}"), format!("//#{b}"));
-    let mut out = String::with_capacity(src.len());
-    let mut keep = true;
-    for line in src.lines() {
-        match line.trim() {
-            t if t == a => keep = use_a,
-            t if t == b => keep = !use_a,
-            "//#end" => keep = true,
-            _ if keep => {
-                out.push_str(line);
-                out.push('\n');
+/// Every kernel the crate builds, each op × variant: the GEMM in every tile, precision, epilogue
+/// and load path (and the legacy kernel), the cooperative-matrix GEMM and attention (real and
+/// emulated, at workgroups of 4 × 32 invocations), the attention at the head dims of the test
+/// fixtures and ViT-B (24, 48, 64; key tile 32), embedding, preprocessing, GLU, heads,
+/// LayerNorm, pooling, RoPE, the teacher readout and k-means. Device-dependent choices (key
+/// tile, subgroup size) take their common values here.
+pub fn catalog() -> Vec<KernelSource> {
+    use linear::{Epilogue, Precision, Tile};
+    let mut all = Vec::new();
+    for precision in [Precision::F32, Precision::F16] {
+        for tile in Tile::tiled() {
+            for epi in Epilogue::all() {
+                for vec4 in [true, false] {
+                    all.push(linear::source(tile, precision, epi, vec4));
+                }
             }
-            _ => {}
         }
     }
-    out
+    for epi in Epilogue::all() {
+        all.push(linear::source(Tile::Legacy64, Precision::F32, epi, false));
+        for (workgroup, emulated) in [(128, false), (64, true)] {
+            all.push(coop::source(epi, workgroup, emulated));
+        }
+    }
+    for head_dim in [24, 48, 64] {
+        for entry in ["main", "merge"] {
+            all.push(attention::source(head_dim, 32, head_dim % 8 == 0, entry));
+        }
+    }
+    all.push(coop_attention::source(64, 128, false));
+    all.push(coop_attention::source(64, 64, true));
+    all.push(embed::source("patchify"));
+    all.push(embed::source("prefix"));
+    all.push(frame::source());
+    all.push(glu::source(glu::Act::Gelu));
+    all.push(glu::source(glu::Act::Silu));
+    all.push(heads::source());
+    all.push(kmeans::source(false));
+    all.push(kmeans::source(true));
+    all.push(layernorm::source());
+    all.push(pool::source());
+    all.push(rope::source());
+    all.push(teacher::source(false));
+    all.push(teacher::source(true));
+    all
+}
+
+/// Writes every kernel of [`catalog`] into `dir` as `<key>.wgsl`: the module as the device
+/// receives it, behind a header naming its entry point, override constants and bounds checks.
+/// Returns how many.
+pub fn dump_kernels(dir: &std::path::Path) -> Result<usize> {
+    std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))?;
+    let kernels = catalog();
+    for k in &kernels {
+        let constants: Vec<String> = k
+            .constants()
+            .iter()
+            .map(|(name, v)| format!("{name} = {v}"))
+            .collect();
+        let header = format!(
+            "// kernel {}\n// entry point: {}; override constants: {}; runtime bounds checks: {}\n",
+            k.key(),
+            k.entry_point(),
+            if constants.is_empty() {
+                "none".to_string()
+            } else {
+                constants.join(", ")
+            },
+            if k.is_trusted() { "off" } else { "on" }
+        );
+        let path = dir.join(format!("{}.wgsl", k.key()));
+        std::fs::write(&path, header + &k.full_wgsl()?)
+            .map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))?;
+    }
+    Ok(kernels.len())
 }
 
 /// A grid of `ceil(threads / wg)` workgroups, folded into y past the 65535-per-dimension limit;

@@ -1,23 +1,27 @@
 //! Adaptive average pooling of the patch-token map to the output grid, with PyTorch's
 //! `adaptive_avg_pool2d` windows. Kernel: `shaders/pool.wgsl`.
 
-use super::{grid_1d, Access, Dispatch, Kernel};
+use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
 const SRC: &str = include_str!("../../shaders/pool.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub b: u32,
-    pub n: u32,
-    pub r1: u32,
-    pub hp: u32,
-    pub wp: u32,
-    pub gh: u32,
-    pub gw: u32,
-    pub d: u32,
+crate::uniform! {
+    pub struct Params {
+        pub b: u32,
+        pub n: u32,
+        pub r1: u32,
+        pub hp: u32,
+        pub wp: u32,
+        pub gh: u32,
+        pub gw: u32,
+        pub d: u32,
+    }
+}
+
+pub fn source() -> KernelSource {
+    KernelSource::new::<Params>("pool", SRC, "main", &[Access::Read, Access::ReadWrite])
 }
 
 /// `batch` sequences of `tokens` rows of width `d`: `prefix` rows, then an `hp`×`wp` patch map,
@@ -45,9 +49,8 @@ pub struct Pool {
 
 impl Pool {
     pub fn new(gpu: &Gpu) -> Result<Pool> {
-        let access = [Access::Read, Access::ReadWrite];
         Ok(Pool {
-            kernel: Kernel::new(gpu, "pool", SRC, "main", &[], &access)?,
+            kernel: source().compile(gpu)?,
         })
     }
 

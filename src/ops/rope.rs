@@ -2,23 +2,28 @@
 //! qkv buffer. Kernel: `shaders/rope.wgsl`. The cos/sin tables are built once per model by
 //! [`tables`], exactly as transformers' `DINOv3ViTRotaryEmbedding` does (in f32).
 
-use super::{grid_1d, Access, Dispatch, Kernel};
+use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
 const SRC: &str = include_str!("../../shaders/rope.wgsl");
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub b: u32,
-    pub n: u32,
-    pub r1: u32,
-    pub np: u32,
-    pub heads: u32,
-    pub hd: u32,
-    pub d: u32,
-    pub _pad: u32,
+crate::uniform! {
+    pub struct Params {
+        pub b: u32,
+        pub n: u32,
+        pub r1: u32,
+        pub np: u32,
+        pub heads: u32,
+        pub hd: u32,
+        pub d: u32,
+        pub _pad: u32,
+    }
+}
+
+pub fn source() -> KernelSource {
+    let access = [Access::Read, Access::Read, Access::ReadWrite];
+    KernelSource::new::<Params>("rope", SRC, "main", &access)
 }
 
 /// Where RoPE applies: `batch` sequences of `tokens` rows, the first `prefix` of which are
@@ -89,9 +94,8 @@ pub struct Rope {
 
 impl Rope {
     pub fn new(gpu: &Gpu) -> Result<Rope> {
-        let access = [Access::Read, Access::Read, Access::ReadWrite];
         Ok(Rope {
-            kernel: Kernel::new(gpu, "rope", SRC, "main", &[], &access)?,
+            kernel: source().compile(gpu)?,
         })
     }
 

@@ -3,7 +3,7 @@
 //! product and the map normalisation. Kernel: `shaders/teacher.wgsl`; `WRITE_ALPHA` = 1 builds the
 //! variant that also writes the soft assignments α [N, K].
 
-use super::{grid_1d, Access, Dispatch, Kernel};
+use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
@@ -12,17 +12,32 @@ const SRC: &str = include_str!("../../shaders/teacher.wgsl");
 /// Tokens per workgroup (the kernel's `BN`).
 pub const TOKENS_PER_GROUP: usize = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable, Default, Debug)]
-pub struct Params {
-    pub n: u32,
-    pub k: u32,
-    pub c: u32,
-    pub _pad0: u32,
-    pub inv_tau: f32,
-    pub map_mean: f32,
-    pub map_std: f32,
-    pub _pad1: u32,
+crate::uniform! {
+    pub struct Params {
+        pub n: u32,
+        pub k: u32,
+        pub c: u32,
+        pub _pad0: u32,
+        pub inv_tau: f32,
+        pub map_mean: f32,
+        pub map_std: f32,
+        pub _pad1: u32,
+    }
+}
+
+/// The readout, with (`write_alpha`) or without the α output (override `WRITE_ALPHA`).
+pub fn source(write_alpha: bool) -> KernelSource {
+    let access = [
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::Read,
+        Access::ReadWrite,
+        Access::ReadWrite,
+    ];
+    KernelSource::new::<Params>("teacher", SRC, "main", &access)
+        .constant("WRITE_ALPHA", if write_alpha { 1.0 } else { 0.0 })
 }
 
 /// The scalars of the readout.
@@ -43,32 +58,9 @@ pub struct Teacher {
 
 impl Teacher {
     pub fn new(gpu: &Gpu) -> Result<Teacher> {
-        let access = [
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::Read,
-            Access::ReadWrite,
-            Access::ReadWrite,
-        ];
         Ok(Teacher {
-            plain: Kernel::new(
-                gpu,
-                "teacher",
-                SRC,
-                "main",
-                &[("WRITE_ALPHA", 0.0)],
-                &access,
-            )?,
-            with_alpha: Kernel::new(
-                gpu,
-                "teacher_alpha",
-                SRC,
-                "main",
-                &[("WRITE_ALPHA", 1.0)],
-                &access,
-            )?,
+            plain: source(false).compile(gpu)?,
+            with_alpha: source(true).compile(gpu)?,
             unused_alpha: gpu.storage("teacher unused alpha", 4)?,
         })
     }
