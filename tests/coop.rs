@@ -7,6 +7,7 @@
 
 mod common;
 
+use common::rel_err;
 use travpro::gpu::Gpu;
 use travpro::ops::coop::{self, CoopLinear};
 use travpro::ops::linear::{self, Epilogue, Scatter};
@@ -33,7 +34,10 @@ fn validate(src: &str, epi: Epilogue) -> naga::Module {
     // the SPIR-V backend (what the Vulkan device receives) accepts it too, EPI set as the
     // pipeline sets it
     let mut constants = naga::back::PipelineConstants::default();
-    constants.insert("EPI".to_string(), coop::source(epi, 64, false).constants()[0].1);
+    constants.insert(
+        "EPI".to_string(),
+        coop::source(epi, 64, false).constants()[0].1,
+    );
     let (specialised, info) = naga::back::pipeline_constants::process_overrides(
         &module,
         &info,
@@ -86,20 +90,6 @@ fn coop_new_fails_cleanly_without_the_feature() {
         .expect("CoopLinear::new must fail");
     let msg = format!("{err:#}");
     assert!(msg.contains("cooperative"), "{msg}");
-}
-
-/// max |got − want| / rms(want): the error on the reference's scale (its std would be 0 for a
-/// single output).
-fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    assert_eq!(got.len(), want.len());
-    assert!(got.iter().all(|v| v.is_finite()), "non-finite output");
-    let rms = (want.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / want.len() as f64).sqrt();
-    let max = got
-        .iter()
-        .zip(want)
-        .map(|(&a, &b)| (a as f64 - b as f64).abs())
-        .fold(0.0, f64::max);
-    max / rms.max(1e-6)
 }
 
 /// f16 weights in the format `ops::coop` reads: row-major, byte size rounded up to 16, zero padded.

@@ -2,7 +2,7 @@
 //! ragged sizes: f32 / f16 × vec4 / scalar path × every tile × every epilogue, the scattered
 //! output rows, the f16 weight format, the buffer-size checks and the precision choice.
 //!
-//! Tolerances (max |gpu − ref| over max(std(ref), |mean(ref)|)):
+//! Tolerances (`common::rel_err`: max |gpu − ref| / std(ref)):
 //! - f32: 1e-5 against `linear::cpu` (f64 accumulation);
 //! - f16: 1e-5 against `linear::cpu` on x and w rounded to f16 first (`linear::round_f16`): the
 //!   kernel multiplies the f16 values exactly in f32 and sums in f32, so only f32 summation error
@@ -10,27 +10,19 @@
 //!   2⁻¹¹ relative per factor, a few σ of its sum over k).
 
 mod common;
-use common::gpu;
+use common::{check, gpu, Tol, F32_SUM};
 use travpro::gpu::Gpu;
 use travpro::model::Precision;
 use travpro::ops::linear::{Epilogue, Linear, Scatter, Tile};
 use travpro::ops::{self, linear};
 use travpro::seed::Rng;
 
-fn rel_err(a: &[f32], b: &[f32]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    assert!(a.iter().all(|v| v.is_finite()), "non-finite GPU output");
-    let n = b.len() as f64;
-    let mean = b.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let std = (b.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let std = std.max(mean.abs()).max(1e-6);
-    let max = a
-        .iter()
-        .zip(b)
-        .map(|(&x, &y)| (x as f64 - y as f64).abs())
-        .fold(0.0, f64::max);
-    max / std
-}
+/// f16 against the unrounded f32 reference: the f16 quantisation of x and w (about 2⁻¹¹
+/// relative per factor), a few σ of its sum over k.
+const F16_QUANTISATION: Tol = Tol {
+    bound: 5e-3,
+    why: "f16 rounding of x and w against the unrounded reference",
+};
 
 /// n % 4 == 0 and k % 4 == 0: the vec4 path. m, n, k straddle every tile edge (64, 128) and BK.
 const VEC4_SHAPES: &[(usize, usize, usize)] = &[
@@ -115,8 +107,8 @@ fn check_one(
     };
     let mut want = y0.clone();
     linear::cpu(epi, &xr, &wr, &bias, &gamma, &mut want, (m, n, k), scatter);
-    let e = rel_err(&got, &want);
-    assert!(e < 1e-5, "{what}: rel err {e:e}");
+    // f16: the reference on the f16-rounded x and w, so only f32 summation error remains
+    let e = check(what, &got, &want, F32_SUM);
     // rows no input row lands on are untouched
     let mut hit = vec![false; out_rows];
     for r in 0..m {
@@ -132,8 +124,12 @@ fn check_one(
     if p == Precision::F16 {
         let mut exact = y0.clone();
         linear::cpu(epi, &x, &w, &bias, &gamma, &mut exact, (m, n, k), scatter);
-        let q = rel_err(&got, &exact);
-        assert!(q < 5e-3, "{what}: f16 quantisation error {q:e}");
+        let q = check(
+            &format!("{what} (unrounded)"),
+            &got,
+            &exact,
+            F16_QUANTISATION,
+        );
         return (e, q);
     }
     (e, 0.0)

@@ -3,34 +3,21 @@
 //! (lavapipe in CI); a missing adapter fails the test. Attention (with its fused RoPE) is in
 //! tests/attention.rs.
 
-use std::sync::{Arc, OnceLock};
-use travpro::gpu::Gpu;
+mod common;
+use common::{check, gpu, Tol, F32_SUM};
 use travpro::ops::{self, embed, glu, heads, layernorm, linear, pool, rope, teacher};
 use travpro::seed::Rng;
 
-fn gpu() -> Arc<Gpu> {
-    static G: OnceLock<Arc<Gpu>> = OnceLock::new();
-    G.get_or_init(|| {
-        Gpu::new().expect("a GPU adapter is required for the tests (install mesa-vulkan-drivers)")
-    })
-    .clone()
-}
-
-/// max |a − b| / max(std(b), 1e-6): the error on the reference's own scale.
-fn rel_err(a: &[f32], b: &[f32]) -> f64 {
-    assert_eq!(a.len(), b.len());
-    let n = b.len() as f64;
-    let mean = b.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let std = (b.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let std = std.max(mean.abs()).max(1e-6);
-    let max = a
-        .iter()
-        .zip(b)
-        .map(|(&x, &y)| (x as f64 - y as f64).abs())
-        .fold(0.0, f64::max);
-    assert!(a.iter().all(|v| v.is_finite()), "non-finite GPU output");
-    max / std
-}
+/// LayerNorm: f32 mean and variance over up to 1000 values, then a division by σ.
+const LAYERNORM: Tol = Tol {
+    bound: 2e-5,
+    why: "f32 mean/variance over ≤ 1000 values, divided by σ",
+};
+/// Gathers, rotations and averages of a few values: little more than one f32 rounding.
+const FEW_OPS: Tol = Tol {
+    bound: 1e-6,
+    why: "a handful of f32 operations per output",
+};
 
 #[test]
 fn linear_all_epilogues_ragged() {
@@ -66,8 +53,7 @@ fn linear_all_epilogues_ragged() {
             let got = g.download(&by, m * n).unwrap();
             let mut want = y0.clone();
             linear::cpu(epi, &x, &w, &bias, &gamma, &mut want, (m, n, k), sc);
-            let e = rel_err(&got, &want);
-            assert!(e < 1e-5, "linear {epi:?} {m}x{n}x{k}: rel err {e}");
+            check(&format!("linear {epi:?} {m}x{n}x{k}"), &got, &want, F32_SUM);
         }
     }
 }
@@ -120,7 +106,7 @@ fn linear_scattered_rows() {
         (m, n, k),
         sc,
     );
-    assert!(rel_err(&got, &want) < 1e-5);
+    check("patch embedding", &got, &want, F32_SUM);
     // prefix rows untouched
     assert!(got[..3 * n].iter().all(|&v| v == 7.0));
     assert!(got[9 * n..12 * n].iter().all(|&v| v == 7.0));
@@ -144,8 +130,7 @@ fn layernorm_odd_widths() {
         ops::run(&g, &[ln.record(&g, &bx, &bw, &bb, &by, rows, d, 1e-5)]);
         let got = g.download(&by, rows * d).unwrap();
         let want = layernorm::cpu(&x, &w, &b, rows, d, 1e-5);
-        let e = rel_err(&got, &want);
-        assert!(e < 2e-5, "layernorm {rows}x{d}: {e}");
+        check(&format!("layernorm {rows}x{d}"), &got, &want, LAYERNORM);
     }
 }
 
@@ -211,7 +196,7 @@ fn rope_head_dims_and_registers() {
         let got = g.download(&bq, qkv.len()).unwrap();
         let mut want = qkv.clone();
         rope::cpu(&s, &cos, &sin, &mut want);
-        assert!(rel_err(&got, &want) < 1e-6, "rope hd {hd}");
+        check(&format!("rope hd {hd}"), &got, &want, FEW_OPS);
         // prefix tokens and v are untouched
         let d = heads * hd;
         for b in 0..2 {
@@ -256,11 +241,12 @@ fn glu_both_acts() {
             g.storage("y", (rows * inter * 4) as u64).unwrap(),
         );
         ops::run(&g, &[k.record(&g, &bx, &by, rows, inter)]);
-        let e = rel_err(
+        check(
+            &format!("glu {act:?}"),
             &g.download(&by, rows * inter).unwrap(),
             &glu::cpu(act, &x, rows, inter),
+            F32_SUM,
         );
-        assert!(e < 1e-5, "glu {act:?}: {e}");
     }
 }
 
@@ -292,11 +278,12 @@ fn pool_dividing_and_not() {
             g.storage("d", (2 * gh * gw * 11 * 4) as u64).unwrap(),
         );
         ops::run(&g, &[pl.record(&g, &s, &bs, &bd)]);
-        let e = rel_err(
+        check(
+            &format!("pool {hp}x{wp}->{gh}x{gw}"),
             &g.download(&bd, 2 * gh * gw * 11).unwrap(),
             &pool::cpu(&s, &src),
+            FEW_OPS,
         );
-        assert!(e < 1e-6, "pool {hp}x{wp}->{gh}x{gw}: {e}");
     }
 }
 
@@ -337,8 +324,10 @@ fn heads_with_and_without_residual() {
             &[hk.record(&g, &bufs[0], &bufs[1], &bufs[2], &bpi, &bd, cells, c)],
         );
         let (pi, d) = heads::cpu(&phi, &w, &b, cells, c);
-        assert!(rel_err(&g.download(&bpi, cells).unwrap(), &pi) < 1e-5);
-        assert!(rel_err(&g.download(&bd, cells).unwrap(), &d) < 1e-5);
+        let got_pi = g.download(&bpi, cells).unwrap();
+        check(&format!("heads π {cells}x{c}"), &got_pi, &pi, F32_SUM);
+        let got_d = g.download(&bd, cells).unwrap();
+        check(&format!("heads d {cells}x{c}"), &got_d, &d, F32_SUM);
     }
 }
 
@@ -396,11 +385,8 @@ fn teacher_readout_odd_sizes() {
             let dsp = op.record(&g, &bt, &bm, &bs, &bb, &bsc, &bd, a, (n, k, c), s);
             ops::run(&g, &[dsp]);
             let got = g.download(&bd, n).unwrap();
-            let e = rel_err(&got, &want_d);
-            assert!(
-                e < 1e-5,
-                "teacher d̂ N={n} K={k} C={c} alpha={with_alpha}: {e:e}"
-            );
+            let case = format!("teacher d̂ N={n} K={k} C={c} alpha={with_alpha}");
+            check(&case, &got, &want_d, F32_SUM);
             if with_alpha {
                 let got_a = g.download(&ba, n * k).unwrap();
                 let e = got_a
