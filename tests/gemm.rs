@@ -436,3 +436,97 @@ fn f16_without_shader_f16_is_an_error() {
     assert!(e.contains("SHADER_F16"), "{e}");
     assert!(Linear::with_config(&plain, Precision::F32, Tile::Auto).is_ok());
 }
+
+// The default GEMM (f32, `Tile::Auto`), as the student builds it (moved from tests/ops.rs).
+#[test]
+fn auto_tile_all_epilogues_ragged() {
+    let g = gpu();
+    let lin = linear::Linear::new(&g).unwrap();
+    let mut rng = Rng::new(1);
+    for &(m, n, k) in &[
+        (1, 1, 1),
+        (65, 67, 17),
+        (130, 5, 200),
+        (7, 129, 48),
+        (200, 96, 96),
+    ] {
+        for epi in [
+            linear::Epilogue::Bias,
+            linear::Epilogue::Gelu,
+            linear::Epilogue::Residual,
+            linear::Epilogue::Silu,
+        ] {
+            let x = rng.vec(m * k, 1.0);
+            let w = rng.vec(n * k, 0.5);
+            let bias = rng.vec(n, 0.5);
+            let gamma = rng.vec(n, 1.0);
+            let y0 = rng.vec(m * n, 1.0);
+            let bx = g.upload("x", &x).unwrap();
+            let bw = g.upload("w", &w).unwrap();
+            let bb = g.upload("b", &bias).unwrap();
+            let bg = g.upload("g", &gamma).unwrap();
+            let by = g.upload("y", &y0).unwrap();
+            let sc = linear::Scatter::contiguous(m);
+            let dsp = lin.record(&g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), sc);
+            ops::run(&g, &[dsp]);
+            let got = g.download(&by, m * n).unwrap();
+            let mut want = y0.clone();
+            linear::cpu(epi, &x, &w, &bias, &gamma, &mut want, (m, n, k), sc);
+            check(&format!("linear {epi:?} {m}x{n}x{k}"), &got, &want, F32_SUM);
+        }
+    }
+}
+
+#[test]
+fn auto_tile_scattered_rows() {
+    // patch-embedding layout: 2 images × 6 patches written behind 3 prefix rows of 9-row sequences
+    let g = gpu();
+    let lin = linear::Linear::new(&g).unwrap();
+    let mut rng = Rng::new(2);
+    let (m, n, k) = (12, 10, 33);
+    let sc = linear::Scatter {
+        rows_per_group: 6,
+        group_stride: 9,
+        group_offset: 3,
+    };
+    let x = rng.vec(m * k, 1.0);
+    let w = rng.vec(n * k, 1.0);
+    let bias = rng.vec(n, 1.0);
+    let y0 = vec![7.0f32; 18 * n];
+    let (bx, bw, bb, by) = (
+        g.upload("x", &x).unwrap(),
+        g.upload("w", &w).unwrap(),
+        g.upload("b", &bias).unwrap(),
+        g.upload("y", &y0).unwrap(),
+    );
+    ops::run(
+        &g,
+        &[lin.record(
+            &g,
+            linear::Epilogue::Bias,
+            &bx,
+            &bw,
+            &bb,
+            &bb,
+            &by,
+            (m, n, k),
+            sc,
+        )],
+    );
+    let got = g.download(&by, 18 * n).unwrap();
+    let mut want = y0.clone();
+    linear::cpu(
+        linear::Epilogue::Bias,
+        &x,
+        &w,
+        &bias,
+        &bias,
+        &mut want,
+        (m, n, k),
+        sc,
+    );
+    check("scattered rows", &got, &want, F32_SUM);
+    // prefix rows untouched
+    assert!(got[..3 * n].iter().all(|&v| v == 7.0));
+    assert!(got[9 * n..12 * n].iter().all(|&v| v == 7.0));
+}

@@ -1,11 +1,11 @@
 //! Every GPU op against its plain CPU reference on random inputs with odd sizes
 //! (llama.cpp `test-backend-ops` style). Runs on whatever adapter the environment selects
-//! (lavapipe in CI); a missing adapter fails the test. Attention (with its fused RoPE) is in
-//! tests/attention.rs.
+//! (lavapipe in CI); a missing adapter fails the test. The GEMM is in tests/gemm.rs, attention
+//! (with its fused RoPE) in tests/attention.rs.
 
 mod common;
 use common::{check, gpu, Tol, F32_SUM};
-use travpro::ops::{self, embed, glu, heads, layernorm, linear, pool, rope, teacher};
+use travpro::ops::{self, embed, glu, heads, layernorm, pool, rope, teacher};
 use travpro::seed::Rng;
 
 /// LayerNorm: f32 mean and variance over up to 1000 values, then a division by σ.
@@ -18,99 +18,6 @@ const FEW_OPS: Tol = Tol {
     bound: 1e-6,
     why: "a handful of f32 operations per output",
 };
-
-#[test]
-fn linear_all_epilogues_ragged() {
-    let g = gpu();
-    let lin = linear::Linear::new(&g).unwrap();
-    let mut rng = Rng::new(1);
-    for &(m, n, k) in &[
-        (1, 1, 1),
-        (65, 67, 17),
-        (130, 5, 200),
-        (7, 129, 48),
-        (200, 96, 96),
-    ] {
-        for epi in [
-            linear::Epilogue::Bias,
-            linear::Epilogue::Gelu,
-            linear::Epilogue::Residual,
-            linear::Epilogue::Silu,
-        ] {
-            let x = rng.vec(m * k, 1.0);
-            let w = rng.vec(n * k, 0.5);
-            let bias = rng.vec(n, 0.5);
-            let gamma = rng.vec(n, 1.0);
-            let y0 = rng.vec(m * n, 1.0);
-            let bx = g.upload("x", &x).unwrap();
-            let bw = g.upload("w", &w).unwrap();
-            let bb = g.upload("b", &bias).unwrap();
-            let bg = g.upload("g", &gamma).unwrap();
-            let by = g.upload("y", &y0).unwrap();
-            let sc = linear::Scatter::contiguous(m);
-            let dsp = lin.record(&g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), sc);
-            ops::run(&g, &[dsp]);
-            let got = g.download(&by, m * n).unwrap();
-            let mut want = y0.clone();
-            linear::cpu(epi, &x, &w, &bias, &gamma, &mut want, (m, n, k), sc);
-            check(&format!("linear {epi:?} {m}x{n}x{k}"), &got, &want, F32_SUM);
-        }
-    }
-}
-
-#[test]
-fn linear_scattered_rows() {
-    // patch-embedding layout: 2 images × 6 patches written behind 3 prefix rows of 9-row sequences
-    let g = gpu();
-    let lin = linear::Linear::new(&g).unwrap();
-    let mut rng = Rng::new(2);
-    let (m, n, k) = (12, 10, 33);
-    let sc = linear::Scatter {
-        rows_per_group: 6,
-        group_stride: 9,
-        group_offset: 3,
-    };
-    let x = rng.vec(m * k, 1.0);
-    let w = rng.vec(n * k, 1.0);
-    let bias = rng.vec(n, 1.0);
-    let y0 = vec![7.0f32; 18 * n];
-    let (bx, bw, bb, by) = (
-        g.upload("x", &x).unwrap(),
-        g.upload("w", &w).unwrap(),
-        g.upload("b", &bias).unwrap(),
-        g.upload("y", &y0).unwrap(),
-    );
-    ops::run(
-        &g,
-        &[lin.record(
-            &g,
-            linear::Epilogue::Bias,
-            &bx,
-            &bw,
-            &bb,
-            &bb,
-            &by,
-            (m, n, k),
-            sc,
-        )],
-    );
-    let got = g.download(&by, 18 * n).unwrap();
-    let mut want = y0.clone();
-    linear::cpu(
-        linear::Epilogue::Bias,
-        &x,
-        &w,
-        &bias,
-        &bias,
-        &mut want,
-        (m, n, k),
-        sc,
-    );
-    check("patch embedding", &got, &want, F32_SUM);
-    // prefix rows untouched
-    assert!(got[..3 * n].iter().all(|&v| v == 7.0));
-    assert!(got[9 * n..12 * n].iter().all(|&v| v == 7.0));
-}
 
 #[test]
 fn layernorm_odd_widths() {
