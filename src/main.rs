@@ -157,6 +157,13 @@ enum Command {
     FitTeacher(FitTeacherArgs),
     /// Non-ground PNG masks → ground .npy masks at a token grid (majority vote, ties non-ground).
     GridMasks(GridMasksArgs),
+    /// Write every kernel travpro builds (each op × variant, as the device receives it) into a
+    /// directory, one `<key>.wgsl` each; no GPU needed.
+    Kernels {
+        /// output directory
+        #[arg(long)]
+        dump: PathBuf,
+    },
 }
 
 #[derive(clap::Args)]
@@ -646,6 +653,11 @@ fn run(cli: Cli) -> Result<Outcome> {
         Command::Bank(a) => a.run(),
         Command::FitTeacher(a) => a.run(),
         Command::GridMasks(a) => a.run(),
+        Command::Kernels { dump } => {
+            let n = travpro::ops::dump_kernels(&dump)?;
+            println!("{n} kernels written to {}", dump.display());
+            Ok(Outcome::Done)
+        }
     }
 }
 

@@ -7,6 +7,7 @@
 
 mod common;
 
+use common::rel_err;
 use travpro::gpu::Gpu;
 use travpro::ops::coop::{self, CoopLinear};
 use travpro::ops::linear::{self, Epilogue, Scatter};
@@ -19,7 +20,8 @@ const EPILOGUES: [Epilogue; 4] = [
     Epilogue::Silu,
 ];
 
-fn validate(src: &str) -> naga::Module {
+/// Parses and validates `src`, then writes SPIR-V with the override constant `EPI` set to `epi`.
+fn validate(src: &str, epi: Epilogue) -> naga::Module {
     let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| {
         panic!("coop WGSL does not parse:\n{}", e.emit_to_string(src));
     });
@@ -29,9 +31,27 @@ fn validate(src: &str) -> naga::Module {
     )
     .validate(&module)
     .unwrap_or_else(|e| panic!("coop WGSL does not validate:\n{}", e.emit_to_string(src)));
-    // the SPIR-V backend (what the Vulkan device receives) accepts it too
-    naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None)
-        .expect("coop module writes SPIR-V");
+    // the SPIR-V backend (what the Vulkan device receives) accepts it too, EPI set as the
+    // pipeline sets it
+    let mut constants = naga::back::PipelineConstants::default();
+    constants.insert(
+        "EPI".to_string(),
+        coop::source(epi, 64, false).constants()[0].1,
+    );
+    let (specialised, info) = naga::back::pipeline_constants::process_overrides(
+        &module,
+        &info,
+        Some((naga::ShaderStage::Compute, "main")),
+        &constants,
+    )
+    .expect("EPI applies");
+    naga::back::spv::write_vec(
+        &specialised,
+        &info,
+        &naga::back::spv::Options::default(),
+        None,
+    )
+    .expect("coop module writes SPIR-V");
     module
 }
 
@@ -40,8 +60,8 @@ fn coop_wgsl_validates_in_naga() {
     // workgroups of 4 subgroups at 32 (NVIDIA, AMD RDNA), 64 (AMD wave64) and 16 (Intel)
     for wg in [128, 256, 64] {
         for e in EPILOGUES {
-            validate(&coop::full_wgsl(e, wg, false));
-            validate(&coop::full_wgsl(e, wg, true));
+            validate(&coop::full_wgsl(e, wg, false), e);
+            validate(&coop::full_wgsl(e, wg, true), e);
         }
     }
     // it really is a cooperative-matrix kernel: without the capability naga refuses it
@@ -70,20 +90,6 @@ fn coop_new_fails_cleanly_without_the_feature() {
         .expect("CoopLinear::new must fail");
     let msg = format!("{err:#}");
     assert!(msg.contains("cooperative"), "{msg}");
-}
-
-/// max |got − want| / rms(want): the error on the reference's scale (its std would be 0 for a
-/// single output).
-fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    assert_eq!(got.len(), want.len());
-    assert!(got.iter().all(|v| v.is_finite()), "non-finite output");
-    let rms = (want.iter().map(|&v| (v as f64).powi(2)).sum::<f64>() / want.len() as f64).sqrt();
-    let max = got
-        .iter()
-        .zip(want)
-        .map(|(&a, &b)| (a as f64 - b as f64).abs())
-        .fold(0.0, f64::max);
-    max / rms.max(1e-6)
 }
 
 /// f16 weights in the format `ops::coop` reads: row-major, byte size rounded up to 16, zero padded.

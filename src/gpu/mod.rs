@@ -30,7 +30,14 @@ pub struct Gpu {
     /// why the device was lost (driver reset, removal, `destroy`), set by wgpu's device-lost
     /// callback: once set, nothing more can run on this device
     lost: Arc<std::sync::Mutex<Option<String>>>,
+    /// every kernel compiled on this device, by `ops::KernelSource` key
+    kernels: KernelCache,
 }
+
+/// Compiled pipelines and their bind-group layouts, by kernel key (`ops::KernelSource::key`).
+type KernelCache = std::sync::Mutex<
+    std::collections::HashMap<String, (wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
+>;
 
 /// The GPU device is gone (driver reset, GPU removed, out of memory past recovery): work
 /// submitted to it never completes and every later call fails. Callers stop (a batch job) or
@@ -363,6 +370,7 @@ impl Gpu {
             bytes: AtomicU64::new(0),
             lost: watch_lost(&device),
             device,
+            kernels: Default::default(),
         }))
     }
 
@@ -391,6 +399,7 @@ impl Gpu {
             // the application owns this device's lost callback (wgpu keeps one): not replaced
             lost: Arc::new(std::sync::Mutex::new(None)),
             device,
+            kernels: Default::default(),
         })
     }
 
@@ -405,6 +414,25 @@ impl Gpu {
             Some(why) => Err(DeviceLost(why).into()),
             None => Ok(()),
         }
+    }
+
+    /// The kernel compiled under `key` on this device: from the cache, or made by `build` and
+    /// kept (a failed build is not kept).
+    pub fn kernel_cache(
+        &self,
+        key: &str,
+        build: impl FnOnce() -> Result<(wgpu::ComputePipeline, wgpu::BindGroupLayout)>,
+    ) -> Result<(wgpu::ComputePipeline, wgpu::BindGroupLayout)> {
+        let mut map = self
+            .kernels
+            .lock()
+            .map_err(|_| anyhow::anyhow!("kernel cache poisoned"))?;
+        if let Some(k) = map.get(key) {
+            return Ok(k.clone());
+        }
+        let k = build()?;
+        map.insert(key.to_string(), k.clone());
+        Ok(k)
     }
 
     /// The pipeline cache every kernel is compiled through, if any.
