@@ -150,7 +150,7 @@ fn every_variant_every_epilogue_ragged() {
             {
                 for &(m, n, k) in shapes {
                     assert_eq!(linear::vec4_path(n, k), path == "vec4");
-                    for epi in Epilogue::all() {
+                    for epi in Epilogue::ALL {
                         let what = format!("{p} {tile:?} {path} {epi:?} {m}x{n}x{k}");
                         let (e, q) = check_one(
                             &g,

@@ -26,11 +26,11 @@ crate::uniform! {
 
 /// Split the key range until a launch has about this many workgroups (4 per SM of a 132-SM
 /// GPU), so that batch 1 fills the device; never below [`MIN_TILES_PER_SPLIT`] key tiles a split.
-/// (Private, like every constant of the crate: cbindgen would put a public one in the C header.)
-const TARGET_WORKGROUPS: usize = 528;
-const MIN_TILES_PER_SPLIT: usize = 4;
+pub const TARGET_WORKGROUPS: usize = 528;
+/// The fewest key tiles one split of the key range holds.
+pub const MIN_TILES_PER_SPLIT: usize = 4;
 /// At most this many splits.
-const MAX_SPLITS: usize = 8;
+pub const MAX_SPLITS: usize = 8;
 
 /// The most key ranges [`Attention::splits_for`] picks.
 pub fn max_splits() -> usize {

@@ -41,15 +41,13 @@ pub enum Epilogue {
 }
 
 impl Epilogue {
-    /// Every epilogue (a function, not an associated const: cbindgen would export that).
-    pub fn all() -> [Epilogue; 4] {
-        [
-            Epilogue::Bias,
-            Epilogue::Gelu,
-            Epilogue::Residual,
-            Epilogue::Silu,
-        ]
-    }
+    /// Every epilogue.
+    pub const ALL: [Epilogue; 4] = [
+        Epilogue::Bias,
+        Epilogue::Gelu,
+        Epilogue::Residual,
+        Epilogue::Silu,
+    ];
 
     /// The kernels' `EPI` value.
     pub(crate) fn code(self) -> u32 {
@@ -180,8 +178,7 @@ pub enum Tile {
 
 /// [`Tile::Auto`] picks a bigger tile only while its grid has at least this many workgroups
 /// (two per SM of a 132-SM GPU). A starting point for GPU benchmarks, not a measured optimum.
-/// (Private, like every constant here: cbindgen would put a public one in the C header.)
-const AUTO_MIN_GROUPS: usize = 264;
+pub const AUTO_MIN_GROUPS: usize = 264;
 
 struct Shape {
     bm: usize,

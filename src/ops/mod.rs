@@ -206,21 +206,19 @@ pub enum Family {
 }
 
 impl Family {
-    /// Every family, in report order (a function, not a const: cbindgen would export a const).
-    pub fn all() -> [Family; 10] {
-        [
-            Family::Preprocess,
-            Family::PatchEmbed,
-            Family::LayerNorm,
-            Family::Qkv,
-            Family::Rope,
-            Family::Attention,
-            Family::OutProj,
-            Family::Mlp,
-            Family::Heads,
-            Family::Other,
-        ]
-    }
+    /// Every family, in report order.
+    pub const ALL: [Family; 10] = [
+        Family::Preprocess,
+        Family::PatchEmbed,
+        Family::LayerNorm,
+        Family::Qkv,
+        Family::Rope,
+        Family::Attention,
+        Family::OutProj,
+        Family::Mlp,
+        Family::Heads,
+        Family::Other,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -417,14 +415,14 @@ pub fn catalog() -> Vec<KernelSource> {
     let mut all = Vec::new();
     for precision in [Precision::F32, Precision::F16] {
         for tile in Tile::tiled() {
-            for epi in Epilogue::all() {
+            for epi in Epilogue::ALL {
                 for vec4 in [true, false] {
                     all.push(linear::source(tile, precision, epi, vec4));
                 }
             }
         }
     }
-    for epi in Epilogue::all() {
+    for epi in Epilogue::ALL {
         all.push(linear::source(Tile::Legacy64, Precision::F32, epi, false));
         for (workgroup, emulated) in [(128, false), (64, true)] {
             all.push(coop::source(epi, workgroup, emulated));

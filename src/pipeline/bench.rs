@@ -201,7 +201,7 @@ pub fn run(student: &mut Student, opts: &BenchOptions) -> Result<Vec<BatchReport
         let total_gpu: f64 = per.iter().map(|p| p.1).sum();
         let gflop = student_flops(student, batch) / 1e9;
         let mut families = Vec::new();
-        for f in Family::all() {
+        for f in Family::ALL {
             let items: Vec<_> = per.iter().filter(|p| p.0 == f).collect();
             if items.is_empty() {
                 continue;
