@@ -10,14 +10,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from . import augment as aug
 from . import losses
 from . import manifest as mf
-from .images import pixels
+from .images import MEAN, STD, load_rgb, pixels
 from .model import Student, load_backbone, resolve_backbone
 
 # options that define the run: --resume refuses to continue a run made with others
 RUN_KEYS = ["data", "backbone", "steps", "batch", "lr_lora", "lr_heads", "wd", "wr", "lora_rank", "lora_alpha",
-            "cdim", "grid", "size", "seed", "pairs_per_step", "weight_decay"]
+            "cdim", "grid", "size", "seed", "pairs_per_step", "weight_decay", "augment", "augment_strength",
+            "augment_hue"]
+# what a run made before an option existed used (--resume compares against these when the key is missing)
+RUN_DEFAULTS = {"augment": False, "augment_strength": 1.0, "augment_hue": aug.HUE_DEG}
 CHECKPOINT = "checkpoint.pt"
 
 
@@ -82,7 +86,13 @@ def step_loss(model: Student, man: mf.Manifest, cfg: dict, step: int, device):
             if r.image not in slot:
                 slot[r.image] = len(paths)
                 paths.append(r.image)
-    x = torch.stack([pixels(p, size) for p in paths]).to(device)
+    if cfg.get("augment"):
+        x01 = torch.stack([torch.tensor(load_rgb(p, size)).permute(2, 0, 1) for p in paths]).float() / 255.0
+        x01 = aug.photometric(x01, aug.sample(len(paths), cfg["seed"], step, cfg["augment_strength"],
+                                               cfg["augment_hue"]))
+        x = ((x01 - torch.from_numpy(MEAN)[:, None, None]) / torch.from_numpy(STD)[:, None, None]).to(device)
+    else:
+        x = torch.stack([pixels(p, size) for p in paths]).to(device)
     logits, d, _ = model(x)
     b = len(entries)
     y = torch.from_numpy(np.stack([e.nonground for e in entries])).to(device)
@@ -108,6 +118,7 @@ def run_config(args) -> dict:
         "wd": args.wd, "wr": args.wr, "lora_rank": args.lora_rank, "lora_alpha": args.lora_alpha,
         "cdim": args.cdim, "grid": list(args.grid), "size": list(args.size), "seed": args.seed,
         "pairs_per_step": args.pairs_per_step, "weight_decay": args.weight_decay,
+        "augment": args.augment, "augment_strength": args.augment_strength, "augment_hue": args.augment_hue,
     }
 
 
@@ -117,6 +128,10 @@ def train(args) -> int:
             raise RunError(f"--{k.replace('_', '-')} must be positive")
     if args.pairs_per_step < 0:
         raise RunError("--pairs-per-step must be ≥ 0")
+    if args.augment_strength < 0:
+        raise RunError("--augment-strength must be ≥ 0")
+    if not 0 <= args.augment_hue <= 180:
+        raise RunError("--augment-hue must be in [0, 180]")
     run = args.out
     ckpt_path = os.path.join(run, CHECKPOINT)
     cfg = run_config(args)
@@ -132,7 +147,7 @@ def train(args) -> int:
     start = 0
     if args.resume:
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        diff = [k for k in RUN_KEYS if ck["config"].get(k) != cfg[k]]
+        diff = [k for k in RUN_KEYS if ck["config"].get(k, RUN_DEFAULTS.get(k)) != cfg[k]]
         if diff:
             raise RunError("--resume: the options differ from the run's: " + ", ".join(
                 f"{k} {ck['config'].get(k)!r} (now {cfg[k]!r})" for k in diff))
