@@ -12,7 +12,7 @@
 #
 # Knobs (environment): STEPS (student steps, default 2000), K (prototypes, 48), HIDDEN/LAYERS/HEADS (the tiny
 # DINOv3: 96/3/3), LR_LORA/LR_HEADS (1e-3/3e-3), SCENES/CLOSEUPS (training split: 120/60), AUGMENT (1: the student
-# trains with --augment, 0: without), AUG_STRENGTH/AUG_HUE (its --augment-strength/--augment-hue: 1/180).
+# trains with --augment, 0: without), AUG_STRENGTH/AUG_HUE (its --augment-strength/--augment-hue: 1/60).
 set -euo pipefail
 OUT=${1:?usage: bash examples/mini/run.sh OUT}
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
@@ -75,7 +75,7 @@ $PY -m travpro_train.mini.report backbone "$OUT/backbone" --hidden ${HIDDEN:-96}
 $TT student -q --data "$OUT/manifest.jsonl" --backbone "$OUT/backbone" -o "$OUT/run" --steps $STEPS --batch 8 \
     --lr-lora ${LR_LORA:-1e-3} --lr-heads ${LR_HEADS:-3e-3} --cdim 64 --grid $GRID --size $SIZE \
     --save-every $STEPS --log-every 50 \
-    $( [ "${AUGMENT:-1}" = 1 ] && echo --augment --augment-strength ${AUG_STRENGTH:-1} --augment-hue ${AUG_HUE:-180} )
+    $( [ "${AUGMENT:-1}" = 1 ] && echo --augment --augment-strength ${AUG_STRENGTH:-1} --augment-hue ${AUG_HUE:-60} )
 stage student
 
 # 6. export → convert → travpro eval, for the trained and the untrained student; PyTorch's eval of the trained one
