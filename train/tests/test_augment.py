@@ -97,3 +97,40 @@ def test_training_with_augment_is_reproducible_and_differs(dataset, backbone, tm
         assert torch.equal(a["trainable"][k], b["trainable"][k])
     assert any(not torch.allclose(a["trainable"][k], c["trainable"][k]) for k in a["trainable"])
     assert main(args_for(dataset, backbone, tmp_path / "d", "--augment", "--augment-hue", "200")) == 2
+
+
+def test_resume_with_augment_continues_exactly(dataset, backbone, tmp_path, monkeypatch):
+    from travpro_train import student
+
+    aug_args = ("--augment", "--augment-hue", "180")
+    assert main(args_for(dataset, backbone, tmp_path / "a", *aug_args)) == 0
+    real = student.step_loss
+
+    def killed_at_5(model, man, cfg, step, device):
+        if step == 4:  # steps 1-4 done, the checkpoint holds step 3
+            raise KeyboardInterrupt
+        return real(model, man, cfg, step, device)
+
+    monkeypatch.setattr(student, "step_loss", killed_at_5)
+    with pytest.raises(KeyboardInterrupt):
+        main(args_for(dataset, backbone, tmp_path / "b", *aug_args))
+    monkeypatch.setattr(student, "step_loss", real)
+    assert main(args_for(dataset, backbone, tmp_path / "b", "--resume")) == 2  # without --augment: refused
+    assert main(args_for(dataset, backbone, tmp_path / "b", "--resume", *aug_args)) == 0
+    a = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    b = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
+    assert a["step"] == b["step"] == 6
+    for k in a["trainable"]:
+        torch.testing.assert_close(b["trainable"][k], a["trainable"][k], rtol=0, atol=1e-6)
+
+
+def test_a_checkpoint_from_before_augment_resumes_without_it(dataset, backbone, tmp_path):
+    run = tmp_path / "old"
+    assert main(args_for(dataset, backbone, run)) == 0
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    for k in ("augment", "augment_strength", "augment_hue"):
+        del ck["config"][k]
+    ck["step"] = 3
+    torch.save(ck, run / "checkpoint.pt")
+    assert main(args_for(dataset, backbone, run, "--resume", "--augment")) == 2
+    assert main(args_for(dataset, backbone, run, "--resume")) == 0
