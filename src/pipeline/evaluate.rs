@@ -78,10 +78,12 @@ fn summarize(
 
 /// Who uses an image: regions as (set, pair, side) and non-ground lines.
 type Users = (Vec<(usize, usize, usize)>, Vec<usize>);
+/// Per set, per pair, the (pos, neg) region summaries.
+type Pending = Vec<Vec<[Result<Summary, String>; 2]>>;
 
-/// Runs the student over every image the request names and reduces each frame.
-pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
-    // image → the regions (set, pair, side) and non-ground lines that use it
+/// Image → the regions (set, pair, side) and non-ground lines that use it, and every region's
+/// summary as "not evaluated" until its image is reduced.
+fn users_and_pending(req: &Request<'_>) -> (BTreeMap<PathBuf, Users>, Pending) {
     let mut users: BTreeMap<PathBuf, Users> = BTreeMap::new();
     for (s, set) in req.sets.iter().enumerate() {
         for (i, p) in set.iter().enumerate() {
@@ -101,11 +103,17 @@ pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
         users.entry(n.image.clone()).or_default().1.push(i);
     }
     let pending = || Err::<Summary, String>("not evaluated".into());
-    let mut summaries: Vec<Vec<[Result<Summary, String>; 2]>> = req
+    let summaries = req
         .sets
         .iter()
         .map(|s| (0..s.len()).map(|_| [pending(), pending()]).collect())
         .collect();
+    (users, summaries)
+}
+
+/// Runs the student over every image the request names and reduces each frame.
+pub fn evaluate(student: &mut Student, req: &Request<'_>) -> Evaluation {
+    let (users, mut summaries) = users_and_pending(req);
     let mut auroc = (!req.nonground.is_empty()).then(Auroc::new);
     let mut nonground_errors = Vec::new();
     let mut moments = req
@@ -338,30 +346,7 @@ pub fn evaluate_maps(
     pairs_base: &Path,
     nonground_base: &Path,
 ) -> Evaluation {
-    let mut users: BTreeMap<PathBuf, Users> = BTreeMap::new();
-    for (s, set) in req.sets.iter().enumerate() {
-        for (i, p) in set.iter().enumerate() {
-            users
-                .entry(p.pos.image.clone())
-                .or_default()
-                .0
-                .push((s, i, 0));
-            users
-                .entry(p.neg.image.clone())
-                .or_default()
-                .0
-                .push((s, i, 1));
-        }
-    }
-    for (i, n) in req.nonground.iter().enumerate() {
-        users.entry(n.image.clone()).or_default().1.push(i);
-    }
-    let pending = || Err::<Summary, String>("not evaluated".into());
-    let mut summaries: Vec<Vec<[Result<Summary, String>; 2]>> = req
-        .sets
-        .iter()
-        .map(|s| (0..s.len()).map(|_| [pending(), pending()]).collect())
-        .collect();
+    let (users, mut summaries) = users_and_pending(req);
     let mut auroc = (!req.nonground.is_empty()).then(Auroc::new);
     let mut nonground_errors = Vec::new();
     let mut frames = 0;
