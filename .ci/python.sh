@@ -14,8 +14,9 @@ export TRAVPRO_BIN=${TRAVPRO_BIN:-$PWD/target/release/travpro}
 [ -x "$TRAVPRO_BIN" ] || cargo build --release --locked
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-# its own dependency features (pyo3, numpy) rebuild the tree anyway: without debuginfo, faster
-CARGO_PROFILE_RELEASE_DEBUG=0 "$VENV/bin/maturin" build --release --locked --quiet -m python/Cargo.toml -i "$VENV/bin/python" --out "$tmp/wheel"
+# the same profile and (through hack/) the same dependency features as `cargo build`: only pyo3,
+# numpy and the extension itself compile here
+"$VENV/bin/maturin" build --release --locked --quiet -m python/Cargo.toml -i "$VENV/bin/python" --out "$tmp/wheel"
 echo "ci: python wheel built after $((SECONDS - start)) s: $(basename "$tmp"/wheel/*.whl)"
 "$VENV/bin/pip" install --quiet --disable-pip-version-check --no-deps --no-index --target "$tmp/site" "$tmp"/wheel/*.whl
 # Ray Data for python/tests/test_scale.py, cached beside the CI venv (numpy pinned to the venv's,
