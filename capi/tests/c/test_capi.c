@@ -6,26 +6,12 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include "travpro.h"
-
-#define CHECK(cond, ...)                                                        \
-    do {                                                                        \
-        if (!(cond)) {                                                          \
-            fprintf(stderr, "FAILED %s:%d: %s: ", __FILE__, __LINE__, #cond);   \
-            fprintf(stderr, __VA_ARGS__);                                       \
-            fprintf(stderr, " (last error: %s)\n", travpro_last_error());       \
-            exit(1);                                                            \
-        }                                                                       \
-    } while (0)
+#include "check.h"
 
 int main(int argc, char **argv) {
     CHECK(argc == 7, "usage: test_capi MODEL PIXELS WIDTH HEIGHT SITE OUT");
     uint32_t w = (uint32_t)atoi(argv[3]), h = (uint32_t)atoi(argv[4]);
-    size_t n = (size_t)w * h * 3;
-    unsigned char *rgb = malloc(n);
-    FILE *f = fopen(argv[2], "rb");
-    CHECK(f && fread(rgb, 1, n, f) == n, "reading %s", argv[2]);
-    fclose(f);
+    unsigned char *rgb = read_rgb(argv[2], w, h);
 
     /* errors: a bad model path, a null out pointer */
     TravproEngine *bad = NULL;
@@ -50,7 +36,7 @@ int main(int argc, char **argv) {
     CHECK(rc == TRAVPRO_OK, "infer RGB gave %d", rc);
 
     /* BGR8, tightly packed */
-    unsigned char *bgr = malloc(n);
+    unsigned char *bgr = malloc((size_t)w * h * 3);
     for (size_t i = 0; i < (size_t)w * h; i++) {
         bgr[3 * i] = rgb[3 * i + 2];
         bgr[3 * i + 1] = rgb[3 * i + 1];

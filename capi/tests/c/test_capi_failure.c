@@ -9,26 +9,12 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
-#include "travpro.h"
-
-#define CHECK(cond, ...)                                                        \
-    do {                                                                        \
-        if (!(cond)) {                                                          \
-            fprintf(stderr, "FAILED %s:%d: %s: ", __FILE__, __LINE__, #cond);   \
-            fprintf(stderr, __VA_ARGS__);                                       \
-            fprintf(stderr, " (last error: %s)\n", travpro_last_error());       \
-            exit(1);                                                            \
-        }                                                                       \
-    } while (0)
+#include "check.h"
 
 int main(int argc, char **argv) {
     CHECK(argc == 6, "usage: test_capi_failure MODEL PIXELS WIDTH HEIGHT fail|lost");
     uint32_t w = (uint32_t)atoi(argv[3]), h = (uint32_t)atoi(argv[4]);
-    size_t n = (size_t)w * h * 3;
-    unsigned char *rgb = malloc(n);
-    FILE *f = fopen(argv[2], "rb");
-    CHECK(f && fread(rgb, 1, n, f) == n, "reading %s", argv[2]);
-    fclose(f);
+    unsigned char *rgb = read_rgb(argv[2], w, h);
     int lost = strcmp(argv[5], "lost") == 0;
     CHECK(lost || strcmp(argv[5], "fail") == 0, "mode %s", argv[5]);
 
