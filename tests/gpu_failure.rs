@@ -193,3 +193,40 @@ fn score_stops_when_the_device_is_lost() {
 fn count(n: usize, what: &str) -> String {
     format!("{n} {what}{}", if n == 1 { "" } else { "s" })
 }
+
+/// A device the application opened and shares (`Gpu::from_device`) keeps the application's
+/// device-lost callback: travpro does not replace it, so the application hears of the loss; travpro
+/// reports the loss as the errors it causes (its own cell stays empty).
+#[test]
+fn a_shared_device_keeps_the_applications_lost_callback() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (_, w) = packed_a(tmp.path());
+    let img =
+        travpro::pipeline::preprocess::decode(&fixture("a_hd48_reg4").join("img0.png")).unwrap();
+    let frame = travpro::Frame::rgb(img.as_raw(), img.width(), img.height());
+    // the application's own device (the features and limits travpro asks for), with its callback
+    let mine = travpro::gpu::Gpu::new().unwrap();
+    let (device, queue) = pollster::block_on(mine.adapter.request_device(&wgpu::DeviceDescriptor {
+        label: Some("application"),
+        required_features: mine.device.features(),
+        required_limits: mine.limits.clone(),
+        ..Default::default()
+    }))
+    .unwrap();
+    let heard = std::sync::Arc::new(std::sync::Mutex::new(None));
+    let cell = heard.clone();
+    device.set_device_lost_callback(move |reason, _| *cell.lock().unwrap() = Some(reason));
+    let shared = travpro::gpu::Gpu::from_device(mine.adapter.clone(), device.clone(), queue);
+    let mut e = engine_with_hook(&w, "TRAVPRO_TEST_LOSE_DEVICE", shared.clone());
+    e.infer(&frame).unwrap();
+    assert!(heard.lock().unwrap().is_none());
+    e.infer(&frame).expect_err("the device was destroyed");
+    let _ = device.poll(wgpu::PollType::wait_indefinitely());
+    assert_eq!(
+        *heard.lock().unwrap(),
+        Some(wgpu::DeviceLostReason::Destroyed),
+        "the application's callback was not called"
+    );
+    assert!(shared.lost().is_none(), "travpro replaced the callback");
+    assert!(e.device_lost().is_none());
+}
