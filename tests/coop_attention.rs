@@ -9,18 +9,82 @@
 //! Error bound: the reference ([`coop_attention::cpu_f16`]) rounds q·scale, k and v to f16 as
 //! the kernel stages them; the kernel also rounds each softmax weight to f16 (relative error
 //! ≤ 2⁻¹¹, normalised by the sum of the rounded weights), which moves an output by at most
-//! 2·2⁻¹¹/(1 − 2⁻¹¹)·max|v| ≈ 2.0e-3 for |v| ≤ 2, plus f32 accumulation: the tests allow 2.5e-3
-//! absolute.
+//! 2·2⁻¹¹/(1 − 2⁻¹¹)·max|v| ≈ 2.0e-3 for |v| ≤ 2, plus f32 accumulation: the case table
+//! ([`cases`], run by `common::op::run_cases`) allows 2.5e-3 absolute ([`F16_WEIGHTS`]).
 
 mod common;
 
+use common::cases::{att, vitb_attention, Att};
+use common::op::{case, check, out, run_cases, Case, Outcome, Tol};
 use travpro::gpu::Gpu;
 use travpro::ops::coop_attention::{self, CoopAttention};
 use travpro::ops::{self, rope};
 use travpro::seed::Rng;
 
 const HEAD_DIMS: [usize; 5] = [16, 32, 48, 64, 80];
-const ABS_TOL: f64 = 2.5e-3;
+
+/// The f16 rounding of each softmax weight (≤ 2·2⁻¹¹/(1 − 2⁻¹¹)·max|v| ≈ 2.0e-3 for |v| ≤ 2)
+/// plus f32 accumulation, against the reference that rounds q·scale, k and v as the kernel does.
+const F16_WEIGHTS: Tol = Tol::abs(
+    2.5e-3,
+    "f16 softmax weights: ≤ 2·2⁻¹¹·max|v| ≈ 2.0e-3 absolute, plus f32 sums",
+);
+
+/// The case table (batch, prefix, grid, heads, head_dim, key ranges): tokens around the 16-key
+/// tile and the 64-query workgroup, ranges split, clamped and empty, and the ViT-B/16 length.
+fn cases() -> Vec<Case<Att>> {
+    let t = F16_WEIGHTS;
+    vec![
+        case("16: one key tile", att(1, 0, (4, 4), 2, 16, 1), t),
+        case("17", att(2, 1, (4, 4), 1, 32, 1), t),
+        case("31", att(1, 4, (3, 9), 2, 48, 1), t),
+        case(
+            "65: one query past a workgroup",
+            att(2, 5, (6, 10), 1, 64, 1),
+            t,
+        ),
+        case("64, two key ranges", att(1, 1, (9, 7), 2, 64, 2), t),
+        case("63, three", att(2, 0, (7, 9), 1, 32, 3), t),
+        case("64, three, hd 16", att(1, 4, (5, 12), 2, 16, 3), t),
+        case(
+            "7: a single tile, clamped to one range",
+            att(2, 1, (2, 3), 2, 48, 2),
+            t,
+        ),
+        case(
+            "77: 5 tiles in ranges of 2, the fourth empty",
+            att(1, 5, (6, 12), 1, 32, 4),
+            t,
+        ),
+        case("93", att(1, 5, (8, 11), 1, 64, 3), t),
+        case("5: a single patch", att(2, 4, (1, 1), 1, 32, 1), t),
+        case("5 tokens, no patches", att(1, 5, (0, 0), 1, 64, 1), t),
+        case("133, two ranges", att(1, 1, (12, 11), 1, 48, 2), t),
+        // the ViT-B/16 length at 512² (CLS + 4 registers + 32×32 patches), 2 heads
+        case("ViT-B length, 2 heads", vitb_attention(1, 2, 1), t),
+        case(
+            "ViT-B length, 2 heads, 3 ranges",
+            vitb_attention(1, 2, 3),
+            t,
+        ),
+    ]
+}
+
+/// Cases only the real kernel runs: head dim 80 (35 KiB of workgroup memory: more than
+/// lavapipe's 32 KiB, so never emulated) and the ViT-B shape at full width.
+fn device_cases() -> Vec<Case<Att>> {
+    let t = F16_WEIGHTS;
+    vec![
+        case("hd 80, 65 tokens", att(2, 5, (6, 10), 2, 80, 1), t),
+        case(
+            "hd 80, 133 tokens, 3 ranges",
+            att(1, 1, (12, 11), 2, 80, 3),
+            t,
+        ),
+        case("ViT-B 12 heads", vitb_attention(1, 12, 1), t),
+        case("ViT-B 12 heads, 4 ranges", vitb_attention(1, 12, 4), t),
+    ]
+}
 
 fn validate(src: &str) -> naga::Module {
     let module = naga::front::wgsl::parse_str(src).unwrap_or_else(|e| {
@@ -104,100 +168,61 @@ fn coop_attention_new_fails_cleanly_without_the_feature() {
     assert!(format!("{err:#}").contains("workgroup memory"), "{err:#}");
 }
 
-fn shape(
-    batch: usize,
-    prefix: usize,
-    hp: usize,
-    wp: usize,
-    heads: usize,
-    hd: usize,
-) -> rope::Shape {
-    rope::Shape {
-        batch,
-        tokens: prefix + hp * wp,
-        prefix,
-        hp,
-        wp,
-        heads,
-        head_dim: hd,
-    }
-}
-
-/// Runs the kernel with `splits` key ranges against [`coop_attention::cpu_f16`]; returns (max
-/// error on the reference's std, max absolute error).
-fn check(g: &Gpu, op: &CoopAttention, rng: &mut Rng, s: rope::Shape, splits: usize) -> (f64, f64) {
-    let d = s.heads * s.head_dim;
-    let rows = s.batch * s.tokens;
-    let qkv = rng.vec(rows * 3 * d, 2.0);
+/// RoPE tables for `s`; a non-empty table even without patches (the kernel never reads it then).
+fn tables(s: &rope::Shape) -> (Vec<f32>, Vec<f32>) {
     let (cos, sin) = rope::tables(s.hp, s.wp, s.head_dim, 100.0);
-    let (cos, sin) = if cos.is_empty() {
+    if cos.is_empty() {
         (vec![0.0; 4], vec![0.0; 4])
     } else {
         (cos, sin)
-    };
-    let bq = g.upload("qkv", &qkv).unwrap();
-    let bc = g.upload("cos", &cos).unwrap();
-    let bs = g.upload("sin", &sin).unwrap();
-    let bo = g.storage("o", (rows * d * 4) as u64).unwrap();
-    let scratch = g
-        .storage("partials", op.scratch_bytes(&s, splits).max(4))
-        .unwrap();
-    let launches = op.record_split(g, &s, &bq, &bc, &bs, &bo, Some(&scratch), splits);
-    // more splits than 16-key tiles are clamped; one range needs no merge
-    let used = splits.min(s.tokens.div_ceil(op.key_tile()));
-    assert_eq!(launches.len(), if used > 1 { 2 } else { 1 });
-    ops::run(g, &launches);
-    let got = g.download(&bo, rows * d).unwrap();
-    let want = coop_attention::cpu_f16(&s, &qkv, &cos, &sin);
-    let abs = got
-        .iter()
-        .zip(&want)
-        .map(|(&a, &b)| (a as f64 - b as f64).abs())
-        .fold(0.0, f64::max);
-    (common::rel_err(&got, &want), abs)
+    }
 }
 
-/// The emulated or real kernel over the cases; returns the worst absolute error.
-fn check_all(g: &Gpu, ops_for: &dyn Fn(usize) -> CoopAttention, quick: bool) -> f64 {
-    let mut rng = Rng::new(31);
-    let mut worst = 0f64;
-    // (batch, prefix, hp, wp, heads, head_dim, splits): tokens around 16 and 64
-    let mut cases = vec![
-        (1, 0, 4, 4, 2, 16, 1),   // 16: one key tile
-        (2, 1, 4, 4, 1, 32, 1),   // 17
-        (1, 4, 3, 9, 2, 48, 1),   // 31
-        (2, 5, 6, 10, 1, 64, 1),  // 65: one query past a workgroup
-        (1, 1, 9, 7, 2, 64, 2),   // 64, two key ranges
-        (2, 0, 7, 9, 1, 32, 3),   // 63, three
-        (1, 4, 5, 12, 2, 16, 3),  // 64
-        (2, 1, 2, 3, 2, 48, 2),   // 7: a single tile, clamped to one range
-        (1, 5, 6, 12, 1, 32, 4),  // 77: 5 tiles in ranges of 2, the fourth range empty
-        (1, 5, 8, 11, 1, 64, 3),  // 93
-        (2, 4, 1, 1, 1, 32, 1),   // 5: a single patch
-        (1, 5, 0, 0, 1, 64, 1),   // 5 tokens, no patches
-        (1, 1, 12, 11, 1, 48, 2), // 133
-    ];
-    if !quick {
-        // the ViT-B/16 length at 512² (CLS + 4 registers + 32×32 patches), 2 heads
-        cases.push((1, 5, 32, 32, 2, 64, 1));
-        cases.push((1, 5, 32, 32, 2, 64, 3));
-    }
-    for (batch, prefix, hp, wp, heads, hd, splits) in cases {
-        let s = shape(batch, prefix, hp, wp, heads, hd);
-        let op = ops_for(hd);
-        let (rel, abs) = check(g, &op, &mut rng, s, splits);
-        eprintln!(
-            "hd {hd} b {batch} prefix {prefix} grid {hp}x{wp} n {} splits {splits}: rel {rel:.2e} \
-             abs {abs:.2e}",
-            s.tokens
-        );
-        assert!(
-            abs < ABS_TOL,
-            "hd {hd} b {batch} prefix {prefix} grid {hp}x{wp} splits {splits}: abs {abs} rel {rel}"
-        );
-        worst = worst.max(abs);
-    }
-    worst
+/// The op under test, the one place that calls it: `qkv` [B·N, 3·D] → [B·N, D], the key range
+/// in `a.splits` ranges.
+fn coop_attention_op(
+    g: &Gpu,
+    op: &CoopAttention,
+    a: &Att,
+    qkv: &[f32],
+    cos: &[f32],
+    sin: &[f32],
+) -> Vec<f32> {
+    let s = &a.shape;
+    let d = s.heads * s.head_dim;
+    let rows = s.batch * s.tokens;
+    let bq = g.upload("qkv", qkv).unwrap();
+    let bc = g.upload("cos", cos).unwrap();
+    let bs = g.upload("sin", sin).unwrap();
+    let bo = g.storage("o", (rows * d * 4) as u64).unwrap();
+    let scratch = g
+        .storage("partials", op.scratch_bytes(s, a.splits).max(4))
+        .unwrap();
+    let launches = op.record_split(g, s, &bq, &bc, &bs, &bo, Some(&scratch), a.splits);
+    // more splits than 16-key tiles are clamped; one range needs no merge
+    let used = a.splits.min(s.tokens.div_ceil(op.key_tile()));
+    assert_eq!(launches.len(), if used > 1 { 2 } else { 1 });
+    ops::run(g, &launches);
+    g.download(&bo, rows * d).unwrap()
+}
+
+/// Runs `cases` through the kernel `ops_for(head_dim)` against [`coop_attention::cpu_f16`].
+fn run_table(
+    g: &Gpu,
+    what: &str,
+    cases: &[Case<Att>],
+    ops_for: &dyn Fn(usize) -> CoopAttention,
+    seed: u64,
+) -> Vec<Outcome> {
+    let mut rng = Rng::new(seed);
+    run_cases(what, cases, |c| {
+        let s = &c.shape.shape;
+        let qkv = rng.vec(s.batch * s.tokens * 3 * s.heads * s.head_dim, 2.0);
+        let (cos, sin) = tables(s);
+        let got = coop_attention_op(g, &ops_for(s.head_dim), &c.shape, &qkv, &cos, &sin);
+        let want = coop_attention::cpu_f16(s, &qkv, &cos, &sin);
+        vec![out("o", got, want, c.tol)]
+    })
 }
 
 #[test]
@@ -206,8 +231,7 @@ fn coop_attention_emulated_matches_cpu() {
     let make = |hd: usize| {
         CoopAttention::emulated(&g, hd).unwrap_or_else(|e| panic!("emulated hd {hd}: {e:#}"))
     };
-    let e = check_all(&g, &make, false);
-    eprintln!("emulated coop attention: worst abs error {e:.2e}");
+    run_table(&g, "coop_attention (emulated)", &cases(), &make, 31);
 }
 
 #[test]
@@ -216,7 +240,8 @@ fn coop_attention_emulated_rounding_is_visible() {
     // kernel stays within the stated bound of the exact (f32) attention too
     let g = common::gpu();
     let mut rng = Rng::new(32);
-    let s = shape(1, 1, 6, 6, 2, 32);
+    let a = att(1, 1, (6, 6), 2, 32, 1);
+    let s = a.shape;
     let d = s.heads * s.head_dim;
     let qkv = rng.vec(s.tokens * 3 * d, 2.0);
     let (cos, sin) = rope::tables(s.hp, s.wp, s.head_dim, 100.0);
@@ -234,21 +259,9 @@ fn coop_attention_emulated_rounding_is_visible() {
         "f16 rounding moved outputs by {diff}"
     );
     let op = CoopAttention::emulated(&g, 32).unwrap();
-    let bq = g.upload("qkv", &qkv).unwrap();
-    let bc = g.upload("cos", &cos).unwrap();
-    let bs = g.upload("sin", &sin).unwrap();
-    let bo = g.storage("o", (s.tokens * d * 4) as u64).unwrap();
-    ops::run(&g, &op.record_split(&g, &s, &bq, &bc, &bs, &bo, None, 1));
-    let got = g.download(&bo, s.tokens * d).unwrap();
-    let vs_exact = got
-        .iter()
-        .zip(&exact)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
-    assert!(
-        vs_exact < 1e-2,
-        "emulated kernel vs f32 attention: {vs_exact}"
-    );
+    let got = coop_attention_op(&g, &op, &a, &qkv, &cos, &sin);
+    let within = Tol::abs(1e-2, "the f16 kernel against the exact f32 attention");
+    check("emulated kernel vs f32 attention", &got, &exact, within);
 }
 
 #[test]
@@ -273,27 +286,7 @@ fn coop_attention_matches_cpu() {
     }
     let make =
         |hd: usize| CoopAttention::new(&g, hd).unwrap_or_else(|e| panic!("coop hd {hd}: {e:#}"));
-    let e = check_all(&g, &make, false);
-    eprintln!("coop attention: worst abs error {e:.2e}");
-    let mut rng = Rng::new(33);
-    // head dim 80 (35 KiB of workgroup memory: more than lavapipe's 32 KiB, so never emulated)
-    let op = CoopAttention::new(&g, 80).unwrap();
-    for (s, splits) in [
-        (shape(2, 5, 6, 10, 2, 80), 1),
-        (shape(1, 1, 12, 11, 2, 80), 3),
-    ] {
-        let (rel, abs) = check(&g, &op, &mut rng, s, splits);
-        eprintln!(
-            "hd 80 n {} splits {splits}: rel {rel:.2e} abs {abs:.2e}",
-            s.tokens
-        );
-        assert!(abs < ABS_TOL, "hd 80 n {} splits {splits}: {abs}", s.tokens);
-    }
-    // the ViT-B shape at full width: 12 heads
-    let op = CoopAttention::new(&g, 64).unwrap();
-    for splits in [1, 4] {
-        let (rel, abs) = check(&g, &op, &mut rng, shape(1, 5, 32, 32, 12, 64), splits);
-        eprintln!("vitb 12 heads splits {splits}: rel {rel:.2e} abs {abs:.2e}");
-        assert!(abs < ABS_TOL, "vitb splits {splits}: {abs}");
-    }
+    let mut table = cases();
+    table.extend(device_cases());
+    run_table(&g, "coop_attention", &table, &make, 31);
 }

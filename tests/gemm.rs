@@ -19,10 +19,10 @@ use travpro::seed::Rng;
 
 /// f16 against the unrounded f32 reference: the f16 quantisation of x and w (about 2⁻¹¹
 /// relative per factor), a few σ of its sum over k.
-const F16_QUANTISATION: Tol = Tol {
-    bound: 5e-3,
-    why: "f16 rounding of x and w against the unrounded reference",
-};
+const F16_QUANTISATION: Tol = Tol::rel(
+    5e-3,
+    "f16 rounding of x and w against the unrounded reference",
+);
 
 /// n % 4 == 0 and k % 4 == 0: the vec4 path. m, n, k straddle every tile edge (64, 128) and BK.
 const VEC4_SHAPES: &[(usize, usize, usize)] = &[

@@ -9,15 +9,9 @@ use travpro::ops::{self, embed, glu, heads, layernorm, pool, rope, teacher};
 use travpro::seed::Rng;
 
 /// LayerNorm: f32 mean and variance over up to 1000 values, then a division by σ.
-const LAYERNORM: Tol = Tol {
-    bound: 2e-5,
-    why: "f32 mean/variance over ≤ 1000 values, divided by σ",
-};
+const LAYERNORM: Tol = Tol::rel(2e-5, "f32 mean/variance over ≤ 1000 values, divided by σ");
 /// Gathers, rotations and averages of a few values: little more than one f32 rounding.
-const FEW_OPS: Tol = Tol {
-    bound: 1e-6,
-    why: "a handful of f32 operations per output",
-};
+const FEW_OPS: Tol = Tol::rel(1e-6, "a handful of f32 operations per output");
 
 #[test]
 fn layernorm_odd_widths() {

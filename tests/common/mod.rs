@@ -28,51 +28,10 @@ pub fn read_tensors(path: &Path) -> std::collections::BTreeMap<String, Tensor> {
         .tensors
 }
 
-/// The one error metric of every GPU-vs-reference test: max |got − want| / std(want) (ddof 0,
-/// in f64), the error on the reference's own scale. Where the reference is constant (a single
-/// output, say) it has no spread, and its magnitude |want| is the scale instead. Panics on a
-/// length mismatch or a non-finite output.
-pub fn rel_err(got: &[f32], want: &[f32]) -> f64 {
-    assert_eq!(got.len(), want.len(), "length mismatch");
-    assert!(got.iter().all(|v| v.is_finite()), "non-finite output");
-    let n = want.len() as f64;
-    let mean = want.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let std = (want.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let constant = want.iter().all(|&v| v == want[0]);
-    let scale = if constant { mean.abs() } else { std };
-    let max = got
-        .iter()
-        .zip(want)
-        .map(|(&a, &b)| (a as f64 - b as f64).abs())
-        .fold(0.0, f64::max);
-    max / scale.max(1e-12)
-}
-
-/// A tolerance on [`rel_err`] and the reason for its size.
-#[derive(Clone, Copy, Debug)]
-pub struct Tol {
-    pub bound: f64,
-    pub why: &'static str,
-}
-
-/// f32 kernels against an f64-accumulating reference: f32 rounding of sums over ≲ 10³ terms.
-pub const F32_SUM: Tol = Tol {
-    bound: 1e-5,
-    why: "f32 accumulation against an f64 reference",
-};
-
-/// One case of an op's case table: checks `got` against `want` within `tol` and returns the
-/// error (for the worst-case summaries the tests print).
-pub fn check(case: &str, got: &[f32], want: &[f32], tol: Tol) -> f64 {
-    let e = rel_err(got, want);
-    assert!(
-        e < tol.bound,
-        "{case}: error {e:.3e} (max |Δ| / std of the reference) is not below {:e} ({})",
-        tol.bound,
-        tol.why
-    );
-    e
-}
+pub mod cases;
+pub mod op;
+#[allow(unused_imports)]
+pub use op::{check, rel_err, Tol, F32_SUM};
 
 /// Rows `i` of a tensor whose first dimension is the batch.
 pub fn item(t: &Tensor, i: usize) -> &[f32] {
