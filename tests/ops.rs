@@ -1,10 +1,14 @@
-//! Every GPU op against its plain CPU reference on random inputs with odd sizes
-//! (llama.cpp `test-backend-ops` style). Runs on whatever adapter the environment selects
-//! (lavapipe in CI); a missing adapter fails the test. The GEMM is in tests/gemm.rs, attention
-//! (with its fused RoPE) in tests/attention.rs.
+//! Every small GPU op against its plain CPU reference on random inputs with odd sizes
+//! (llama.cpp `test-backend-ops` style): one case table per op (`*_cases()`, each case with its
+//! tolerance and the reason), run by `common::op::run_cases`, each op called through one adapter
+//! (`*_op`). Runs on whatever adapter the environment selects (lavapipe in CI); a missing adapter
+//! fails the test. The GEMM is in tests/gemm.rs, attention (with its fused RoPE) in
+//! tests/attention.rs.
 
 mod common;
-use common::{check, gpu, Tol, F32_SUM};
+use common::gpu;
+use common::op::{case, out, run_cases, Case, Tol, F32_SUM};
+use travpro::gpu::Gpu;
 use travpro::ops::{self, embed, glu, heads, layernorm, pool, rope, teacher};
 use travpro::seed::Rng;
 
@@ -12,105 +16,211 @@ use travpro::seed::Rng;
 const LAYERNORM: Tol = Tol::rel(2e-5, "f32 mean/variance over ≤ 1000 values, divided by σ");
 /// Gathers, rotations and averages of a few values: little more than one f32 rounding.
 const FEW_OPS: Tol = Tol::rel(1e-6, "a handful of f32 operations per output");
+/// Copies: the kernel moves values, it computes nothing.
+const COPY: Tol = Tol::exact("a copy: bit-identical");
+
+#[test]
+fn harness_fails_on_a_wrong_result_and_lists_every_failure() {
+    // the harness itself: a wrong output fails, every failing case is named, a right one passes
+    let cases = [
+        case("right", 0.0f32, F32_SUM),
+        case("wrong by 1e-3", 1e-3, F32_SUM),
+        case("NaN", f32::NAN, F32_SUM),
+        case("exact but off by one ulp", 2.0f32.next_up() - 2.0, COPY),
+    ];
+    let result = std::panic::catch_unwind(|| {
+        run_cases("harness", &cases, |c| {
+            let want = vec![1.0, 2.0, 3.0];
+            let mut got = want.clone();
+            got[1] += c.shape;
+            vec![out("y", got, want, c.tol)]
+        })
+    });
+    let msg = *result
+        .expect_err("wrong outputs must fail")
+        .downcast::<String>()
+        .unwrap();
+    assert!(msg.contains("3 of 4 outputs failed"), "{msg}");
+    for name in ["wrong by 1e-3", "NaN", "exact but off by one ulp"] {
+        assert!(msg.contains(name), "{name} not listed: {msg}");
+    }
+    assert!(!msg.contains("| right |"), "{msg}");
+    // an absolute budget is a bound on the reference's scale: 1e-3 absolute on a std of 0.5
+    let t = Tol::rel_abs(1e-2, 1e-3, "test");
+    assert_eq!(t.bound(0.5), 2e-3);
+    assert_eq!(t.bound(0.01), 1e-2);
+}
+
+// ---- layernorm
+
+/// (rows, width)
+fn layernorm_cases() -> Vec<Case<(usize, usize)>> {
+    [(1, 1), (3, 7), (37, 300), (5, 768), (2, 1000)]
+        .into_iter()
+        .map(|(r, d)| case(format!("{r}x{d}"), (r, d), LAYERNORM))
+        .collect()
+}
+
+fn layernorm_op(g: &Gpu, x: &[f32], w: &[f32], b: &[f32], (rows, d): (usize, usize)) -> Vec<f32> {
+    let ln = layernorm::LayerNorm::new(g).unwrap();
+    let (bx, bw, bb, by) = (
+        g.upload("x", x).unwrap(),
+        g.upload("w", w).unwrap(),
+        g.upload("b", b).unwrap(),
+        g.storage("y", (rows * d * 4) as u64).unwrap(),
+    );
+    ops::run(g, &[ln.record(g, &bx, &bw, &bb, &by, rows, d, 1e-5)]);
+    g.download(&by, rows * d).unwrap()
+}
 
 #[test]
 fn layernorm_odd_widths() {
     let g = gpu();
-    let ln = layernorm::LayerNorm::new(&g).unwrap();
     let mut rng = Rng::new(3);
-    for &(rows, d) in &[(1, 1), (3, 7), (37, 300), (5, 768), (2, 1000)] {
+    run_cases("layernorm", &layernorm_cases(), |c| {
+        let (rows, d) = c.shape;
         let x: Vec<f32> = rng.vec(rows * d, 3.0).iter().map(|v| v + 2.0).collect();
         let w = rng.vec(d, 1.0);
         let b = rng.vec(d, 1.0);
-        let (bx, bw, bb, by) = (
-            g.upload("x", &x).unwrap(),
-            g.upload("w", &w).unwrap(),
-            g.upload("b", &b).unwrap(),
-            g.storage("y", (rows * d * 4) as u64).unwrap(),
-        );
-        ops::run(&g, &[ln.record(&g, &bx, &bw, &bb, &by, rows, d, 1e-5)]);
-        let got = g.download(&by, rows * d).unwrap();
-        let want = layernorm::cpu(&x, &w, &b, rows, d, 1e-5);
-        check(&format!("layernorm {rows}x{d}"), &got, &want, LAYERNORM);
-    }
+        let got = layernorm_op(&g, &x, &w, &b, c.shape);
+        vec![out(
+            "y",
+            got,
+            layernorm::cpu(&x, &w, &b, rows, d, 1e-5),
+            c.tol,
+        )]
+    });
+}
+
+// ---- embed (patchify, prefix tokens)
+
+/// 2 images of 3 channels, (height, width, patch, registers); H, W not multiples of P are
+/// truncated.
+fn embed_cases() -> Vec<Case<embed::Shape>> {
+    [(40, 56, 8, 4), (35, 20, 7, 0), (16, 16, 16, 1)]
+        .into_iter()
+        .map(|(h, w, p, regs)| {
+            let s = embed::Shape {
+                batch: 2,
+                channels: 3,
+                height: h,
+                width: w,
+                patch: p,
+                prefix: 1 + regs,
+                hidden: 5,
+            };
+            case(format!("{h}x{w} patch {p} registers {regs}"), s, COPY)
+        })
+        .collect()
+}
+
+/// The embed op's two launches: patchify `img`, then write `pre` into the prefix rows of `x`.
+fn embed_op(
+    g: &Gpu,
+    s: &embed::Shape,
+    img: &[f32],
+    pre: &[f32],
+    x: &[f32],
+) -> (Vec<f32>, Vec<f32>) {
+    let emb = embed::Embed::new(g).unwrap();
+    let np = s.hp() * s.wp();
+    let len = s.batch * np * s.channels * s.patch * s.patch;
+    let bimg = g.upload("img", img).unwrap();
+    let bpat = g.storage("pat", (len * 4) as u64).unwrap();
+    ops::run(g, &[emb.record_patchify(g, s, &bimg, &bpat)]);
+    let (bpre, bx) = (g.upload("pre", pre).unwrap(), g.upload("x", x).unwrap());
+    ops::run(g, &[emb.record_prefix(g, s, &bpre, &bx)]);
+    (
+        g.download(&bpat, len).unwrap(),
+        g.download(&bx, x.len()).unwrap(),
+    )
 }
 
 #[test]
 fn embed_patchify_and_prefix() {
     let g = gpu();
-    let emb = embed::Embed::new(&g).unwrap();
     let mut rng = Rng::new(4);
-    // 2 images 3×40×56, patch 8 (a 5×7 grid), 4 registers; H, W not multiples of P are truncated
-    for &(h, w, p, regs) in &[(40, 56, 8, 4), (35, 20, 7, 0), (16, 16, 16, 1)] {
-        let s = embed::Shape {
-            batch: 2,
-            channels: 3,
-            height: h,
-            width: w,
-            patch: p,
-            prefix: 1 + regs,
-            hidden: 5,
-        };
-        let img = rng.vec(2 * 3 * h * w, 1.0);
-        let bimg = g.upload("img", &img).unwrap();
-        let np = s.hp() * s.wp();
-        let bpat = g.storage("pat", (2 * np * 3 * p * p * 4) as u64).unwrap();
-        ops::run(&g, &[emb.record_patchify(&g, &s, &bimg, &bpat)]);
-        assert_eq!(
-            g.download(&bpat, 2 * np * 3 * p * p).unwrap(),
-            embed::cpu_patchify(&s, &img)
-        );
-
-        let pre = rng.vec(s.prefix * 5, 1.0);
-        let x0 = rng.vec(2 * s.tokens() * 5, 1.0);
-        let (bpre, bx) = (g.upload("pre", &pre).unwrap(), g.upload("x", &x0).unwrap());
-        ops::run(&g, &[emb.record_prefix(&g, &s, &bpre, &bx)]);
+    run_cases("embed", &embed_cases(), |c| {
+        let s = &c.shape;
+        let img = rng.vec(s.batch * s.channels * s.height * s.width, 1.0);
+        let pre = rng.vec(s.prefix * s.hidden, 1.0);
+        let x0 = rng.vec(s.batch * s.tokens() * s.hidden, 1.0);
+        let (patches, x) = embed_op(&g, s, &img, &pre, &x0);
         let mut want = x0.clone();
-        embed::cpu_prefix(&s, &pre, &mut want);
-        assert_eq!(g.download(&bx, want.len()).unwrap(), want);
+        embed::cpu_prefix(s, &pre, &mut want);
+        vec![
+            out("patches", patches, embed::cpu_patchify(s, &img), c.tol),
+            out("x", x, want, c.tol),
+        ]
+    });
+}
+
+// ---- rope
+
+/// 2 images, (head dim, heads, registers, grid)
+fn rope_cases() -> Vec<Case<rope::Shape>> {
+    [(48, 2, 0, 3, 5), (64, 3, 1, 4, 4), (24, 1, 4, 2, 7)]
+        .into_iter()
+        .map(|(hd, heads, regs, hp, wp)| {
+            let s = rope::Shape {
+                batch: 2,
+                tokens: 1 + regs + hp * wp,
+                prefix: 1 + regs,
+                hp,
+                wp,
+                heads,
+                head_dim: hd,
+            };
+            case(
+                format!("hd {hd} heads {heads} registers {regs} grid {hp}x{wp}"),
+                s,
+                FEW_OPS,
+            )
+        })
+        .collect()
+}
+
+/// RoPE in place on q and k of the patch tokens of `qkv`.
+fn rope_op(g: &Gpu, s: &rope::Shape, cos: &[f32], sin: &[f32], qkv: &[f32]) -> Vec<f32> {
+    let rp = rope::Rope::new(g).unwrap();
+    let (bc, bs, bq) = (
+        g.upload("c", cos).unwrap(),
+        g.upload("s", sin).unwrap(),
+        g.upload("q", qkv).unwrap(),
+    );
+    ops::run(g, &[rp.record(g, s, &bc, &bs, &bq)]);
+    g.download(&bq, qkv.len()).unwrap()
+}
+
+/// The v third of every row and the whole rows of the prefix tokens.
+fn untouched(s: &rope::Shape, qkv: &[f32]) -> Vec<f32> {
+    let d = s.heads * s.head_dim;
+    let mut kept = Vec::new();
+    for (i, row) in qkv.chunks(3 * d).enumerate() {
+        let from = if i % s.tokens < s.prefix { 0 } else { 2 * d };
+        kept.extend_from_slice(&row[from..]);
     }
+    kept
 }
 
 #[test]
 fn rope_head_dims_and_registers() {
     let g = gpu();
-    let rp = rope::Rope::new(&g).unwrap();
     let mut rng = Rng::new(5);
-    for &(hd, heads, regs, hp, wp) in &[(48, 2, 0, 3, 5), (64, 3, 1, 4, 4), (24, 1, 4, 2, 7)] {
-        let s = rope::Shape {
-            batch: 2,
-            tokens: 1 + regs + hp * wp,
-            prefix: 1 + regs,
-            hp,
-            wp,
-            heads,
-            head_dim: hd,
-        };
-        let (cos, sin) = rope::tables(hp, wp, hd, 100.0);
-        let qkv = rng.vec(2 * s.tokens * 3 * heads * hd, 1.0);
-        let (bc, bs, bq) = (
-            g.upload("c", &cos).unwrap(),
-            g.upload("s", &sin).unwrap(),
-            g.upload("q", &qkv).unwrap(),
-        );
-        ops::run(&g, &[rp.record(&g, &s, &bc, &bs, &bq)]);
-        let got = g.download(&bq, qkv.len()).unwrap();
+    run_cases("rope", &rope_cases(), |c| {
+        let s = &c.shape;
+        let (cos, sin) = rope::tables(s.hp, s.wp, s.head_dim, 100.0);
+        let qkv = rng.vec(s.batch * s.tokens * 3 * s.heads * s.head_dim, 1.0);
+        let got = rope_op(&g, s, &cos, &sin, &qkv);
         let mut want = qkv.clone();
-        rope::cpu(&s, &cos, &sin, &mut want);
-        check(&format!("rope hd {hd}"), &got, &want, FEW_OPS);
-        // prefix tokens and v are untouched
-        let d = heads * hd;
-        for b in 0..2 {
-            for t in 0..s.tokens {
-                let row = &got[(b * s.tokens + t) * 3 * d..][..3 * d];
-                let orig = &qkv[(b * s.tokens + t) * 3 * d..][..3 * d];
-                assert_eq!(&row[2 * d..], &orig[2 * d..]);
-                if t < s.prefix {
-                    assert_eq!(row, orig);
-                }
-            }
-        }
-    }
+        rope::cpu(s, &cos, &sin, &mut want);
+        // prefix tokens and v are untouched: the very input values
+        let kept = untouched(s, &got);
+        vec![
+            out("qkv", got, want, c.tol),
+            out("prefix and v", kept, untouched(s, &qkv), COPY),
+        ]
+    });
 }
 
 #[test]
@@ -129,40 +239,59 @@ fn rope_tables_match_formula() {
     }
 }
 
+// ---- glu
+
+/// (activation, rows, intermediate width)
+fn glu_cases() -> Vec<Case<(glu::Act, usize, usize)>> {
+    let mut v = Vec::new();
+    for act in [glu::Act::Gelu, glu::Act::Silu] {
+        for (rows, inter) in [(13, 37), (1, 1), (5, 1536)] {
+            v.push(case(
+                format!("{act:?} {rows}x{inter}"),
+                (act, rows, inter),
+                F32_SUM,
+            ));
+        }
+    }
+    v
+}
+
+/// `x` [rows, 2·I] (gate | up) → [rows, I].
+fn glu_op(g: &Gpu, act: glu::Act, x: &[f32], rows: usize, inter: usize) -> Vec<f32> {
+    let k = glu::Glu::new(g, act).unwrap();
+    let (bx, by) = (
+        g.upload("g", x).unwrap(),
+        g.storage("y", (rows * inter * 4) as u64).unwrap(),
+    );
+    ops::run(g, &[k.record(g, &bx, &by, rows, inter)]);
+    g.download(&by, rows * inter).unwrap()
+}
+
 #[test]
 fn glu_both_acts() {
     let g = gpu();
     let mut rng = Rng::new(7);
-    for act in [glu::Act::Gelu, glu::Act::Silu] {
-        let k = glu::Glu::new(&g, act).unwrap();
-        let (rows, inter) = (13, 37);
+    run_cases("glu", &glu_cases(), |c| {
+        let (act, rows, inter) = c.shape;
         let x = rng.vec(rows * 2 * inter, 4.0);
-        let (bx, by) = (
-            g.upload("g", &x).unwrap(),
-            g.storage("y", (rows * inter * 4) as u64).unwrap(),
-        );
-        ops::run(&g, &[k.record(&g, &bx, &by, rows, inter)]);
-        check(
-            &format!("glu {act:?}"),
-            &g.download(&by, rows * inter).unwrap(),
-            &glu::cpu(act, &x, rows, inter),
-            F32_SUM,
-        );
-    }
+        let got = glu_op(&g, act, &x, rows, inter);
+        vec![out("y", got, glu::cpu(act, &x, rows, inter), c.tol)]
+    });
 }
 
-#[test]
-fn pool_dividing_and_not() {
-    let g = gpu();
-    let pl = pool::Pool::new(&g).unwrap();
-    let mut rng = Rng::new(8);
-    for &(hp, wp, gh, gw, prefix) in &[
+// ---- pool
+
+/// 2 images of width 11, (grid, pooled grid, prefix): windows dividing and not, up and down
+fn pool_cases() -> Vec<Case<pool::Shape>> {
+    [
         (4, 6, 2, 3, 1),
         (5, 7, 3, 4, 5),
         (32, 32, 15, 28, 5),
         (3, 3, 3, 3, 2),
         (2, 5, 4, 7, 1),
-    ] {
+    ]
+    .into_iter()
+    .map(|(hp, wp, gh, gw, prefix)| {
         let s = pool::Shape {
             batch: 2,
             tokens: prefix + hp * wp,
@@ -173,19 +302,35 @@ fn pool_dividing_and_not() {
             gw,
             d: 11,
         };
-        let src = rng.vec(2 * s.tokens * 11, 1.0);
-        let (bs, bd) = (
-            g.upload("s", &src).unwrap(),
-            g.storage("d", (2 * gh * gw * 11 * 4) as u64).unwrap(),
-        );
-        ops::run(&g, &[pl.record(&g, &s, &bs, &bd)]);
-        check(
-            &format!("pool {hp}x{wp}->{gh}x{gw}"),
-            &g.download(&bd, 2 * gh * gw * 11).unwrap(),
-            &pool::cpu(&s, &src),
+        case(
+            format!("{hp}x{wp} -> {gh}x{gw} prefix {prefix}"),
+            s,
             FEW_OPS,
-        );
-    }
+        )
+    })
+    .collect()
+}
+
+fn pool_op(g: &Gpu, s: &pool::Shape, src: &[f32]) -> Vec<f32> {
+    let pl = pool::Pool::new(g).unwrap();
+    let len = s.batch * s.gh * s.gw * s.d;
+    let (bs, bd) = (
+        g.upload("s", src).unwrap(),
+        g.storage("d", (len * 4) as u64).unwrap(),
+    );
+    ops::run(g, &[pl.record(g, s, &bs, &bd)]);
+    g.download(&bd, len).unwrap()
+}
+
+#[test]
+fn pool_dividing_and_not() {
+    let g = gpu();
+    let mut rng = Rng::new(8);
+    run_cases("pool", &pool_cases(), |c| {
+        let s = &c.shape;
+        let src = rng.vec(s.batch * s.tokens * s.d, 1.0);
+        vec![out("y", pool_op(&g, s, &src), pool::cpu(s, &src), c.tol)]
+    });
 }
 
 #[test]
@@ -197,39 +342,69 @@ fn pool_windows_match_pytorch() {
     assert_eq!(pool::window(1, 5, 3), (1, 4));
 }
 
+// ---- heads
+
+/// (cells, channels, with the residual head)
+fn heads_cases() -> Vec<Case<(usize, usize, bool)>> {
+    let mut v = Vec::new();
+    for (cells, c) in [(70, 19), (1, 1), (420, 768)] {
+        for res in [false, true] {
+            v.push(case(
+                format!("{cells}x{c} residual {res}"),
+                (cells, c, res),
+                F32_SUM,
+            ));
+        }
+    }
+    v
+}
+
+/// `phi` [cells, C′], `w` [3, C′], `b` [4] → (π, d) [cells].
+fn heads_op(
+    g: &Gpu,
+    phi: &[f32],
+    w: &[f32],
+    b: &[f32],
+    cells: usize,
+    c: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let hk = heads::Heads::new(g).unwrap();
+    let bufs = [
+        g.upload("phi", phi).unwrap(),
+        g.upload("w", w).unwrap(),
+        g.upload("b", b).unwrap(),
+    ];
+    let (bpi, bd) = (
+        g.storage("pi", cells as u64 * 4).unwrap(),
+        g.storage("d", cells as u64 * 4).unwrap(),
+    );
+    ops::run(
+        g,
+        &[hk.record(g, &bufs[0], &bufs[1], &bufs[2], &bpi, &bd, cells, c)],
+    );
+    (
+        g.download(&bpi, cells).unwrap(),
+        g.download(&bd, cells).unwrap(),
+    )
+}
+
 #[test]
 fn heads_with_and_without_residual() {
     let g = gpu();
-    let hk = heads::Heads::new(&g).unwrap();
     let mut rng = Rng::new(9);
-    let (cells, c) = (70, 19);
-    let phi = rng.vec(cells * c, 1.0);
-    for with_res in [false, true] {
+    run_cases("heads", &heads_cases(), |cs| {
+        let (cells, c, with_res) = cs.shape;
+        let phi = rng.vec(cells * c, 1.0);
         let mut w = rng.vec(3 * c, 1.0);
         let mut b = rng.vec(4, 1.0);
         if !with_res {
             w[2 * c..].fill(0.0);
             b[2] = 0.0;
         }
-        let bufs = [
-            g.upload("phi", &phi).unwrap(),
-            g.upload("w", &w).unwrap(),
-            g.upload("b", &b).unwrap(),
-        ];
-        let (bpi, bd) = (
-            g.storage("pi", cells as u64 * 4).unwrap(),
-            g.storage("d", cells as u64 * 4).unwrap(),
-        );
-        ops::run(
-            &g,
-            &[hk.record(&g, &bufs[0], &bufs[1], &bufs[2], &bpi, &bd, cells, c)],
-        );
+        let (got_pi, got_d) = heads_op(&g, &phi, &w, &b, cells, c);
         let (pi, d) = heads::cpu(&phi, &w, &b, cells, c);
-        let got_pi = g.download(&bpi, cells).unwrap();
-        check(&format!("heads π {cells}x{c}"), &got_pi, &pi, F32_SUM);
-        let got_d = g.download(&bd, cells).unwrap();
-        check(&format!("heads d {cells}x{c}"), &got_d, &d, F32_SUM);
-    }
+        vec![out("π", got_pi, pi, cs.tol), out("d", got_d, d, cs.tol)]
+    });
 }
 
 #[test]
@@ -238,18 +413,17 @@ fn grid_folds_past_dispatch_limit() {
     assert_eq!(ops::grid_1d(0, 256), [1, 1, 1]);
 }
 
-#[test]
-fn teacher_readout_odd_sizes() {
-    let g = gpu();
-    let op = teacher::Teacher::new(&g).unwrap();
-    let mut rng = Rng::new(11);
-    let s = teacher::Scalars {
-        log_tau: 0.1f32.ln(),
-        map_mean: 0.3,
-        map_std: 0.7,
-    };
-    // (tokens, K, C): one of everything, ragged everywhere, exact tiles, Qwen3-VL widths, K = 4096
-    for &(n, k, c) in &[
+// ---- teacher readout
+
+/// The per-prototype weights α: f32 softmax over K of f32 dot products, 1e-5 absolute.
+const ALPHA: Tol = Tol::abs(1e-5, "α: an f32 softmax of f32 dot products, 1e-5 absolute");
+/// Each token's α sums to 1 up to the f32 rounding of K ≤ 4096 weights.
+const ALPHA_SUM: Tol = Tol::abs(1e-4, "Σα = 1: f32 sum of ≤ 4096 weights");
+
+/// (tokens N, prototypes K, channels C), each run without and with α: one of everything, ragged
+/// everywhere, exact tiles, Qwen3-VL widths, K = 4096
+fn teacher_cases() -> Vec<Case<(usize, usize, usize)>> {
+    [
         (1, 1, 1),
         (7, 7, 5),
         (65, 1, 17),
@@ -258,7 +432,58 @@ fn teacher_readout_odd_sizes() {
         (37, 7, 2560),
         (5, 300, 8192),
         (3, 4096, 9),
-    ] {
+    ]
+    .into_iter()
+    .map(|(n, k, c)| case(format!("N={n} K={k} C={c}"), (n, k, c), F32_SUM))
+    .collect()
+}
+
+/// The teacher inputs of one case: (tokens, mean, std, bank, scores).
+struct TeacherInputs {
+    tokens: Vec<f32>,
+    mean: Vec<f32>,
+    std: Vec<f32>,
+    bank: Vec<f32>,
+    scores: Vec<f32>,
+}
+
+/// d̂ [N], and α [N, K] when asked for.
+fn teacher_op(
+    g: &Gpu,
+    t: &TeacherInputs,
+    nkc: (usize, usize, usize),
+    s: teacher::Scalars,
+    alpha: bool,
+) -> (Vec<f32>, Option<Vec<f32>>) {
+    let (n, k, _) = nkc;
+    let op = teacher::Teacher::new(g).unwrap();
+    let up = |name: &str, v: &[f32]| g.upload(name, v).unwrap();
+    let (bt, bm, bs, bb, bsc) = (
+        up("tokens", &t.tokens),
+        up("mean", &t.mean),
+        up("std", &t.std),
+        up("bank", &t.bank),
+        up("scores", &t.scores),
+    );
+    let bd = g.storage("dhat", (n * 4) as u64).unwrap();
+    let ba = g.storage("alpha", (n * k * 4) as u64).unwrap();
+    let a = alpha.then_some(&ba);
+    ops::run(g, &[op.record(g, &bt, &bm, &bs, &bb, &bsc, &bd, a, nkc, s)]);
+    let d = g.download(&bd, n).unwrap();
+    (d, alpha.then(|| g.download(&ba, n * k).unwrap()))
+}
+
+#[test]
+fn teacher_readout_odd_sizes() {
+    let g = gpu();
+    let mut rng = Rng::new(11);
+    let s = teacher::Scalars {
+        log_tau: 0.1f32.ln(),
+        map_mean: 0.3,
+        map_std: 0.7,
+    };
+    run_cases("teacher", &teacher_cases(), |cs| {
+        let (n, k, c) = cs.shape;
         let mean: Vec<f32> = rng.vec(c, 2.0);
         let std: Vec<f32> = rng.vec(c, 0.5).iter().map(|v| v + 1.0).collect();
         let mut tokens: Vec<f32> = (0..n * c)
@@ -268,39 +493,24 @@ fn teacher_readout_odd_sizes() {
             // a token equal to the mean: ‖z‖ = 0, the 1e-12 floor, uniform α
             tokens[2 * c..3 * c].copy_from_slice(&mean);
         }
-        let bank = rng.vec(k * c, 0.52);
-        let scores = rng.vec(k, 1.0);
-        let up = |name: &str, v: &[f32]| g.upload(name, v).unwrap();
-        let (bt, bm, bs, bb, bsc) = (
-            up("tokens", &tokens),
-            up("mean", &mean),
-            up("std", &std),
-            up("bank", &bank),
-            up("scores", &scores),
-        );
-        let bd = g.storage("dhat", (n * 4) as u64).unwrap();
-        let ba = g.storage("alpha", (n * k * 4) as u64).unwrap();
-        let (want_d, want_a) = teacher::cpu(&tokens, &mean, &std, &bank, &scores, (n, k, c), s);
-        for with_alpha in [false, true] {
-            let a = with_alpha.then_some(&ba);
-            let dsp = op.record(&g, &bt, &bm, &bs, &bb, &bsc, &bd, a, (n, k, c), s);
-            ops::run(&g, &[dsp]);
-            let got = g.download(&bd, n).unwrap();
-            let case = format!("teacher d̂ N={n} K={k} C={c} alpha={with_alpha}");
-            check(&case, &got, &want_d, F32_SUM);
-            if with_alpha {
-                let got_a = g.download(&ba, n * k).unwrap();
-                let e = got_a
-                    .iter()
-                    .zip(&want_a)
-                    .map(|(x, y)| (x - y).abs())
-                    .fold(0f32, f32::max);
-                assert!(e < 1e-5, "teacher α N={n} K={k} C={c}: max abs err {e:e}");
-                for t in 0..n {
-                    let sum: f32 = got_a[t * k..(t + 1) * k].iter().sum();
-                    assert!((sum - 1.0).abs() < 1e-4, "α row {t} sums to {sum}");
-                }
-            }
-        }
-    }
+        let t = TeacherInputs {
+            tokens,
+            mean,
+            std,
+            bank: rng.vec(k * c, 0.52),
+            scores: rng.vec(k, 1.0),
+        };
+        let (want_d, want_a) =
+            teacher::cpu(&t.tokens, &t.mean, &t.std, &t.bank, &t.scores, (n, k, c), s);
+        let (d, _) = teacher_op(&g, &t, (n, k, c), s, false);
+        let (d_alpha, a) = teacher_op(&g, &t, (n, k, c), s, true);
+        let a = a.expect("α asked for");
+        let sums = a.chunks(k).map(|row| row.iter().sum::<f32>()).collect();
+        vec![
+            out("d̂", d, want_d.clone(), cs.tol),
+            out("d̂ (with α)", d_alpha, want_d, cs.tol),
+            out("α", a, want_a, ALPHA),
+            out("Σα", sums, vec![1.0; n], ALPHA_SUM),
+        ]
+    });
 }
