@@ -2,15 +2,18 @@
 //! ragged sizes: f32 / f16 × vec4 / scalar path × every tile × every epilogue, the scattered
 //! output rows, the f16 weight format, the buffer-size checks and the precision choice.
 //!
-//! Tolerances (`common::rel_err`: max |gpu − ref| / std(ref)):
+//! One case table ([`cases`]) run by `common::op::run_cases`, the GEMM called through one
+//! adapter ([`gemm_op`]). Tolerances (`common::op::rel_err`: max |gpu − ref| / std(ref)):
 //! - f32: 1e-5 against `linear::cpu` (f64 accumulation);
 //! - f16: 1e-5 against `linear::cpu` on x and w rounded to f16 first (`linear::round_f16`): the
 //!   kernel multiplies the f16 values exactly in f32 and sums in f32, so only f32 summation error
 //!   remains; and 5e-3 against the unrounded reference (the f16 quantisation of x and w: about
-//!   2⁻¹¹ relative per factor, a few σ of its sum over k).
+//!   2⁻¹¹ relative per factor, a few σ of its sum over k);
+//! - rows no input row lands on: bit-identical to what the buffer held.
 
 mod common;
-use common::{check, gpu, Tol, F32_SUM};
+use common::gpu;
+use common::op::{case, out, run_cases, Case, Compare, Tol, F32_SUM};
 use travpro::gpu::Gpu;
 use travpro::model::Precision;
 use travpro::ops::linear::{Epilogue, Linear, Scatter, Tile};
@@ -23,6 +26,8 @@ const F16_QUANTISATION: Tol = Tol::rel(
     5e-3,
     "f16 rounding of x and w against the unrounded reference",
 );
+/// Output rows the scatter skips keep what the buffer held.
+const UNTOUCHED: Tol = Tol::exact("rows no input row lands on are not written");
 
 /// n % 4 == 0 and k % 4 == 0: the vec4 path. m, n, k straddle every tile edge (64, 128) and BK.
 const VEC4_SHAPES: &[(usize, usize, usize)] = &[
@@ -47,6 +52,15 @@ const SCALAR_SHAPES: &[(usize, usize, usize)] = &[
     (129, 17, 64),
 ];
 
+/// The default GEMM (f32, `Tile::Auto`) as the student builds it.
+const AUTO_SHAPES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (65, 67, 17),
+    (130, 5, 200),
+    (7, 129, 48),
+    (200, 96, 96),
+];
+
 fn precisions(g: &Gpu) -> Vec<Precision> {
     let mut p = vec![Precision::F32];
     if Precision::F16.supported(g) {
@@ -65,6 +79,106 @@ fn tiles(p: Precision) -> Vec<Tile> {
     t
 }
 
+/// One GEMM launch: the kernel variant, the epilogue, the sizes, where the rows land and how
+/// many rows the output buffer has.
+#[derive(Clone, Copy, Debug)]
+struct Gemm {
+    precision: Precision,
+    tile: Tile,
+    epi: Epilogue,
+    mnk: (usize, usize, usize),
+    scatter: Scatter,
+    out_rows: usize,
+}
+
+impl Gemm {
+    fn contiguous(
+        precision: Precision,
+        tile: Tile,
+        epi: Epilogue,
+        mnk: (usize, usize, usize),
+    ) -> Gemm {
+        let scatter = Scatter::contiguous(mnk.0);
+        Gemm {
+            precision,
+            tile,
+            epi,
+            mnk,
+            scatter,
+            out_rows: mnk.0,
+        }
+    }
+}
+
+/// The case table: every precision × tile × path (vec4 / scalar) × epilogue on ragged sizes;
+/// scattered rows (the patch-embedding layout: 3 images × 43 patches behind 5 prefix rows of
+/// 48-row sequences) for every variant; the default GEMM (`Linear::new`) on its own shapes and
+/// on scattered rows (2 images × 6 patches behind 3 prefix rows of 9-row sequences).
+fn cases(g: &Gpu) -> Vec<Case<Gemm>> {
+    let mut v = Vec::new();
+    for p in precisions(g) {
+        for tile in tiles(p) {
+            for (path, shapes) in [("vec4", VEC4_SHAPES), ("scalar", SCALAR_SHAPES)] {
+                for &(m, n, k) in shapes {
+                    assert_eq!(linear::vec4_path(n, k), path == "vec4");
+                    for epi in Epilogue::ALL {
+                        let name = format!("{p} {tile:?} {path} {epi:?} {m}x{n}x{k}");
+                        v.push(case(
+                            name,
+                            Gemm::contiguous(p, tile, epi, (m, n, k)),
+                            F32_SUM,
+                        ));
+                    }
+                }
+            }
+            let scatter = Scatter {
+                rows_per_group: 43,
+                group_stride: 48,
+                group_offset: 5,
+            };
+            for (n, k) in [(68, 48), (37, 27)] {
+                for epi in [Epilogue::Bias, Epilogue::Residual] {
+                    let c = Gemm {
+                        scatter,
+                        out_rows: 3 * 48,
+                        ..Gemm::contiguous(p, tile, epi, (3 * 43, n, k))
+                    };
+                    let name = format!("scatter {p} {tile:?} {epi:?} 129x{n}x{k}");
+                    v.push(case(name, c, F32_SUM));
+                }
+            }
+        }
+    }
+    for &(m, n, k) in AUTO_SHAPES {
+        for epi in Epilogue::ALL {
+            let c = Gemm::contiguous(Precision::F32, Tile::Auto, epi, (m, n, k));
+            v.push(case(format!("default {epi:?} {m}x{n}x{k}"), c, F32_SUM));
+        }
+    }
+    let scatter = Scatter {
+        rows_per_group: 6,
+        group_stride: 9,
+        group_offset: 3,
+    };
+    let c = Gemm {
+        scatter,
+        out_rows: 18,
+        ..Gemm::contiguous(Precision::F32, Tile::Auto, Epilogue::Bias, (12, 10, 33))
+    };
+    v.push(case("default scattered rows 12x10x33", c, F32_SUM));
+    v
+}
+
+/// The GEMM's operands: x [m, k], w [n, k], bias and gamma [n], and the output buffer's
+/// contents before the launch (read by the residual epilogue, kept where no row lands).
+struct Operands {
+    x: Vec<f32>,
+    w: Vec<f32>,
+    bias: Vec<f32>,
+    gamma: Vec<f32>,
+    y0: Vec<f32>,
+}
+
 fn upload_w(g: &Gpu, p: Precision, w: &[f32]) -> wgpu::Buffer {
     match p {
         Precision::F32 => g.upload("w", w).unwrap(),
@@ -72,143 +186,85 @@ fn upload_w(g: &Gpu, p: Precision, w: &[f32]) -> wgpu::Buffer {
     }
 }
 
-/// Runs one GEMM on the GPU and checks it; returns the error against the reference (f16: the
-/// rounded one) and, for f16, against the unrounded one.
-#[allow(clippy::too_many_arguments)]
-fn check_one(
-    g: &Gpu,
-    lin: &Linear,
-    rng: &mut Rng,
-    epi: Epilogue,
-    (m, n, k): (usize, usize, usize),
-    scatter: Scatter,
-    out_rows: usize,
-    what: &str,
-) -> (f64, f64) {
-    let p = lin.precision();
-    let x = rng.vec(m * k, 1.0);
-    let w = rng.vec(n * k, 0.5);
-    let bias = rng.vec(n, 0.5);
-    let gamma = rng.vec(n, 1.0);
-    let y0 = rng.vec(out_rows * n, 1.0);
-    let bx = g.upload("x", &x).unwrap();
-    let bw = upload_w(g, p, &w);
-    let bb = g.upload("b", &bias).unwrap();
-    let bg = g.upload("g", &gamma).unwrap();
-    let by = g.upload("y", &y0).unwrap();
+/// The op under test, the one place that calls it: y = epi(x·wᵀ + bias) into the scattered
+/// rows of a buffer holding `o.y0`; returns the whole buffer.
+fn gemm_op(g: &Gpu, lin: &Linear, c: &Gemm, o: &Operands) -> Vec<f32> {
+    let bx = g.upload("x", &o.x).unwrap();
+    let bw = upload_w(g, lin.precision(), &o.w);
+    let bb = g.upload("b", &o.bias).unwrap();
+    let bg = g.upload("g", &o.gamma).unwrap();
+    let by = g.upload("y", &o.y0).unwrap();
     let d = lin
-        .try_record(g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), scatter)
+        .try_record(g, c.epi, &bx, &bw, &bb, &bg, &by, c.mnk, c.scatter)
         .unwrap();
     ops::run(g, &[d]);
-    let got = g.download(&by, out_rows * n).unwrap();
-    let (xr, wr) = match p {
-        Precision::F32 => (x.clone(), w.clone()),
-        Precision::F16 => (linear::round_f16(&x), linear::round_f16(&w)),
-    };
-    let mut want = y0.clone();
-    linear::cpu(epi, &xr, &wr, &bias, &gamma, &mut want, (m, n, k), scatter);
-    // f16: the reference on the f16-rounded x and w, so only f32 summation error remains
-    let e = check(what, &got, &want, F32_SUM);
-    // rows no input row lands on are untouched
-    let mut hit = vec![false; out_rows];
+    g.download(&by, o.y0.len()).unwrap()
+}
+
+/// The reference: `linear::cpu` in f64 on (x, w), into a copy of `o.y0`.
+fn reference(c: &Gemm, o: &Operands, x: &[f32], w: &[f32]) -> Vec<f32> {
+    let mut want = o.y0.clone();
+    linear::cpu(c.epi, x, w, &o.bias, &o.gamma, &mut want, c.mnk, c.scatter);
+    want
+}
+
+/// The rows of `y` (width n) no input row lands on.
+fn skipped_rows(c: &Gemm, y: &[f32]) -> Vec<f32> {
+    let (m, n, _) = c.mnk;
+    let mut hit = vec![false; c.out_rows];
     for r in 0..m {
-        hit[scatter.row(r)] = true;
+        hit[c.scatter.row(r)] = true;
     }
-    for (r, _) in hit.iter().enumerate().filter(|(_, h)| !**h) {
-        assert_eq!(
-            got[r * n..(r + 1) * n],
-            y0[r * n..(r + 1) * n],
-            "{what}: row {r} was written"
-        );
-    }
-    if p == Precision::F16 {
-        let mut exact = y0.clone();
-        linear::cpu(epi, &x, &w, &bias, &gamma, &mut exact, (m, n, k), scatter);
-        let q = check(
-            &format!("{what} (unrounded)"),
-            &got,
-            &exact,
-            F16_QUANTISATION,
-        );
-        return (e, q);
-    }
-    (e, 0.0)
+    (0..c.out_rows)
+        .filter(|&r| !hit[r])
+        .flat_map(|r| y[r * n..(r + 1) * n].to_vec())
+        .collect()
 }
 
 #[test]
-fn every_variant_every_epilogue_ragged() {
+fn gemm_case_table() {
     let g = gpu();
     let mut rng = Rng::new(11);
-    for p in precisions(&g) {
-        for tile in tiles(p) {
-            let lin = Linear::with_config(&g, p, tile).unwrap();
-            // worst (rel err, f16 quantisation error) per path
-            let mut worst = [(0f64, 0f64); 2];
-            for (i, (path, shapes)) in [("vec4", VEC4_SHAPES), ("scalar", SCALAR_SHAPES)]
-                .into_iter()
-                .enumerate()
-            {
-                for &(m, n, k) in shapes {
-                    assert_eq!(linear::vec4_path(n, k), path == "vec4");
-                    for epi in Epilogue::ALL {
-                        let what = format!("{p} {tile:?} {path} {epi:?} {m}x{n}x{k}");
-                        let (e, q) = check_one(
-                            &g,
-                            &lin,
-                            &mut rng,
-                            epi,
-                            (m, n, k),
-                            Scatter::contiguous(m),
-                            m,
-                            &what,
-                        );
-                        worst[i].0 = worst[i].0.max(e);
-                        worst[i].1 = worst[i].1.max(q);
-                    }
-                }
-            }
-            let paths = if tile == Tile::Legacy64 {
-                "scalar-only kernel, both shape sets"
-            } else {
-                "vec4 / scalar path"
-            };
-            print!(
-                "{p} {tile:?}: worst rel err {:.2e} / {:.2e} ({paths})",
-                worst[0].0, worst[1].0
-            );
-            if p == Precision::F16 {
-                print!(
-                    "; against the unrounded f32 reference {:.2e} / {:.2e}",
-                    worst[0].1, worst[1].1
-                );
-            }
-            println!();
+    let mut kernels: Vec<((Precision, Tile), Linear)> = Vec::new();
+    run_cases("linear", &cases(&g), |cs| {
+        let c = &cs.shape;
+        let key = (c.precision, c.tile);
+        if !kernels.iter().any(|(k, _)| *k == key) {
+            kernels.push((key, Linear::with_config(&g, c.precision, c.tile).unwrap()));
         }
-    }
-}
-
-#[test]
-fn scattered_rows_every_variant() {
-    // patch-embedding layout: 3 images × 43 patches behind 5 prefix rows of 48-row sequences
-    let g = gpu();
-    let mut rng = Rng::new(12);
-    let sc = Scatter {
-        rows_per_group: 43,
-        group_stride: 48,
-        group_offset: 5,
-    };
-    let m = 3 * 43;
-    for p in precisions(&g) {
-        for tile in tiles(p) {
-            let lin = Linear::with_config(&g, p, tile).unwrap();
-            for (n, k) in [(68, 48), (37, 27)] {
-                for epi in [Epilogue::Bias, Epilogue::Residual] {
-                    let what = format!("scatter {p} {tile:?} {epi:?} {m}x{n}x{k}");
-                    check_one(&g, &lin, &mut rng, epi, (m, n, k), sc, 3 * 48, &what);
-                }
+        let lin = &kernels.iter().find(|(k, _)| *k == key).unwrap().1;
+        assert_eq!(lin.precision(), c.precision);
+        let (m, n, k) = c.mnk;
+        let o = Operands {
+            x: rng.vec(m * k, 1.0),
+            w: rng.vec(n * k, 0.5),
+            bias: rng.vec(n, 0.5),
+            gamma: rng.vec(n, 1.0),
+            y0: rng.vec(c.out_rows * n, 1.0),
+        };
+        let got = gemm_op(&g, lin, c, &o);
+        let mut outs: Vec<Compare> = Vec::new();
+        let skipped = skipped_rows(c, &got);
+        if !skipped.is_empty() {
+            outs.push(out(
+                "skipped rows",
+                skipped,
+                skipped_rows(c, &o.y0),
+                UNTOUCHED,
+            ));
+        }
+        match c.precision {
+            Precision::F32 => outs.push(out("y", got, reference(c, &o, &o.x, &o.w), cs.tol)),
+            Precision::F16 => {
+                // the reference on the f16-rounded x and w, so only f32 summation error remains
+                let (xr, wr) = (linear::round_f16(&o.x), linear::round_f16(&o.w));
+                let exact = reference(c, &o, &o.x, &o.w);
+                outs.push(out("y", got.clone(), reference(c, &o, &xr, &wr), cs.tol));
+                outs.push(out("y (unrounded ref)", got, exact, F16_QUANTISATION));
             }
         }
-    }
+        outs
+    });
 }
 
 #[test]
@@ -217,26 +273,19 @@ fn tiles_agree_bit_for_bit_in_f32() {
     let g = gpu();
     let mut rng = Rng::new(13);
     let (m, n, k) = (70, 132, 44);
-    let x = g.upload("x", &rng.vec(m * k, 1.0)).unwrap();
-    let w = g.upload("w", &rng.vec(n * k, 1.0)).unwrap();
-    let b = g.upload("b", &rng.vec(n, 1.0)).unwrap();
+    let bias = rng.vec(n, 1.0);
+    let o = Operands {
+        x: rng.vec(m * k, 1.0),
+        w: rng.vec(n * k, 1.0),
+        gamma: bias.clone(),
+        bias,
+        y0: vec![0.0; m * n],
+    };
     let mut outs = Vec::new();
     for tile in tiles(Precision::F32) {
         let lin = Linear::with_config(&g, Precision::F32, tile).unwrap();
-        let y = g.storage("y", (m * n * 4) as u64).unwrap();
-        let d = lin.record(
-            &g,
-            Epilogue::Bias,
-            &x,
-            &w,
-            &b,
-            &b,
-            &y,
-            (m, n, k),
-            Scatter::contiguous(m),
-        );
-        ops::run(&g, &[d]);
-        outs.push(g.download(&y, m * n).unwrap());
+        let c = Gemm::contiguous(Precision::F32, tile, Epilogue::Bias, (m, n, k));
+        outs.push(gemm_op(&g, &lin, &c, &o));
     }
     let diff = outs[1..]
         .iter()
@@ -435,98 +484,4 @@ fn f16_without_shader_f16_is_an_error() {
         .to_string();
     assert!(e.contains("SHADER_F16"), "{e}");
     assert!(Linear::with_config(&plain, Precision::F32, Tile::Auto).is_ok());
-}
-
-// The default GEMM (f32, `Tile::Auto`), as the student builds it (moved from tests/ops.rs).
-#[test]
-fn auto_tile_all_epilogues_ragged() {
-    let g = gpu();
-    let lin = linear::Linear::new(&g).unwrap();
-    let mut rng = Rng::new(1);
-    for &(m, n, k) in &[
-        (1, 1, 1),
-        (65, 67, 17),
-        (130, 5, 200),
-        (7, 129, 48),
-        (200, 96, 96),
-    ] {
-        for epi in [
-            linear::Epilogue::Bias,
-            linear::Epilogue::Gelu,
-            linear::Epilogue::Residual,
-            linear::Epilogue::Silu,
-        ] {
-            let x = rng.vec(m * k, 1.0);
-            let w = rng.vec(n * k, 0.5);
-            let bias = rng.vec(n, 0.5);
-            let gamma = rng.vec(n, 1.0);
-            let y0 = rng.vec(m * n, 1.0);
-            let bx = g.upload("x", &x).unwrap();
-            let bw = g.upload("w", &w).unwrap();
-            let bb = g.upload("b", &bias).unwrap();
-            let bg = g.upload("g", &gamma).unwrap();
-            let by = g.upload("y", &y0).unwrap();
-            let sc = linear::Scatter::contiguous(m);
-            let dsp = lin.record(&g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), sc);
-            ops::run(&g, &[dsp]);
-            let got = g.download(&by, m * n).unwrap();
-            let mut want = y0.clone();
-            linear::cpu(epi, &x, &w, &bias, &gamma, &mut want, (m, n, k), sc);
-            check(&format!("linear {epi:?} {m}x{n}x{k}"), &got, &want, F32_SUM);
-        }
-    }
-}
-
-#[test]
-fn auto_tile_scattered_rows() {
-    // patch-embedding layout: 2 images × 6 patches written behind 3 prefix rows of 9-row sequences
-    let g = gpu();
-    let lin = linear::Linear::new(&g).unwrap();
-    let mut rng = Rng::new(2);
-    let (m, n, k) = (12, 10, 33);
-    let sc = linear::Scatter {
-        rows_per_group: 6,
-        group_stride: 9,
-        group_offset: 3,
-    };
-    let x = rng.vec(m * k, 1.0);
-    let w = rng.vec(n * k, 1.0);
-    let bias = rng.vec(n, 1.0);
-    let y0 = vec![7.0f32; 18 * n];
-    let (bx, bw, bb, by) = (
-        g.upload("x", &x).unwrap(),
-        g.upload("w", &w).unwrap(),
-        g.upload("b", &bias).unwrap(),
-        g.upload("y", &y0).unwrap(),
-    );
-    ops::run(
-        &g,
-        &[lin.record(
-            &g,
-            linear::Epilogue::Bias,
-            &bx,
-            &bw,
-            &bb,
-            &bb,
-            &by,
-            (m, n, k),
-            sc,
-        )],
-    );
-    let got = g.download(&by, 18 * n).unwrap();
-    let mut want = y0.clone();
-    linear::cpu(
-        linear::Epilogue::Bias,
-        &x,
-        &w,
-        &bias,
-        &bias,
-        &mut want,
-        (m, n, k),
-        sc,
-    );
-    check("scattered rows", &got, &want, F32_SUM);
-    // prefix rows untouched
-    assert!(got[..3 * n].iter().all(|&v| v == 7.0));
-    assert!(got[9 * n..12 * n].iter().all(|&v| v == 7.0));
 }
