@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::rel_err;
+use common::op::{case, out, rel_err, run_cases, Case, Compare, Tol};
 use travpro::gpu::Gpu;
 use travpro::ops::coop::{self, CoopLinear};
 use travpro::ops::linear::{self, Epilogue, Scatter};
@@ -101,11 +101,35 @@ fn upload_f16(g: &Gpu, label: &str, data: &[f32]) -> wgpu::Buffer {
     buf
 }
 
-/// Every epilogue on ragged sizes (K % 8 == 0 and not: both w load paths; M, N across tile
-/// edges), contiguous and scattered rows; returns the worst error on the reference's scale.
-fn check_all(g: &Gpu, op: &CoopLinear, tol: f64) -> f64 {
-    let mut rng = Rng::new(21);
-    let mut worst = 0f64;
+/// The emulated kernel: the reference rounds x and w to f16 as the kernel stages them, so only
+/// the f32 accumulation (in another order) differs.
+const EMULATED: Tol = Tol::rel(
+    1e-4,
+    "f16 operands rounded alike in the reference; f32 sums",
+);
+/// The real kernel: tensor cores may accumulate below IEEE f32 precision.
+const TENSOR_CORES: Tol = Tol::rel(1e-3, "f16 operands rounded alike; tensor-core accumulation");
+/// Output rows the scatter skips keep what the buffer held.
+const UNTOUCHED: Tol = Tol::exact("rows no input row lands on are not written");
+
+/// One launch: the epilogue, the sizes and where the rows land.
+#[derive(Clone, Copy, Debug)]
+struct Gemm {
+    epi: Epilogue,
+    mnk: (usize, usize, usize),
+    scatter: Scatter,
+}
+
+impl Gemm {
+    fn out_rows(&self) -> usize {
+        self.scatter.row(self.mnk.0 - 1) + 1
+    }
+}
+
+/// The case table: every epilogue on ragged sizes (K % 8 == 0 and not: both w load paths; M, N
+/// across tile edges), contiguous and scattered rows, each within `tol`.
+fn cases(tol: Tol) -> Vec<Case<Gemm>> {
+    let mut v = Vec::new();
     for &(m, n, k) in &[
         (1, 1, 1),
         (5, 7, 3),
@@ -127,42 +151,75 @@ fn check_all(g: &Gpu, op: &CoopLinear, tol: f64) -> f64 {
                 } else {
                     Scatter::contiguous(m)
                 };
-                let rows = scatter.row(m - 1) + 1;
-                let x = rng.vec(m * k, 1.0);
-                let w = rng.vec(n * k, 0.5);
-                let b = rng.vec(n, 0.5);
-                let gm = rng.vec(n, 1.0);
-                let y0 = rng.vec(rows * n, 1.0);
-                let bx = g.upload("x", &x).unwrap();
-                let bw = upload_f16(g, "w", &w);
-                let bb = g.upload("b", &b).unwrap();
-                let bg = g.upload("g", &gm).unwrap();
-                let by = g.upload("y", &y0).unwrap();
-                let d = op.record(g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), scatter);
-                travpro::ops::run(g, &[d]);
-                let got = g.download(&by, rows * n).unwrap();
-                let mut want = y0.clone();
-                coop::cpu(epi, &x, &w, &b, &gm, &mut want, (m, n, k), scatter);
-                let e = rel_err(&got, &want);
-                worst = worst.max(e);
-                // f16 operands, f32 accumulation: the reference rounds x and w alike, so only
-                // the accumulation differs (tensor cores may accumulate below IEEE f32 precision)
-                assert!(
-                    e < tol,
-                    "{epi:?} m {m} n {n} k {k} scattered {scattered}: {e}"
-                );
-                // rows the scatter skips are untouched
-                if scattered {
-                    for r in 0..rows {
-                        if (0..m).all(|i| scatter.row(i) != r) {
-                            assert_eq!(&got[r * n..][..n], &y0[r * n..][..n], "row {r}");
-                        }
-                    }
-                }
+                let name = format!("{epi:?} {m}x{n}x{k} scattered {scattered}");
+                let g = Gemm {
+                    epi,
+                    mnk: (m, n, k),
+                    scatter,
+                };
+                v.push(case(name, g, tol));
             }
         }
     }
-    // and the f16 rounding is what separates it from the f32 GEMM's reference
+    v
+}
+
+/// The op under test, the one place that calls it: y = epi(x·wᵀ + bias) with w uploaded as f16,
+/// into the scattered rows of a buffer holding `y0`; returns the whole buffer.
+fn coop_op(g: &Gpu, op: &CoopLinear, c: &Gemm, [x, w, b, gm, y0]: [&[f32]; 5]) -> Vec<f32> {
+    let bx = g.upload("x", x).unwrap();
+    let bw = upload_f16(g, "w", w);
+    let bb = g.upload("b", b).unwrap();
+    let bg = g.upload("g", gm).unwrap();
+    let by = g.upload("y", y0).unwrap();
+    let d = op.record(g, c.epi, &bx, &bw, &bb, &bg, &by, c.mnk, c.scatter);
+    travpro::ops::run(g, &[d]);
+    g.download(&by, y0.len()).unwrap()
+}
+
+/// The rows of `y` (width n) no input row lands on.
+fn skipped_rows(c: &Gemm, y: &[f32]) -> Vec<f32> {
+    let (m, n, _) = c.mnk;
+    (0..c.out_rows())
+        .filter(|&r| (0..m).all(|i| c.scatter.row(i) != r))
+        .flat_map(|r| y[r * n..(r + 1) * n].to_vec())
+        .collect()
+}
+
+/// Runs the case table on `op` against [`coop::cpu`] (which rounds x and w to f16 as the kernel
+/// does).
+fn check_all(g: &Gpu, what: &str, op: &CoopLinear, tol: Tol) {
+    let mut rng = Rng::new(21);
+    run_cases(what, &cases(tol), |cs| {
+        let c = &cs.shape;
+        let (m, n, k) = c.mnk;
+        let rows = c.out_rows();
+        let x = rng.vec(m * k, 1.0);
+        let w = rng.vec(n * k, 0.5);
+        let b = rng.vec(n, 0.5);
+        let gm = rng.vec(n, 1.0);
+        let y0 = rng.vec(rows * n, 1.0);
+        let got = coop_op(g, op, c, [&x, &w, &b, &gm, &y0]);
+        let mut want = y0.clone();
+        coop::cpu(c.epi, &x, &w, &b, &gm, &mut want, c.mnk, c.scatter);
+        let mut outs: Vec<Compare> = Vec::new();
+        let skipped = skipped_rows(c, &got);
+        if !skipped.is_empty() {
+            outs.push(out(
+                "skipped rows",
+                skipped,
+                skipped_rows(c, &y0),
+                UNTOUCHED,
+            ));
+        }
+        outs.push(out("y", got, want, cs.tol));
+        outs
+    });
+}
+
+/// The f16 rounding is what separates coop's reference from the f32 GEMM's.
+fn f16_rounding_is_visible() {
+    let mut rng = Rng::new(22);
     let (m, n, k) = (40, 50, 96);
     let x = rng.vec(m * k, 1.0);
     let w = rng.vec(n * k, 0.5);
@@ -183,15 +240,14 @@ fn check_all(g: &Gpu, op: &CoopLinear, tol: f64) -> f64 {
     );
     let e = rel_err(&rounded, &exact);
     assert!(e > 1e-5 && e < 1e-2, "f16 rounding error {e}");
-    worst
 }
 
 #[test]
 fn coop_emulated_matches_cpu_ragged_all_epilogues() {
     let g = common::gpu();
     let op = CoopLinear::emulated(&g).expect("SHADER_F16 and SUBGROUP (lavapipe has both)");
-    let e = check_all(&g, &op, 1e-4);
-    eprintln!("emulated coop GEMM: worst error {e:.2e}");
+    check_all(&g, "coop (emulated)", &op, EMULATED);
+    f16_rounding_is_visible();
 }
 
 #[test]
@@ -210,6 +266,5 @@ fn coop_matches_cpu_ragged_all_epilogues() {
         g.describe(),
         op.workgroup_size()
     );
-    let e = check_all(&g, &op, 1e-3);
-    eprintln!("coop GEMM: worst error {e:.2e}");
+    check_all(&g, "coop", &op, TENSOR_CORES);
 }

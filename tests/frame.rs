@@ -2,7 +2,9 @@
 //! its CPU reference on random frames, and the GPU resize against PIL's own output.
 
 mod common;
+use common::op::{case, out, run_cases, Case, Tol};
 use common::*;
+use travpro::gpu::Gpu;
 use travpro::ops::frame::{self, Frame, PixelFormat};
 use travpro::seed::Rng;
 
@@ -15,22 +17,23 @@ fn random_frame(rng: &mut Rng, w: u32, h: u32, format: PixelFormat, pad: u32) ->
     (bytes, stride)
 }
 
-fn max_abs(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    assert!(a.iter().all(|v| v.is_finite()));
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
+/// One level is 1/255/0.225 ≈ 0.017 in normalised units: stay far below it.
+const BELOW_A_LEVEL: Tol = Tol::abs(1e-4, "f32 resize weights: far below one level (≈ 0.017)");
+
+/// A frame to convert: (source w, h), format, bytes of padding per row, (destination w, h).
+#[derive(Clone, Copy, Debug)]
+struct Convert {
+    src: (u32, u32),
+    format: PixelFormat,
+    pad: u32,
+    dst: (u32, u32),
 }
 
-#[test]
-fn frames_match_the_cpu_reference() {
-    let g = gpu();
-    let mut rng = Rng::new(7);
+/// The case table: same size, odd down- and up-scales, one axis each way; every pixel format,
+/// rows padded by 0, 1 or 5 bytes.
+fn cases() -> Vec<Case<Convert>> {
     let formats = [PixelFormat::Rgb8, PixelFormat::Bgr8, PixelFormat::Rgba8];
-    // (src w, h) → (dst w, h): same size, odd down- and up-scales, one axis each way
-    let cases = [
+    let sizes = [
         ((13, 7), (13, 7)),
         ((37, 29), (16, 12)),
         ((9, 5), (23, 17)),
@@ -38,27 +41,57 @@ fn frames_match_the_cpu_reference() {
         ((1, 1), (5, 4)),
         ((64, 48), (64, 20)),
     ];
-    for (i, &((sw, sh), (dw, dh))) in cases.iter().enumerate() {
+    let mut v = Vec::new();
+    for (i, &(src, dst)) in sizes.iter().enumerate() {
         for (k, &format) in formats.iter().enumerate() {
             let pad = [0, 1, 5][(i + k) % 3];
-            let (px, stride) = random_frame(&mut rng, sw, sh, format, pad);
-            let f = Frame {
-                pixels: &px,
-                width: sw,
-                height: sh,
-                stride,
+            let c = Convert {
+                src,
                 format,
+                pad,
+                dst,
             };
-            let got = frame::run_once(&g, &f, dw, dh).unwrap();
-            let want = frame::cpu(&f, dw, dh);
-            // one level is 1/255/0.225 ≈ 0.017 in normalised units: stay far below it
-            let err = max_abs(&got, &want);
-            assert!(
-                err < 1e-4,
-                "{sw}×{sh} {format:?} pad {pad} → {dw}×{dh}: {err}"
+            let name = format!(
+                "{}×{} {format:?} pad {pad} → {}×{}",
+                src.0, src.1, dst.0, dst.1
             );
+            v.push(case(name, c, BELOW_A_LEVEL));
         }
     }
+    v
+}
+
+/// The op under test, the one place that calls it: unpack, resize to `dw`×`dh`, normalise.
+fn frame_op(g: &Gpu, f: &Frame, dw: u32, dh: u32) -> Vec<f32> {
+    frame::run_once(g, f, dw, dh).unwrap()
+}
+
+#[test]
+fn frames_match_the_cpu_reference() {
+    let g = gpu();
+    let mut rng = Rng::new(7);
+    run_cases("frame", &cases(), |c| {
+        let Convert {
+            src: (sw, sh),
+            format,
+            pad,
+            dst: (dw, dh),
+        } = c.shape;
+        let (px, stride) = random_frame(&mut rng, sw, sh, format, pad);
+        let f = Frame {
+            pixels: &px,
+            width: sw,
+            height: sh,
+            stride,
+            format,
+        };
+        vec![out(
+            "y",
+            frame_op(&g, &f, dw, dh),
+            frame::cpu(&f, dw, dh),
+            c.tol,
+        )]
+    });
 }
 
 #[test]
@@ -89,6 +122,9 @@ fn bad_frames_are_refused() {
     }
 }
 
+/// PIL's bilinear resize (its fixed-point weights and u8 rounding) against the GPU's f32 one.
+const PIL_LEVELS: Tol = Tol::abs(1.5, "PIL rounds its fixed-point result to u8: ≤ 1.5 levels");
+
 #[test]
 fn gpu_resize_matches_pil_bilinear() {
     let dir = fixture("resize");
@@ -96,18 +132,23 @@ fn gpu_resize_matches_pil_bilinear() {
     let f = Frame::rgb(src.as_raw(), src.width(), src.height());
     let expected = read_tensors(&dir.join("expected.safetensors"));
     let (mean, std) = (frame::IMAGENET_MEAN, frame::IMAGENET_STD);
-    for (key, t) in &expected {
+    // the case table: the sizes tools/ resized to with PIL, in levels (0..255, HWC)
+    let cases: Vec<Case<&travpro::model::weights::Tensor>> = expected
+        .iter()
+        .map(|(key, t)| case(key.clone(), t, PIL_LEVELS))
+        .collect();
+    run_cases("frame vs PIL", &cases, |c| {
+        let t = c.shape;
         let (h, w) = (t.shape[0], t.shape[1]);
-        let got = frame::run_once(&gpu(), &f, w as u32, h as u32).unwrap();
+        let got = frame_op(&gpu(), &f, w as u32, h as u32);
         let plane = w * h;
-        let mut max = 0f32;
-        for i in 0..plane {
-            for c in 0..3 {
-                let level = (got[c * plane + i] * std[c] + mean[c]) * 255.0;
-                max = max.max((level - t.data[i * 3 + c]).abs());
-            }
-        }
-        println!("{key}: max {max} levels");
-        assert!(max <= 1.5, "{key}: GPU resize is {max} levels from PIL");
-    }
+        // back to levels, interleaved as PIL's
+        let levels = (0..plane * 3)
+            .map(|j| {
+                let (i, ch) = (j / 3, j % 3);
+                (got[ch * plane + i] * std[ch] + mean[ch]) * 255.0
+            })
+            .collect();
+        vec![out("levels", levels, t.data.clone(), c.tol)]
+    });
 }
