@@ -5,6 +5,7 @@
 //! clustered bank's statistics, and grid-masks against torch's pooling windows.
 
 mod common;
+use common::op::{case, check, out, run_cases, Case, Tol};
 use common::*;
 use std::path::{Path, PathBuf};
 use travpro::model::bank::{kmeans, stats_hash, Init, KMeansOptions, MemoryTokens, Scorer};
@@ -51,34 +52,54 @@ fn lloyd(case: &str, iters: usize, chunk: usize, out: &Path) -> serde_json::Valu
     json(&o)
 }
 
-fn std_of(v: &[f32]) -> f64 {
-    let n = v.len() as f64;
-    let m = v.iter().map(|&x| x as f64).sum::<f64>() / n;
-    (v.iter().map(|&x| (x as f64 - m).powi(2)).sum::<f64>() / n).sqrt()
-}
+/// Lloyd's centroids against scikit-learn's (f64): f32 sums of the assigned tokens.
+const CENTROIDS: Tol = Tol::rel(
+    1e-5,
+    "f32 sums of the assigned tokens against scikit-learn (f64)",
+);
 
 fn check_centroids(got: &[f32], want: &[f32]) {
-    let sd = std_of(want);
-    let err = got
-        .iter()
-        .zip(want)
-        .map(|(a, b)| (*a as f64 - *b as f64).abs())
-        .fold(0.0, f64::max);
-    assert!(
-        err <= 1e-5 * sd,
-        "centroids differ from scikit-learn by {err:e} (1e-5 of their std {sd:e} allowed)"
-    );
+    check("centroids vs scikit-learn", got, want, CENTROIDS);
+}
+
+/// The kernel's scores against `cpu_scores` (f64): f32 dot products over C ≤ 64 channels.
+const SCORES: Tol = Tol::rel(
+    1e-5,
+    "f32 dot products over C ≤ 64 against an f64 reference",
+);
+
+/// (tokens N, prototypes K, channels C)
+fn kmeans_cases() -> Vec<Case<(usize, usize, usize)>> {
+    [(130, 70, 37), (5, 3, 16), (64, 64, 64), (200, 257, 5)]
+        .into_iter()
+        .map(|(n, k, c)| case(format!("N={n} K={k} C={c}"), (n, k, c), SCORES))
+        .collect()
+}
+
+/// The op under test (the k-means kernel, through the `Scorer` that `travpro bank` uses), the
+/// one place that calls it: every score ⟨t, b⟩ − ½‖b‖² (or the plain logits ⟨t, b⟩ without
+/// `half_norms`), and each token's best (score, prototype).
+fn kmeans_op(
+    bank: &[f32],
+    tokens: &[f32],
+    (k, c): (usize, usize),
+    half_norms: bool,
+) -> (Vec<f32>, Vec<(f32, usize)>) {
+    let mut sc = Scorer::new(gpu(), k, c, 96).unwrap();
+    sc.set_bank(bank, half_norms).unwrap();
+    let mut scores = Vec::new();
+    sc.scores(tokens, &mut scores).unwrap();
+    (scores, sc.assign(tokens).unwrap())
+}
+
+fn f32s(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
 }
 
 #[test]
 fn kernel_matches_cpu_reference_on_ragged_shapes() {
-    let gpu = gpu();
-    for &(n, k, c) in &[
-        (130usize, 70usize, 37usize),
-        (5, 3, 16),
-        (64, 64, 64),
-        (200, 257, 5),
-    ] {
+    run_cases("kmeans", &kmeans_cases(), |cs| {
+        let (n, k, c) = cs.shape;
         let mut rng = Rng::new((n * 1000 + k * 10 + c) as u64);
         let tokens = rng.vec(n * c, 1.0);
         let bank = rng.vec(k * c, 1.0);
@@ -86,39 +107,32 @@ fn kernel_matches_cpu_reference_on_ragged_shapes() {
             .chunks(c)
             .map(|b| 0.5 * b.iter().map(|v| v * v).sum::<f32>())
             .collect();
-        let mut sc = Scorer::new(gpu.clone(), k, c, 96).unwrap();
-        sc.set_bank(&bank, true).unwrap();
         let want = cpu_scores(&tokens, &bank, &hn, (n, k, c));
-        let mut got = Vec::new();
-        sc.scores(&tokens, &mut got).unwrap();
+        let (scores, best) = kmeans_op(&bank, &tokens, (k, c), true);
+        // the best score and the chosen prototype's reference score against the row's top, to
+        // 1e-5 of the largest |score| (the chosen one is the argmax up to f32 rounding)
         let scale = want.iter().map(|v| v.abs()).fold(0.0, f64::max);
-        for (g, w) in got.iter().zip(&want) {
-            assert!((*g as f64 - w).abs() <= 1e-5 * scale, "score {g} vs {w}");
-        }
-        let best = sc.assign(&tokens).unwrap();
-        for (t, &(bs, bk)) in best.iter().enumerate() {
-            let row = &want[t * k..(t + 1) * k];
-            let top = row.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-            assert!(
-                (bs as f64 - top).abs() <= 1e-5 * scale,
-                "best score {bs} vs {top}"
-            );
-            // the chosen prototype is the best one up to f32 rounding
-            assert!(
-                row[bk] >= top - 1e-5 * scale,
-                "token {t}: k {bk} is not the argmax"
-            );
-        }
+        let near_top = Tol::abs(1e-5 * scale, "best score: 1e-5 of the largest |score|");
+        let tops: Vec<f32> = want
+            .chunks(k)
+            .map(|row| row.iter().cloned().fold(f64::NEG_INFINITY, f64::max) as f32)
+            .collect();
+        let chosen: Vec<f32> = best
+            .iter()
+            .enumerate()
+            .map(|(t, &(_, bk))| want[t * k + bk] as f32)
+            .collect();
+        let best_scores = best.iter().map(|&(s, _)| s).collect();
         // plain logits (hn = 0)
-        sc.set_bank(&bank, false).unwrap();
-        let mut logits = Vec::new();
-        sc.scores(&tokens, &mut logits).unwrap();
-        let zero = vec![0f32; k];
-        let want = cpu_scores(&tokens, &bank, &zero, (n, k, c));
-        for (g, w) in logits.iter().zip(&want) {
-            assert!((*g as f64 - w).abs() <= 1e-5 * scale);
-        }
-    }
+        let (logits, _) = kmeans_op(&bank, &tokens, (k, c), false);
+        let want_logits = cpu_scores(&tokens, &bank, &vec![0f32; k], (n, k, c));
+        vec![
+            out("scores", scores, f32s(&want), cs.tol),
+            out("best score", best_scores, tops.clone(), near_top),
+            out("score of the chosen k", chosen, tops, near_top),
+            out("logits", logits, f32s(&want_logits), cs.tol),
+        ]
+    });
 }
 
 #[test]

@@ -46,11 +46,14 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
         .fold(0.0, f32::max)
 }
 
-/// |Δd̂| ≤ 1e-5 · std(d̂), the bar.
+/// |Δd̂| < 1e-5 · std(d̂), the bar.
+const DHAT: Tol = Tol::rel(1e-5, "d̂ against numpy (f64): f32 dot products and softmax");
+/// α against numpy: 1e-5 absolute.
+const ALPHA: Tol = Tol::abs(1e-5, "α against numpy: an f32 softmax, 1e-5 absolute");
+
 fn assert_dhat(got: &[f32], want: &[f32], what: &str) {
-    let e = rel_err(got, want);
+    let e = check(what, got, want, DHAT);
     println!("{what}: max |Δd̂| / std = {e:.2e}");
-    assert!(e <= 1e-5, "{what}: max |Δd̂| = {e:e} · std");
 }
 
 fn k300() -> PathBuf {
@@ -114,8 +117,12 @@ fn parity_k256_c2560_qwen_width() {
     let mut t = Teacher::new(gpu(), &bank, 1 << 16).unwrap();
     let (d, a) = t.run(&all_tokens(&tf), tf.n_tokens(), true).unwrap();
     assert_dhat(&d, &expected["dhat"].data, "K=256 C=2560");
-    let ea = max_abs(&a.unwrap(), &expected["alpha"].data);
-    assert!(ea < 1e-5, "α max abs err {ea:e}");
+    check(
+        "α K=256 C=2560",
+        &a.unwrap(),
+        &expected["alpha"].data,
+        ALPHA,
+    );
     // the plain variant gives the same maps
     let (d2, a2) = t.run(&all_tokens(&tf), tf.n_tokens(), false).unwrap();
     assert!(a2.is_none());
@@ -134,7 +141,7 @@ fn parity_k7_c5_f16_bank_bf16_tokens() {
     let mut t = Teacher::new(gpu(), &bank, 1024).unwrap();
     let (d, a) = t.run(&all_tokens(&tf), tf.n_tokens(), true).unwrap();
     assert_dhat(&d, &expected["dhat"].data, "K=7 C=5");
-    assert!(max_abs(&a.unwrap(), &expected["alpha"].data) < 1e-5);
+    check("α K=7 C=5", &a.unwrap(), &expected["alpha"].data, ALPHA);
 }
 
 fn stats_of(expected: &BTreeMap<String, Tensor>, which: &str) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
@@ -181,7 +188,7 @@ fn parity_k300_c131_maps_and_statistics() {
             let (ashape, a) = npy(&tmp.path().join(format!("{name}.alpha.npy")));
             assert_eq!(*ashape.last().unwrap(), 300);
             if let Some(wa) = expected.get(&format!("alpha_{name}")) {
-                assert!(max_abs(&a, &wa.data) < 1e-5, "α of {name}");
+                check(&format!("α of {name}"), &a, &wa.data, ALPHA);
             }
             stats.push(o.stats.unwrap());
         }
