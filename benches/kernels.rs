@@ -3,7 +3,17 @@
 //! [-- ITERS]`. GPU time per launch from timestamp queries (the fastest of ITERS), or wall-clock
 //! per submit + wait where the adapter has no timestamps. On lavapipe these numbers are for information only:
 //! lavapipe is a correctness device.
+//!
+//! The shapes are the op tests' shared case tables (`tests/common/cases.rs`); with
+//! `BENCH_CHECK=1` every timed launch is also checked against its CPU reference through the op
+//! tests' harness (`common::op::run_cases`, one line per case, failing with every failure
+//! listed): the CPU references take tens of seconds at these sizes, so the check is opt-in.
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use common::cases::{self, Att, CHUNK_NKC, VITB_GEMMS, VITB_TOKENS};
+use common::op::{case, out, run_cases, Case, Compare, Tol, F32_SUM};
 use std::time::Instant;
 use travpro::gpu::Gpu;
 use travpro::ops::{self, attention, coop, kmeans, linear, rope, teacher};
@@ -48,124 +58,221 @@ fn time(gpu: &Gpu, d: &ops::Dispatch, iters: usize) -> f64 {
     time_all(gpu, &[d], iters)
 }
 
-fn main() {
-    let iters: usize = std::env::args()
-        .skip(1)
-        .find_map(|a| a.parse().ok())
-        .unwrap_or(3);
-    let gpu = Gpu::new().expect("no GPU adapter");
-    println!("adapter: {}; {iters} iterations each", gpu.describe());
+/// Runs `bench` over `cases`: through the harness (checking what each returns) when `check`,
+/// else only for the timings it prints.
+fn drive<S>(
+    op: &str,
+    cases: &[Case<S>],
+    check: bool,
+    mut bench: impl FnMut(&Case<S>, bool) -> Vec<Compare>,
+) {
+    if check {
+        run_cases(op, cases, |c| bench(c, true));
+    } else {
+        for c in cases {
+            bench(c, false);
+        }
+    }
+}
+
+/// A GEMM variant: the 64×64 kernel, the tiled template at f32 / f16 weights, or the
+/// cooperative-matrix kernel (`None`).
+type Variant = (String, Option<linear::Linear>);
+
+/// The GEMM case table at `batch`: every ViT-B/16 GEMM × variant. f32 variants are checked
+/// against the f64 reference as the op tests do; f16 ones against the unrounded reference.
+fn gemm_cases(
+    batch: usize,
+    variants: &[Variant],
+) -> Vec<Case<(&'static str, usize, usize, usize)>> {
+    let mut v = Vec::new();
+    for (name, n, k) in VITB_GEMMS {
+        for (i, (vname, lin)) in variants.iter().enumerate() {
+            let f32 = lin
+                .as_ref()
+                .is_some_and(|l| l.precision() == linear::Precision::F32);
+            let tol = if f32 && k > 1000 {
+                assert_eq!(k, 3072, "F32_SUM_K3072 is for k = 3072");
+                cases::F32_SUM_K3072
+            } else if f32 {
+                F32_SUM
+            } else {
+                cases::F16_QUANTISATION
+            };
+            v.push(case(
+                format!("{name} batch {batch} {vname}"),
+                (name, n, k, i),
+                tol,
+            ));
+        }
+    }
+    v
+}
+
+fn bench_gemms(gpu: &Gpu, rng: &mut Rng, batch: usize, iters: usize, check: bool) {
     // GEMM variants: the old 64×64 kernel, the tiled template (auto tile and 128×128) at f32 and
     // at f16 weights, and the cooperative-matrix kernel where the adapter offers it
     use linear::{Precision, Tile};
-    let mut variants: Vec<(String, Option<linear::Linear>)> = Vec::new();
+    let mut variants: Vec<Variant> = Vec::new();
     for (p, t) in [
         (Precision::F32, Tile::Legacy64),
         (Precision::F32, Tile::Auto),
         (Precision::F32, Tile::T128x128),
         (Precision::F16, Tile::Auto),
     ] {
-        if p.supported(&gpu) {
-            let l = linear::Linear::with_config(&gpu, p, t).unwrap();
+        if p.supported(gpu) {
+            let l = linear::Linear::with_config(gpu, p, t).unwrap();
             variants.push((format!("{p} {t:?}"), Some(l)));
         }
     }
-    let coop = coop::CoopLinear::new(&gpu).ok();
+    let coop = coop::CoopLinear::new(gpu).ok();
     if coop.is_some() {
         variants.push(("f16 coop".into(), None));
     }
-    let batches: Vec<usize> = std::env::var("BENCH_BATCHES")
-        .unwrap_or_else(|_| "1,8".into())
-        .split(',')
-        .filter_map(|b| b.parse().ok())
-        .collect();
-    let mut rng = Rng::new(1);
-    for &batch in &batches {
-        let m = 1029 * batch;
-        for (name, n, k) in [
-            ("qkv", 2304, 768),
-            ("o_proj", 768, 768),
-            ("mlp_up", 3072, 768),
-            ("mlp_down", 768, 3072),
-        ] {
-            let wv = rng.vec(n * k, 0.05);
-            let x = gpu.upload("x", &rng.vec(m * k, 1.0)).unwrap();
-            let w32 = gpu.upload("w", &wv).unwrap();
-            let w16 = gpu.upload_f16("w16", &wv).unwrap();
-            let b = gpu.upload("b", &rng.vec(n, 0.1)).unwrap();
-            let y = gpu.storage("y", (m * n * 4) as u64).unwrap();
-            let shape = (m, n, k);
-            let all = linear::Scatter::contiguous(m);
-            let epi = linear::Epilogue::Bias;
-            for (vname, lin) in &variants {
-                let d = match lin {
-                    Some(l) => {
-                        let w = if l.precision() == Precision::F16 {
-                            &w16
-                        } else {
-                            &w32
-                        };
-                        l.record(&gpu, epi, &x, w, &b, &b, &y, shape, all)
-                    }
-                    None => coop
-                        .as_ref()
-                        .unwrap()
-                        .record(&gpu, epi, &x, &w16, &b, &b, &y, shape, all),
+    let m = VITB_TOKENS * batch;
+    let epi = linear::Epilogue::Bias;
+    let all = linear::Scatter::contiguous(m);
+    // the operands and the reference of the shape last set up
+    let mut current: Option<(&str, [wgpu::Buffer; 5], Vec<f32>)> = None;
+    drive(
+        "bench gemm",
+        &gemm_cases(batch, &variants),
+        check,
+        |c, check| {
+            let (name, n, k, i) = c.shape;
+            if current.as_ref().is_none_or(|(cur, ..)| *cur != name) {
+                let wv = rng.vec(n * k, 0.05);
+                let xv = rng.vec(m * k, 1.0);
+                let bv = rng.vec(n, 0.1);
+                let want = if check {
+                    let mut y = vec![0.0; m * n];
+                    linear::cpu(epi, &xv, &wv, &bv, &bv, &mut y, (m, n, k), all);
+                    y
+                } else {
+                    Vec::new()
                 };
-                let s = time(&gpu, &d, iters);
-                println!(
-                    "gemm {name:9} batch {batch}: {m}x{k}->{n} {vname:18} {:8.3} ms  {:8.1} GFLOP/s",
-                    s * 1e3,
-                    2.0 * (m * n * k) as f64 / s / 1e9
-                );
+                let bufs = [
+                    gpu.upload("x", &xv).unwrap(),
+                    gpu.upload("w", &wv).unwrap(),
+                    gpu.upload_f16("w16", &wv).unwrap(),
+                    gpu.upload("b", &bv).unwrap(),
+                    gpu.storage("y", (m * n * 4) as u64).unwrap(),
+                ];
+                current = Some((name, bufs, want));
             }
-        }
-        let att = attention::Attention::new(&gpu, 64).unwrap();
-        let qkv = gpu.upload("qkv", &rng.vec(m * 2304, 1.0)).unwrap();
-        let out = gpu.storage("o", (m * 768 * 4) as u64).unwrap();
-        // ViT-B/16 at 512²: CLS + 4 registers + 32×32 patches, RoPE fused
-        let rs = rope::Shape {
-            batch,
-            tokens: 1029,
-            prefix: 5,
-            hp: 32,
-            wp: 32,
-            heads: 12,
-            head_dim: 64,
-        };
-        let (cos, sin) = rope::tables(32, 32, 64, 100.0);
-        let (cos, sin) = (
-            gpu.upload("cos", &cos).unwrap(),
-            gpu.upload("sin", &sin).unwrap(),
-        );
-        // the key range in 1 (no merge) to 8 ranges (partials + merge): the data to set
-        // `attention::splits_for`'s target from; "(auto)" marks the student's choice
-        let auto = att.splits_for(&rs);
-        let flops = 4.0 * (batch * 12 * 1029 * 1029 * 64) as f64;
-        for splits in [1usize, 2, 3, 4, 6, 8] {
-            let part = gpu
-                .storage("partials", att.scratch_bytes(&rs, splits).max(4))
-                .unwrap();
-            let ds = att.record_split(&gpu, &rs, &qkv, &cos, &sin, &out, Some(&part), splits);
-            let refs: Vec<&ops::Dispatch> = ds.iter().collect();
-            let s = time_all(&gpu, &refs, iters);
+            let (_, [x, w32, w16, b, y], want) = current.as_ref().unwrap();
+            let (vname, lin) = &variants[i];
+            let shape = (m, n, k);
+            let d = match lin {
+                Some(l) => {
+                    let w = if l.precision() == Precision::F16 {
+                        w16
+                    } else {
+                        w32
+                    };
+                    l.record(gpu, epi, x, w, b, b, y, shape, all)
+                }
+                None => coop
+                    .as_ref()
+                    .unwrap()
+                    .record(gpu, epi, x, w16, b, b, y, shape, all),
+            };
+            let s = time(gpu, &d, iters);
             println!(
-                "attention 12 heads x 1029 x 64 batch {batch}, {splits} key ranges{}:  {:8.3} ms  {:8.1} GFLOP/s",
-                if splits == auto { " (auto)" } else { "" },
+                "gemm {name:9} batch {batch}: {m}x{k}->{n} {vname:18} {:8.3} ms  {:8.1} GFLOP/s",
                 s * 1e3,
-                flops / s / 1e9
+                2.0 * (m * n * k) as f64 / s / 1e9
             );
+            if !check {
+                return Vec::new();
+            }
+            vec![out(
+                "y",
+                gpu.download(y, m * n).unwrap(),
+                want.clone(),
+                c.tol,
+            )]
+        },
+    );
+}
+
+fn bench_attention(gpu: &Gpu, rng: &mut Rng, batch: usize, iters: usize, check: bool) {
+    let att = attention::Attention::new(gpu, 64).unwrap();
+    let m = VITB_TOKENS * batch;
+    let qkv_v = rng.vec(m * 2304, 1.0);
+    let qkv = gpu.upload("qkv", &qkv_v).unwrap();
+    let out_b = gpu.storage("o", (m * 768 * 4) as u64).unwrap();
+    // ViT-B/16 at 512²: CLS + 4 registers + 32×32 patches, RoPE fused
+    let rs = cases::vitb_attention(batch, 12, 1).shape;
+    let (cos_v, sin_v) = rope::tables(32, 32, 64, 100.0);
+    let (cos, sin) = (
+        gpu.upload("cos", &cos_v).unwrap(),
+        gpu.upload("sin", &sin_v).unwrap(),
+    );
+    let want = if check {
+        let mut rotated = qkv_v.clone();
+        rope::cpu(&rs, &cos_v, &sin_v, &mut rotated);
+        attention::cpu(&rotated, rs.batch, rs.tokens, rs.heads, rs.head_dim)
+    } else {
+        Vec::new()
+    };
+    // the key range in 1 (no merge) to 8 ranges (partials + merge): the data to set
+    // `attention::splits_for`'s target from; "(auto)" marks the student's choice
+    let auto = att.splits_for(&rs);
+    let flops = 4.0 * (batch * 12 * 1029 * 1029 * 64) as f64;
+    let table: Vec<Case<Att>> = [1usize, 2, 3, 4, 6, 8]
+        .into_iter()
+        .map(|splits| {
+            let a = cases::vitb_attention(batch, 12, splits);
+            case(
+                format!("ViT-B batch {batch}, {splits} key ranges"),
+                a,
+                cases::SOFTMAX_SUM,
+            )
+        })
+        .collect();
+    drive("bench attention", &table, check, |c, check| {
+        let splits = c.shape.splits;
+        let part = gpu
+            .storage("partials", att.scratch_bytes(&rs, splits).max(4))
+            .unwrap();
+        let ds = att.record_split(gpu, &rs, &qkv, &cos, &sin, &out_b, Some(&part), splits);
+        let refs: Vec<&ops::Dispatch> = ds.iter().collect();
+        let s = time_all(gpu, &refs, iters);
+        println!(
+            "attention 12 heads x 1029 x 64 batch {batch}, {splits} key ranges{}:  {:8.3} ms  {:8.1} GFLOP/s",
+            if splits == auto { " (auto)" } else { "" },
+            s * 1e3,
+            flops / s / 1e9
+        );
+        if !check {
+            return Vec::new();
         }
-    }
-    // the teacher readout at K = 256, C = 2560 on one 8192-token chunk (the default)
-    let op = teacher::Teacher::new(&gpu).unwrap();
-    let (n, k, c) = (8192, 256, 2560);
+        vec![out(
+            "o",
+            gpu.download(&out_b, m * 768).unwrap(),
+            want.clone(),
+            c.tol,
+        )]
+    });
+}
+
+/// The teacher readout at K = 256, C = 2560 on one 8192-token chunk (the default), then the
+/// k-means assignment (`travpro bank`) on the same tokens and bank.
+fn bench_teacher_and_kmeans(gpu: &Gpu, rng: &mut Rng, iters: usize, check: bool) {
+    let op = teacher::Teacher::new(gpu).unwrap();
+    let (n, k, c) = CHUNK_NKC;
     let up = |name: &str, v: &[f32]| gpu.upload(name, v).unwrap();
-    let tokens = up("tokens", &rng.vec(n * c, 1.0));
-    let mean = up("mean", &rng.vec(c, 0.1));
-    let std = up("std", &vec![1.0; c]);
-    let bank = up("bank", &rng.vec(k * c, 0.5));
-    let scores = up("scores", &rng.vec(k, 1.0));
+    let tokens_v = rng.vec(n * c, 1.0);
+    let mean_v = rng.vec(c, 0.1);
+    let std_v = vec![1.0; c];
+    let bank_v = rng.vec(k * c, 0.5);
+    let scores_v = rng.vec(k, 1.0);
+    let tokens = up("tokens", &tokens_v);
+    let mean = up("mean", &mean_v);
+    let std = up("std", &std_v);
+    let bank = up("bank", &bank_v);
+    let scores = up("scores", &scores_v);
     let dhat = gpu.storage("dhat", (n * 4) as u64).unwrap();
     let alpha = gpu.storage("alpha", (n * k * 4) as u64).unwrap();
     let scalars = teacher::Scalars {
@@ -173,9 +280,20 @@ fn main() {
         map_mean: 0.0,
         map_std: 1.0,
     };
-    for a in [None, Some(&alpha)] {
+    let want = if check {
+        let nkc = (n, k, c);
+        teacher::cpu(&tokens_v, &mean_v, &std_v, &bank_v, &scores_v, nkc, scalars).0
+    } else {
+        Vec::new()
+    };
+    let table = vec![
+        case(format!("{n} tokens K={k} C={c}"), false, F32_SUM),
+        case(format!("{n} tokens K={k} C={c} +alpha"), true, F32_SUM),
+    ];
+    drive("bench teacher", &table, check, |cs, check| {
+        let a = cs.shape.then_some(&alpha);
         let d = op.record(
-            &gpu,
+            gpu,
             &tokens,
             &mean,
             &std,
@@ -186,7 +304,7 @@ fn main() {
             (n, k, c),
             scalars,
         );
-        let s = time(&gpu, &d, iters);
+        let s = time(gpu, &d, iters);
         println!(
             "teacher {n} tokens K={k} C={c}{}:  {:8.3} ms  {:8.0} tokens/s  {:8.1} GB/s of f32 tokens  {:8.1} GFLOP/s",
             if a.is_some() { " +alpha" } else { "" },
@@ -195,17 +313,77 @@ fn main() {
             (n * c * 4) as f64 / s / 1e9,
             2.0 * (n * k * c) as f64 / s / 1e9
         );
-    }
+        if !check {
+            return Vec::new();
+        }
+        vec![out(
+            "d̂",
+            gpu.download(&dhat, n).unwrap(),
+            want.clone(),
+            cs.tol,
+        )]
+    });
     // the k-means assignment (`travpro bank`) at K = 256, C = 2560 on one 8192-token chunk
-    let km = kmeans::Scores::new(&gpu).unwrap();
-    let hn = up("half norms", &rng.vec(k, 1.0));
+    let km = kmeans::Scores::new(gpu).unwrap();
+    let hn_v = rng.vec(k, 1.0);
+    let hn = up("half norms", &hn_v);
     let best = gpu.storage("best", (n * 2 * 4) as u64).unwrap();
-    let d = km.record_assign(&gpu, &tokens, &bank, &hn, &best, (n, k, c));
-    let s = time(&gpu, &d, iters);
+    let table = vec![case(
+        format!("assign {n} tokens K={k} C={c}"),
+        (),
+        Tol::rel(
+            1e-5,
+            "unused: the best score's bound is 1e-5 of the largest |score|",
+        ),
+    )];
+    drive("bench kmeans", &table, check, |_, check| {
+        let d = km.record_assign(gpu, &tokens, &bank, &hn, &best, (n, k, c));
+        let s = time(gpu, &d, iters);
+        println!(
+            "kmeans assign {n} tokens K={k} C={c}:  {:8.3} ms  {:8.0} tokens/s  {:8.1} GFLOP/s",
+            s * 1e3,
+            n as f64 / s,
+            2.0 * (n * k * c) as f64 / s / 1e9
+        );
+        if !check {
+            return Vec::new();
+        }
+        // each token's best score against the reference's row maximum, to 1e-5 of the largest
+        // |score| (tests/bank.rs)
+        let want = kmeans::cpu_scores(&tokens_v, &bank_v, &hn_v, (n, k, c));
+        let scale = want.iter().map(|v| v.abs()).fold(0.0, f64::max);
+        let tops = want
+            .chunks(k)
+            .map(|row| row.iter().cloned().fold(f64::NEG_INFINITY, f64::max) as f32)
+            .collect();
+        let got = gpu.download(&best, n * 2).unwrap();
+        let best_scores = got.chunks(2).map(|p| p[0]).collect();
+        let near_top = Tol::abs(1e-5 * scale, "best score: 1e-5 of the largest |score|");
+        vec![out("best score", best_scores, tops, near_top)]
+    });
+}
+
+fn main() {
+    let iters: usize = std::env::args()
+        .skip(1)
+        .find_map(|a| a.parse().ok())
+        .unwrap_or(3);
+    let check = std::env::var("BENCH_CHECK").is_ok_and(|v| v == "1");
+    let gpu = Gpu::new().expect("no GPU adapter");
     println!(
-        "kmeans assign {n} tokens K={k} C={c}:  {:8.3} ms  {:8.0} tokens/s  {:8.1} GFLOP/s",
-        s * 1e3,
-        n as f64 / s,
-        2.0 * (n * k * c) as f64 / s / 1e9
+        "adapter: {}; {iters} iterations each{}",
+        gpu.describe(),
+        if check { "; outputs checked" } else { "" }
     );
+    let batches: Vec<usize> = std::env::var("BENCH_BATCHES")
+        .unwrap_or_else(|_| "1,8".into())
+        .split(',')
+        .filter_map(|b| b.parse().ok())
+        .collect();
+    let mut rng = Rng::new(1);
+    for &batch in &batches {
+        bench_gemms(&gpu, &mut rng, batch, iters, check);
+        bench_attention(&gpu, &mut rng, batch, iters, check);
+    }
+    bench_teacher_and_kmeans(&gpu, &mut rng, iters, check);
 }

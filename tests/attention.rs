@@ -13,14 +13,8 @@ use travpro::gpu::Gpu;
 use travpro::ops::{self, attention, rope};
 use travpro::seed::Rng;
 
-/// f32 rounding of a softmax-weighted sum of values of magnitude ≤ 2: the absolute error stays
-/// near 1e-6; relative to the output's std (≈ 0.07 at 1029 tokens: averaging over many keys
-/// shrinks the spread) it grows with the token count, so the bound is on both.
-const SOFTMAX_SUM: Tol = Tol::rel_abs(
-    1e-4,
-    1e-5,
-    "f32 softmax-weighted sums of |v| ≤ 2: 1e-4 of the std and 1e-5 absolute",
-);
+/// f32 rounding of a softmax-weighted sum of values of magnitude ≤ 2 (shared with the bench).
+const SOFTMAX_SUM: Tol = common::cases::SOFTMAX_SUM;
 
 /// The case table: head dims with vec4 loads (24, 48, 64, 80) and the scalar fallback (20, 36),
 /// 0/1/4/5 prefix tokens, non-square grids, batch 1 and 3, token counts around the 32-key tile

@@ -20,12 +20,8 @@ use travpro::ops::linear::{Epilogue, Linear, Scatter, Tile};
 use travpro::ops::{self, linear};
 use travpro::seed::Rng;
 
-/// f16 against the unrounded f32 reference: the f16 quantisation of x and w (about 2⁻¹¹
-/// relative per factor), a few σ of its sum over k.
-const F16_QUANTISATION: Tol = Tol::rel(
-    5e-3,
-    "f16 rounding of x and w against the unrounded reference",
-);
+/// f16 against the unrounded f32 reference (shared with the bench).
+const F16_QUANTISATION: Tol = common::cases::F16_QUANTISATION;
 /// Output rows the scatter skips keep what the buffer held.
 const UNTOUCHED: Tol = Tol::exact("rows no input row lands on are not written");
 

@@ -2,7 +2,32 @@
 //! ViT-B/16 @ 512² shapes the student runs, and the teacher / k-means shapes of one default
 //! 8192-token chunk at K = 256, C = 2560 (Qwen3-VL's width).
 
+use super::op::Tol;
 use travpro::ops::rope;
+
+/// Attention in f32: f32 rounding of a softmax-weighted sum of values of magnitude ≤ 2. The
+/// absolute error stays near 1e-6; relative to the output's std (≈ 0.07 at 1029 tokens:
+/// averaging over many keys shrinks the spread) it grows with the token count, so the bound is
+/// on both.
+pub const SOFTMAX_SUM: Tol = Tol::rel_abs(
+    1e-4,
+    1e-5,
+    "f32 softmax-weighted sums of |v| ≤ 2: 1e-4 of the std and 1e-5 absolute",
+);
+
+/// An f32 GEMM over k = 3072 (the ViT-B MLP's down projection) against the f64 reference: the
+/// f32 rounding of a k-term sum grows as √k relative to the sum's spread (measured 6.4e-6 at
+/// k = 768 and 1.1e-5 at k = 3072 on lavapipe), so √(3072/1000) ≈ 1.75 × [`super::op::F32_SUM`]'s
+/// bound for ≲ 10³ terms, rounded up.
+pub const F32_SUM_K3072: Tol =
+    Tol::rel(1.8e-5, "f32 sums over k = 3072: √k growth, 1.75 × F32_SUM");
+
+/// An f16 GEMM against the unrounded f32 reference: the f16 quantisation of x and w (about 2⁻¹¹
+/// relative per factor), a few σ of its sum over k.
+pub const F16_QUANTISATION: Tol = Tol::rel(
+    5e-3,
+    "f16 rounding of x and w against the unrounded reference",
+);
 
 /// An attention launch: the token layout and the number of key ranges.
 #[derive(Clone, Copy, Debug)]
