@@ -92,8 +92,8 @@ fn gemm_cases(
                 .as_ref()
                 .is_some_and(|l| l.precision() == linear::Precision::F32);
             let tol = if f32 && k > 1000 {
-                assert_eq!(k, 3072, "F32_SUM_K3072 is for k = 3072");
-                cases::F32_SUM_K3072
+                assert!(k <= 3072, "F32_LONG_SUM is for k ≤ 3072");
+                cases::F32_LONG_SUM
             } else if f32 {
                 F32_SUM
             } else {
@@ -286,9 +286,19 @@ fn bench_teacher_and_kmeans(gpu: &Gpu, rng: &mut Rng, iters: usize, check: bool)
     } else {
         Vec::new()
     };
+    // C = 2560 terms per dot product: the bound for sums over ≤ 3072 terms
+    assert!(c <= 3072);
     let table = vec![
-        case(format!("{n} tokens K={k} C={c}"), false, F32_SUM),
-        case(format!("{n} tokens K={k} C={c} +alpha"), true, F32_SUM),
+        case(
+            format!("{n} tokens K={k} C={c}"),
+            false,
+            cases::F32_LONG_SUM,
+        ),
+        case(
+            format!("{n} tokens K={k} C={c} +alpha"),
+            true,
+            cases::F32_LONG_SUM,
+        ),
     ];
     drive("bench teacher", &table, check, |cs, check| {
         let a = cs.shape.then_some(&alpha);

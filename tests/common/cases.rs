@@ -15,12 +15,15 @@ pub const SOFTMAX_SUM: Tol = Tol::rel_abs(
     "f32 softmax-weighted sums of |v| ≤ 2: 1e-4 of the std and 1e-5 absolute",
 );
 
-/// An f32 GEMM over k = 3072 (the ViT-B MLP's down projection) against the f64 reference: the
-/// f32 rounding of a k-term sum grows as √k relative to the sum's spread (measured 6.4e-6 at
-/// k = 768 and 1.1e-5 at k = 3072 on lavapipe), so √(3072/1000) ≈ 1.75 × [`super::op::F32_SUM`]'s
-/// bound for ≲ 10³ terms, rounded up.
-pub const F32_SUM_K3072: Tol =
-    Tol::rel(1.8e-5, "f32 sums over k = 3072: √k growth, 1.75 × F32_SUM");
+/// f32 sums over 2560–3072 terms (the ViT-B MLP's down projection at k = 3072, the teacher
+/// readout at C = 2560 over a whole 8192-token chunk) against an f64 reference: the f32 rounding
+/// of a k-term sum grows as √k relative to the sum's spread (GEMM on lavapipe: 6.4e-6 at k = 768,
+/// 1.1e-5 at k = 3072), so √(3072/1000) ≈ 1.75 × [`super::op::F32_SUM`]'s bound for ≲ 10³ terms,
+/// rounded up.
+pub const F32_LONG_SUM: Tol = Tol::rel(
+    1.8e-5,
+    "f32 sums over ≤ 3072 terms: √k growth, 1.75 × F32_SUM",
+);
 
 /// An f16 GEMM against the unrounded f32 reference: the f16 quantisation of x and w (about 2⁻¹¹
 /// relative per factor), a few σ of its sum over k.
