@@ -105,12 +105,33 @@ fn main() {
                         } else {
                             &w32
                         };
-                        l.record(&gpu, epi, &x, w, &b, &b, &y, shape, all)
+                        l.record(
+                            &gpu,
+                            &linear::Launch {
+                                epi,
+                                x: &x,
+                                w,
+                                bias: &b,
+                                gamma: &b,
+                                y: &y,
+                                mnk: shape,
+                                scatter: all,
+                            },
+                        )
                     }
-                    None => coop
-                        .as_ref()
-                        .unwrap()
-                        .record(&gpu, epi, &x, &w16, &b, &b, &y, shape, all),
+                    None => coop.as_ref().unwrap().record(
+                        &gpu,
+                        &linear::Launch {
+                            epi,
+                            x: &x,
+                            w: &w16,
+                            bias: &b,
+                            gamma: &b,
+                            y: &y,
+                            mnk: shape,
+                            scatter: all,
+                        },
+                    ),
                 };
                 let s = time(&gpu, &d, iters);
                 println!(
@@ -146,7 +167,7 @@ fn main() {
             let part = gpu
                 .storage("partials", att.scratch_bytes(&rs, splits).max(4))
                 .unwrap();
-            let ds = att.record_split(&gpu, &rs, &qkv, &cos, &sin, &out, Some(&part), splits);
+            let ds = att.record_split(&gpu, &rs, [&qkv, &cos, &sin, &out], Some((&part, splits)));
             let refs: Vec<&ops::Dispatch> = ds.iter().collect();
             let s = time_all(&gpu, &refs, iters);
             println!(
@@ -174,18 +195,18 @@ fn main() {
         map_std: 1.0,
     };
     for a in [None, Some(&alpha)] {
-        let d = op.record(
-            &gpu,
-            &tokens,
-            &mean,
-            &std,
-            &bank,
-            &scores,
-            &dhat,
-            a,
-            (n, k, c),
+        let launch = teacher::Launch {
+            tokens: &tokens,
+            mean: &mean,
+            std: &std,
+            bank: &bank,
+            scores: &scores,
+            dhat: &dhat,
+            alpha: a,
+            nkc: (n, k, c),
             scalars,
-        );
+        };
+        let d = op.record(&gpu, &launch);
         let s = time(&gpu, &d, iters);
         println!(
             "teacher {n} tokens K={k} C={c}{}:  {:8.3} ms  {:8.0} tokens/s  {:8.1} GB/s of f32 tokens  {:8.1} GFLOP/s",

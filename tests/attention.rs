@@ -41,7 +41,7 @@ fn check_split(g: &Gpu, rng: &mut Rng, s: rope::Shape, splits: usize) -> (f64, f
         .unwrap();
     ops::run(
         g,
-        &att.record_split(g, &s, &bq, &bc, &bs, &bo, Some(&scratch), splits),
+        &att.record_split(g, &s, [&bq, &bc, &bs, &bo], Some((&scratch, splits))),
     );
     let got = g.download(&bo, rows * d).unwrap();
     let mut rotated = qkv.clone();

@@ -138,11 +138,34 @@ fn check_all(g: &Gpu, op: &CoopLinear, tol: f64) -> f64 {
                 let bb = g.upload("b", &b).unwrap();
                 let bg = g.upload("g", &gm).unwrap();
                 let by = g.upload("y", &y0).unwrap();
-                let d = op.record(g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), scatter);
+                let d = op.record(
+                    g,
+                    &linear::Launch {
+                        epi,
+                        x: &bx,
+                        w: &bw,
+                        bias: &bb,
+                        gamma: &bg,
+                        y: &by,
+                        mnk: (m, n, k),
+                        scatter,
+                    },
+                );
                 travpro::ops::run(g, &[d]);
                 let got = g.download(&by, rows * n).unwrap();
                 let mut want = y0.clone();
-                coop::cpu(epi, &x, &w, &b, &gm, &mut want, (m, n, k), scatter);
+                coop::cpu(
+                    &linear::HostLaunch {
+                        epi,
+                        x: &x,
+                        w: &w,
+                        bias: &b,
+                        gamma: &gm,
+                        mnk: (m, n, k),
+                        scatter,
+                    },
+                    &mut want,
+                );
                 let e = rel_err(&got, &want);
                 worst = worst.max(e);
                 // f16 operands, f32 accumulation: the reference rounds x and w alike, so only
@@ -170,16 +193,29 @@ fn check_all(g: &Gpu, op: &CoopLinear, tol: f64) -> f64 {
     let (mut exact, mut rounded) = (vec![0.0; m * n], vec![0.0; m * n]);
     let all = Scatter::contiguous(m);
     let mnk = (m, n, k);
-    linear::cpu(Epilogue::Bias, &x, &w, &zeros, &zeros, &mut exact, mnk, all);
+    linear::cpu(
+        &linear::HostLaunch {
+            epi: Epilogue::Bias,
+            x: &x,
+            w: &w,
+            bias: &zeros,
+            gamma: &zeros,
+            mnk,
+            scatter: all,
+        },
+        &mut exact,
+    );
     coop::cpu(
-        Epilogue::Bias,
-        &x,
-        &w,
-        &zeros,
-        &zeros,
+        &linear::HostLaunch {
+            epi: Epilogue::Bias,
+            x: &x,
+            w: &w,
+            bias: &zeros,
+            gamma: &zeros,
+            mnk,
+            scatter: all,
+        },
         &mut rounded,
-        mnk,
-        all,
     );
     let e = rel_err(&rounded, &exact);
     assert!(e > 1e-5 && e < 1e-2, "f16 rounding error {e}");

@@ -142,7 +142,7 @@ fn check(g: &Gpu, op: &CoopAttention, rng: &mut Rng, s: rope::Shape, splits: usi
     let scratch = g
         .storage("partials", op.scratch_bytes(&s, splits).max(4))
         .unwrap();
-    let launches = op.record_split(g, &s, &bq, &bc, &bs, &bo, Some(&scratch), splits);
+    let launches = op.record_split(g, &s, [&bq, &bc, &bs, &bo], Some((&scratch, splits)));
     // more splits than 16-key tiles are clamped; one range needs no merge
     let used = splits.min(s.tokens.div_ceil(op.key_tile()));
     assert_eq!(launches.len(), if used > 1 { 2 } else { 1 });
@@ -238,7 +238,7 @@ fn coop_attention_emulated_rounding_is_visible() {
     let bc = g.upload("cos", &cos).unwrap();
     let bs = g.upload("sin", &sin).unwrap();
     let bo = g.storage("o", (s.tokens * d * 4) as u64).unwrap();
-    ops::run(&g, &op.record_split(&g, &s, &bq, &bc, &bs, &bo, None, 1));
+    ops::run(&g, &op.record_split(&g, &s, [&bq, &bc, &bs, &bo], None));
     let got = g.download(&bo, s.tokens * d).unwrap();
     let vs_exact = got
         .iter()

@@ -97,7 +97,19 @@ fn check_one(
     let bg = g.upload("g", &gamma).unwrap();
     let by = g.upload("y", &y0).unwrap();
     let d = lin
-        .try_record(g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), scatter)
+        .try_record(
+            g,
+            &linear::Launch {
+                epi,
+                x: &bx,
+                w: &bw,
+                bias: &bb,
+                gamma: &bg,
+                y: &by,
+                mnk: (m, n, k),
+                scatter,
+            },
+        )
         .unwrap();
     ops::run(g, &[d]);
     let got = g.download(&by, out_rows * n).unwrap();
@@ -106,7 +118,18 @@ fn check_one(
         Precision::F16 => (linear::round_f16(&x), linear::round_f16(&w)),
     };
     let mut want = y0.clone();
-    linear::cpu(epi, &xr, &wr, &bias, &gamma, &mut want, (m, n, k), scatter);
+    linear::cpu(
+        &linear::HostLaunch {
+            epi,
+            x: &xr,
+            w: &wr,
+            bias: &bias,
+            gamma: &gamma,
+            mnk: (m, n, k),
+            scatter,
+        },
+        &mut want,
+    );
     // f16: the reference on the f16-rounded x and w, so only f32 summation error remains
     let e = check(what, &got, &want, F32_SUM);
     // rows no input row lands on are untouched
@@ -123,7 +146,18 @@ fn check_one(
     }
     if p == Precision::F16 {
         let mut exact = y0.clone();
-        linear::cpu(epi, &x, &w, &bias, &gamma, &mut exact, (m, n, k), scatter);
+        linear::cpu(
+            &linear::HostLaunch {
+                epi,
+                x: &x,
+                w: &w,
+                bias: &bias,
+                gamma: &gamma,
+                mnk: (m, n, k),
+                scatter,
+            },
+            &mut exact,
+        );
         let q = check(
             &format!("{what} (unrounded)"),
             &got,
@@ -226,14 +260,16 @@ fn tiles_agree_bit_for_bit_in_f32() {
         let y = g.storage("y", (m * n * 4) as u64).unwrap();
         let d = lin.record(
             &g,
-            Epilogue::Bias,
-            &x,
-            &w,
-            &b,
-            &b,
-            &y,
-            (m, n, k),
-            Scatter::contiguous(m),
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &b,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: Scatter::contiguous(m),
+            },
         );
         ops::run(&g, &[d]);
         outs.push(g.download(&y, m * n).unwrap());
@@ -310,7 +346,19 @@ fn undersized_buffers_are_refused() {
     let small = g.storage("y", ((m - 1) * n * 4) as u64).unwrap();
     let sc = Scatter::contiguous(m);
     let e = lin
-        .try_record(&g, Epilogue::Bias, &x, &w, &b, &b, &small, (m, n, k), sc)
+        .try_record(
+            &g,
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &b,
+                y: &small,
+                mnk: (m, n, k),
+                scatter: sc,
+            },
+        )
         .err()
         .expect("a y buffer one row short must be refused")
         .to_string();
@@ -323,20 +371,34 @@ fn undersized_buffers_are_refused() {
         group_offset: 1,
     };
     assert!(lin
-        .try_record(&g, Epilogue::Bias, &x, &w, &b, &b, &y, (m, n, k), sc)
+        .try_record(
+            &g,
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &b,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: sc
+            }
+        )
         .is_err());
     assert_eq!(sc.max_row(m), 11);
     let e = lin
         .try_record(
             &g,
-            Epilogue::Residual,
-            &x,
-            &w,
-            &b,
-            &small,
-            &y,
-            (m, n, k),
-            Scatter::contiguous(m),
+            &linear::Launch {
+                epi: Epilogue::Residual,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &small,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: Scatter::contiguous(m),
+            },
         )
         .map(|_| ());
     assert!(e.is_ok(), "gamma of n floats is enough");
@@ -344,14 +406,16 @@ fn undersized_buffers_are_refused() {
     let e = lin
         .try_record(
             &g,
-            Epilogue::Residual,
-            &x,
-            &w,
-            &b,
-            &tiny,
-            &y,
-            (m, n, k),
-            Scatter::contiguous(m),
+            &linear::Launch {
+                epi: Epilogue::Residual,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &tiny,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: Scatter::contiguous(m),
+            },
         )
         .err()
         .expect("a gamma shorter than n must be refused for Residual")
@@ -361,14 +425,16 @@ fn undersized_buffers_are_refused() {
     let e = lin
         .try_record(
             &g,
-            Epilogue::Bias,
-            &x,
-            &w,
-            &b,
-            &tiny,
-            &y,
-            (m, n, k),
-            Scatter::contiguous(m),
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &tiny,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: Scatter::contiguous(m),
+            },
         )
         .err()
         .expect("a 4-byte gamma cannot bind as vec4")
@@ -381,7 +447,19 @@ fn undersized_buffers_are_refused() {
         group_offset: 0,
     };
     let e = lin
-        .try_record(&g, Epilogue::Bias, &x, &w, &b, &b, &y, (m, n, k), zero)
+        .try_record(
+            &g,
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &b,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: zero,
+            },
+        )
         .err()
         .expect("0 rows per group")
         .to_string();
@@ -467,11 +545,34 @@ fn auto_tile_all_epilogues_ragged() {
             let bg = g.upload("g", &gamma).unwrap();
             let by = g.upload("y", &y0).unwrap();
             let sc = linear::Scatter::contiguous(m);
-            let dsp = lin.record(&g, epi, &bx, &bw, &bb, &bg, &by, (m, n, k), sc);
+            let dsp = lin.record(
+                &g,
+                &linear::Launch {
+                    epi,
+                    x: &bx,
+                    w: &bw,
+                    bias: &bb,
+                    gamma: &bg,
+                    y: &by,
+                    mnk: (m, n, k),
+                    scatter: sc,
+                },
+            );
             ops::run(&g, &[dsp]);
             let got = g.download(&by, m * n).unwrap();
             let mut want = y0.clone();
-            linear::cpu(epi, &x, &w, &bias, &gamma, &mut want, (m, n, k), sc);
+            linear::cpu(
+                &linear::HostLaunch {
+                    epi,
+                    x: &x,
+                    w: &w,
+                    bias: &bias,
+                    gamma: &gamma,
+                    mnk: (m, n, k),
+                    scatter: sc,
+                },
+                &mut want,
+            );
             check(&format!("linear {epi:?} {m}x{n}x{k}"), &got, &want, F32_SUM);
         }
     }
@@ -503,27 +604,31 @@ fn auto_tile_scattered_rows() {
         &g,
         &[lin.record(
             &g,
-            linear::Epilogue::Bias,
-            &bx,
-            &bw,
-            &bb,
-            &bb,
-            &by,
-            (m, n, k),
-            sc,
+            &linear::Launch {
+                epi: linear::Epilogue::Bias,
+                x: &bx,
+                w: &bw,
+                bias: &bb,
+                gamma: &bb,
+                y: &by,
+                mnk: (m, n, k),
+                scatter: sc,
+            },
         )],
     );
     let got = g.download(&by, 18 * n).unwrap();
     let mut want = y0.clone();
     linear::cpu(
-        linear::Epilogue::Bias,
-        &x,
-        &w,
-        &bias,
-        &bias,
+        &linear::HostLaunch {
+            epi: linear::Epilogue::Bias,
+            x: &x,
+            w: &w,
+            bias: &bias,
+            gamma: &bias,
+            mnk: (m, n, k),
+            scatter: sc,
+        },
         &mut want,
-        (m, n, k),
-        sc,
     );
     check("scattered rows", &got, &want, F32_SUM);
     // prefix rows untouched

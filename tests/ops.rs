@@ -6,7 +6,13 @@
 mod common;
 use common::{check, gpu, Tol, F32_SUM};
 use travpro::ops::{self, embed, glu, heads, layernorm, pool, rope, teacher};
+use travpro::ops::{Affine, DType, GpuTensor};
 use travpro::seed::Rng;
+
+/// An f32 tensor of `shape` on a copy of the handle `b`.
+fn tensor(b: &wgpu::Buffer, shape: &[usize]) -> GpuTensor {
+    GpuTensor::new(b.clone(), shape, DType::F32).unwrap()
+}
 
 /// LayerNorm: f32 mean and variance over up to 1000 values, then a division by σ.
 const LAYERNORM: Tol = Tol {
@@ -34,7 +40,12 @@ fn layernorm_odd_widths() {
             g.upload("b", &b).unwrap(),
             g.storage("y", (rows * d * 4) as u64).unwrap(),
         );
-        ops::run(&g, &[ln.record(&g, &bx, &bw, &bb, &by, rows, d, 1e-5)]);
+        let affine = Affine {
+            weight: tensor(&bw, &[d]),
+            bias: tensor(&bb, &[d]),
+        };
+        let (tx, ty) = (tensor(&bx, &[rows, d]), tensor(&by, &[rows, d]));
+        ops::run(&g, &[ln.record(&g, &tx, &affine, &ty, 1e-5)]);
         let got = g.download(&by, rows * d).unwrap();
         let want = layernorm::cpu(&x, &w, &b, rows, d, 1e-5);
         check(&format!("layernorm {rows}x{d}"), &got, &want, LAYERNORM);
@@ -226,10 +237,16 @@ fn heads_with_and_without_residual() {
             g.storage("pi", cells as u64 * 4).unwrap(),
             g.storage("d", cells as u64 * 4).unwrap(),
         );
-        ops::run(
-            &g,
-            &[hk.record(&g, &bufs[0], &bufs[1], &bufs[2], &bpi, &bd, cells, c)],
+        let head = Affine {
+            weight: tensor(&bufs[1], &[3, c]),
+            bias: tensor(&bufs[2], &[4]),
+        };
+        let (tphi, tpi, td) = (
+            tensor(&bufs[0], &[cells, c]),
+            tensor(&bpi, &[cells]),
+            tensor(&bd, &[cells]),
         );
+        ops::run(&g, &[hk.record(&g, &tphi, &head, &tpi, &td)]);
         let (pi, d) = heads::cpu(&phi, &w, &b, cells, c);
         let got_pi = g.download(&bpi, cells).unwrap();
         check(&format!("heads π {cells}x{c}"), &got_pi, &pi, F32_SUM);
@@ -289,7 +306,18 @@ fn teacher_readout_odd_sizes() {
         let (want_d, want_a) = teacher::cpu(&tokens, &mean, &std, &bank, &scores, (n, k, c), s);
         for with_alpha in [false, true] {
             let a = with_alpha.then_some(&ba);
-            let dsp = op.record(&g, &bt, &bm, &bs, &bb, &bsc, &bd, a, (n, k, c), s);
+            let launch = teacher::Launch {
+                tokens: &bt,
+                mean: &bm,
+                std: &bs,
+                bank: &bb,
+                scores: &bsc,
+                dhat: &bd,
+                alpha: a,
+                nkc: (n, k, c),
+                scalars: s,
+            };
+            let dsp = op.record(&g, &launch);
             ops::run(&g, &[dsp]);
             let got = g.download(&bd, n).unwrap();
             let case = format!("teacher d̂ N={n} K={k} C={c} alpha={with_alpha}");

@@ -9,10 +9,10 @@ use super::site::Site;
 use super::weights::StudentWeights;
 use crate::gpu::{DeviceLost, Gpu};
 use crate::ops::frame::{self, Frame, FrameOp};
-use crate::ops::linear::{Epilogue, Precision, Scatter, Tile};
+use crate::ops::linear::{Epilogue, GemmArgs, Precision, Scatter, Tile};
 use crate::ops::{
-    attention, coop, coop_attention, embed, glu, heads, layernorm, linear, pool, rope, Cost,
-    Dispatch, Family,
+    attention, coop, coop_attention, embed, glu, heads, layernorm, linear, pool, rope, Affine,
+    Cost, DType, Dispatch, Family, GpuTensor,
 };
 use anyhow::{anyhow, bail, Result};
 use std::collections::HashMap;
@@ -66,28 +66,17 @@ pub struct StudentOptions {
 }
 
 /// The GEMM behind every projection: portable tiles or cooperative matrices.
-enum Gemm {
+enum GemmKernel {
     Portable(linear::Linear),
     Coop(coop::CoopLinear),
 }
 
-impl Gemm {
-    #[allow(clippy::too_many_arguments)]
-    fn try_record(
-        &self,
-        gpu: &Gpu,
-        epi: Epilogue,
-        x: &wgpu::Buffer,
-        w: &wgpu::Buffer,
-        bias: &wgpu::Buffer,
-        gamma: &wgpu::Buffer,
-        y: &wgpu::Buffer,
-        shape: (usize, usize, usize),
-        scatter: Scatter,
-    ) -> Result<Dispatch> {
+impl GemmKernel {
+    /// Records one GEMM on tensors (shapes and the weights' element type checked).
+    fn record(&self, gpu: &Gpu, gemm: GemmArgs) -> Result<Dispatch> {
         match self {
-            Gemm::Portable(l) => l.try_record(gpu, epi, x, w, bias, gamma, y, shape, scatter),
-            Gemm::Coop(c) => Ok(c.record(gpu, epi, x, w, bias, gamma, y, shape, scatter)),
+            GemmKernel::Portable(l) => l.record_gemm(gpu, &gemm),
+            GemmKernel::Coop(c) => c.record_gemm(gpu, &gemm),
         }
     }
 }
@@ -127,29 +116,24 @@ impl AttentionKernel {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn record_split(
+    /// `qkv` [B·N, 3D] → `out` [B·N, D], RoPE from `rope` on the patch tokens' q and k.
+    fn record(
         &self,
         gpu: &Gpu,
         s: &rope::Shape,
-        qkv: &wgpu::Buffer,
-        cos: &wgpu::Buffer,
-        sin: &wgpu::Buffer,
-        out: &wgpu::Buffer,
-        scratch: Option<&wgpu::Buffer>,
-        splits: usize,
+        (qkv, rope, out): (&GpuTensor, &Rope, &GpuTensor),
+        split: Option<(&wgpu::Buffer, usize)>,
     ) -> Vec<Dispatch> {
+        let bufs = [&qkv.buffer, &rope.cos.buffer, &rope.sin.buffer, &out.buffer];
         match self {
-            AttentionKernel::Portable(a) => {
-                a.record_split(gpu, s, qkv, cos, sin, out, scratch, splits)
-            }
-            AttentionKernel::Coop(a) => a.record_split(gpu, s, qkv, cos, sin, out, scratch, splits),
+            AttentionKernel::Portable(a) => a.record_split(gpu, s, bufs, split),
+            AttentionKernel::Coop(a) => a.record_split(gpu, s, bufs, split),
         }
     }
 }
 
 struct Kernels {
-    linear: Gemm,
+    linear: GemmKernel,
     layernorm: layernorm::LayerNorm,
     embed: embed::Embed,
     attention: AttentionKernel,
@@ -159,42 +143,318 @@ struct Kernels {
     frame: FrameOp,
 }
 
-struct LayerBuffers {
-    norm1: (wgpu::Buffer, wgpu::Buffer),
-    /// [3D, D] rows q, k, v and its bias (zeros where the config has none)
-    qkv: (wgpu::Buffer, wgpu::Buffer),
-    o: (wgpu::Buffer, wgpu::Buffer),
-    ls1: wgpu::Buffer,
-    norm2: (wgpu::Buffer, wgpu::Buffer),
-    /// [I, D], or [2I, D] (gate | up) for the gated MLP
-    up: (wgpu::Buffer, wgpu::Buffer),
-    down: (wgpu::Buffer, wgpu::Buffer),
-    ls2: wgpu::Buffer,
+impl Kernels {
+    /// Compiles every kernel the student runs (`coop`: the GEMM on cooperative matrices), and
+    /// every portable GEMM pipeline the plans will use (start-up, pipeline cache).
+    fn new(gpu: &Gpu, c: &ModelConfig, options: StudentOptions, coop: bool) -> Result<Kernels> {
+        let (precision, b) = (options.precision, &c.backbone);
+        let act = b.activation()?;
+        let linear = match coop {
+            true => {
+                precision.check(gpu)?;
+                match coop::CoopLinear::new(gpu) {
+                    Ok(c) => GemmKernel::Coop(c),
+                    // Auto: whatever keeps the coop kernel from building falls back
+                    Err(_) if options.gemm == GemmPath::Auto => GemmKernel::Portable(
+                        linear::Linear::with_config(gpu, precision, options.tile)?,
+                    ),
+                    Err(e) => return Err(e),
+                }
+            }
+            false => {
+                GemmKernel::Portable(linear::Linear::with_config(gpu, precision, options.tile)?)
+            }
+        };
+        // the cooperative-matrix attention only where the GEMM resolved to cooperative matrices
+        let coop_gemm = matches!(linear, GemmKernel::Coop(_));
+        let kernels = Kernels {
+            linear,
+            layernorm: layernorm::LayerNorm::new(gpu)?,
+            embed: embed::Embed::new(gpu)?,
+            attention: AttentionKernel::new(gpu, b.head_dim(), coop_gemm)?,
+            glu: if b.use_gated_mlp {
+                Some(glu::Glu::new(gpu, act)?)
+            } else {
+                None
+            },
+            pool: pool::Pool::new(gpu)?,
+            heads: heads::Heads::new(gpu)?,
+            frame: FrameOp::new(gpu)?,
+        };
+        if let GemmKernel::Portable(l) = &kernels.linear {
+            let (d, inter) = (b.hidden_size, b.intermediate_size);
+            let (cp, pk) = (
+                c.heads.channels,
+                b.num_channels * b.patch_size * b.patch_size,
+            );
+            let up = if b.use_gated_mlp {
+                (Epilogue::Bias, 2 * inter)
+            } else {
+                (up_epilogue(act), inter)
+            };
+            for (epi, n, k) in [
+                (Epilogue::Bias, d, pk),
+                (Epilogue::Bias, 3 * d, d),
+                (Epilogue::Residual, d, d),
+                (up.0, up.1, d),
+                (Epilogue::Residual, d, inter),
+                (Epilogue::Gelu, cp, d),
+            ] {
+                l.prepare(gpu, epi, n, k)?;
+            }
+        }
+        Ok(kernels)
+    }
 }
 
-struct WeightBuffers {
-    prefix: wgpu::Buffer,
-    patch: (wgpu::Buffer, wgpu::Buffer),
-    layers: Vec<LayerBuffers>,
-    norm: (wgpu::Buffer, wgpu::Buffer),
-    proj: (wgpu::Buffer, wgpu::Buffer),
-    /// [3, C′]: nonground, preference, residual (the active site; zeros when none)
-    head_w: wgpu::Buffer,
-    /// [b_n, b_p, b_r, 0]
-    head_b: wgpu::Buffer,
-    cos: wgpu::Buffer,
-    sin: wgpu::Buffer,
+/// The up projection's fused activation (the plain MLP: up → act → down).
+fn up_epilogue(act: glu::Act) -> Epilogue {
+    match act {
+        glu::Act::Gelu => Epilogue::Gelu,
+        glu::Act::Silu => Epilogue::Silu,
+    }
+}
+
+/// `layer.{l}.attention`: q, k, v in one projection, then o_proj after the attention.
+struct Attention {
+    /// [3D, D]: rows q_proj | k_proj | v_proj, and their bias (zeros where the config has none)
+    qkv: Affine,
+    o_proj: Affine,
+}
+
+/// `layer.{l}.mlp`: up (or gate and up), the activation, down.
+struct Mlp {
+    /// up_proj [I, D], or gate_proj | up_proj [2I, D] for the gated MLP
+    up: Affine,
+    down_proj: Affine,
+}
+
+/// `layer.{l}`: x += γ₁ ⊙ attention(norm1(x)); x += γ₂ ⊙ mlp(norm2(x)).
+struct Block {
+    norm1: Affine,
+    attention: Attention,
+    /// γ₁ [D]
+    layer_scale1: GpuTensor,
+    norm2: Affine,
+    mlp: Mlp,
+    /// γ₂ [D]
+    layer_scale2: GpuTensor,
+}
+
+/// `embeddings`: the patch embedding as a GEMM, and the CLS and register tokens.
+struct Embeddings {
+    /// weight [D, C·p·p] (the convolution's kernel as a matrix), bias [D]
+    patch_embeddings: Affine,
+    /// [1 + registers, D]: cls_token, then register_tokens
+    prefix: GpuTensor,
+}
+
+/// RoPE tables of the patch grid ([`rope::tables`]), [hp·wp, head_dim] each.
+struct Rope {
+    cos: GpuTensor,
+    sin: GpuTensor,
+}
+
+/// The paper's heads on the pooled tokens: φ = GELU(proj·x), π = σ(nonground·φ), d = preference·φ.
+struct HeadWeights {
+    /// weight [C′, D], bias [C′]
+    proj: Affine,
+    /// weight [3, C′]: nonground, preference, residual (the active site; zeros when none);
+    /// bias [4]: b_n, b_p, b_r, 0
+    heads: Affine,
+}
+
+/// Every weight on the GPU, named after the checkpoint's tensors.
+struct Weights {
+    embeddings: Embeddings,
+    layers: Vec<Block>,
+    /// the final LayerNorm
+    norm: Affine,
+    heads: HeadWeights,
+    rope: Rope,
+}
+
+/// Uploads a student's weights at a GEMM precision (the GEMM weights f32 or f16, the rest f32).
+struct Uploader<'a> {
+    gpu: &'a Gpu,
+    weights: &'a StudentWeights,
+    gemm: DType,
+}
+
+impl Uploader<'_> {
+    fn tensor(&self, name: &str, data: &[f32], shape: &[usize]) -> Result<GpuTensor> {
+        GpuTensor::upload(self.gpu, name, data, shape)
+    }
+
+    /// The checkpoint's tensor `name`, f32, as `shape`.
+    fn named(&self, name: &str, shape: &[usize]) -> Result<GpuTensor> {
+        self.tensor(name, &self.weights.get(name).data, shape)
+    }
+
+    /// A LayerNorm's (or any f32) weight and bias [len]; the bias zeros when absent.
+    fn affine(&self, prefix: &str, len: usize) -> Result<Affine> {
+        let bias = format!("{prefix}.bias");
+        Ok(Affine {
+            weight: self.named(&format!("{prefix}.weight"), &[len])?,
+            bias: self.tensor(&bias, &self.weights.get_or_zeros(&bias, len), &[len])?,
+        })
+    }
+
+    /// A GEMM's weight [n, k] at the GEMM precision and its bias [n], each uploaded under its
+    /// name.
+    fn gemm(
+        &self,
+        weight: (&str, &[f32]),
+        bias: (&str, &[f32]),
+        (n, k): (usize, usize),
+    ) -> Result<Affine> {
+        Ok(Affine {
+            weight: GpuTensor::upload_as(self.gpu, weight.0, weight.1, &[n, k], self.gemm)?,
+            bias: self.tensor(bias.0, bias.1, &[n])?,
+        })
+    }
+
+    /// The checkpoint's projection `prefix` (weight [n, k], bias [n] or zeros).
+    fn projection(&self, prefix: &str, nk: (usize, usize)) -> Result<Affine> {
+        let (w, b) = (format!("{prefix}.weight"), format!("{prefix}.bias"));
+        let bias = self.weights.get_or_zeros(&b, nk.0);
+        self.gemm((&w, &self.weights.get(&w).data), (&b, &bias), nk)
+    }
+
+    /// Several projections of the same input stacked by rows (q | k | v, gate | up), uploaded
+    /// as one GEMM `name`: weight [Σn, k], bias [Σn].
+    fn stacked(&self, name: &str, prefixes: &[String], (n, k): (usize, usize)) -> Result<Affine> {
+        let w: Vec<&[f32]> = prefixes
+            .iter()
+            .map(|p| &self.weights.get(&format!("{p}.weight")).data[..])
+            .collect();
+        let b: Vec<Vec<f32>> = prefixes
+            .iter()
+            .map(|p| self.weights.get_or_zeros(&format!("{p}.bias"), n))
+            .collect();
+        let b: Vec<&[f32]> = b.iter().map(|v| &v[..]).collect();
+        let rows = n * prefixes.len();
+        let bias = format!("{name}.bias");
+        self.gemm((name, &concat(&w)), (&bias, &concat(&b)), (rows, k))
+    }
+
+    fn block(&self, c: &ModelConfig, l: usize) -> Result<Block> {
+        let b = &c.backbone;
+        let (d, inter) = (b.hidden_size, b.intermediate_size);
+        let n = |s: &str| format!("layer.{l}.{s}");
+        let qkv = ["q_proj", "k_proj", "v_proj"].map(|p| n(&format!("attention.{p}")));
+        let up = if b.use_gated_mlp {
+            let gu = [n("mlp.gate_proj"), n("mlp.up_proj")];
+            self.stacked("gate_up", &gu, (inter, d))?
+        } else {
+            self.projection(&n("mlp.up_proj"), (inter, d))?
+        };
+        Ok(Block {
+            norm1: self.affine(&n("norm1"), d)?,
+            attention: Attention {
+                qkv: self.stacked("qkv", &qkv, (d, d))?,
+                o_proj: self.projection(&n("attention.o_proj"), (d, d))?,
+            },
+            layer_scale1: self.named(&n("layer_scale1.lambda1"), &[d])?,
+            norm2: self.affine(&n("norm2"), d)?,
+            mlp: Mlp {
+                up,
+                down_proj: self.projection(&n("mlp.down_proj"), (d, inter))?,
+            },
+            layer_scale2: self.named(&n("layer_scale2.lambda1"), &[d])?,
+        })
+    }
+
+    fn weights(&self, c: &ModelConfig) -> Result<Weights> {
+        let (g, w, b) = (self.gpu, self.weights, &c.backbone);
+        let (d, hd, cp) = (b.hidden_size, b.head_dim(), c.heads.channels);
+        let pk = b.num_channels * b.patch_size * b.patch_size;
+        let layers = (0..b.num_hidden_layers)
+            .map(|l| self.block(c, l))
+            .collect::<Result<Vec<_>>>()?;
+        let prefix = concat(&[
+            &w.get("embeddings.cls_token").data,
+            &w.get_or_zeros("embeddings.register_tokens", 0),
+        ]);
+        let (hp, wp) = c.patch_grid();
+        let (cos, sin) = rope::tables(hp, wp, hd, b.rope_theta);
+        Ok(Weights {
+            embeddings: Embeddings {
+                patch_embeddings: self.projection("embeddings.patch_embeddings", (d, pk))?,
+                prefix: self.tensor("prefix", &prefix, &[c.prefix_tokens(), d])?,
+            },
+            layers,
+            norm: self.affine("norm", d)?,
+            heads: HeadWeights {
+                proj: self.projection("proj", (cp, d))?,
+                heads: Affine {
+                    weight: GpuTensor::storage(g, "head_w", &[3, cp], (3 * cp * 4) as u64)?,
+                    bias: GpuTensor::storage(g, "head_b", &[4], 16)?,
+                },
+            },
+            rope: Rope {
+                cos: self.tensor("rope.cos", &cos, &[hp * wp, hd])?,
+                sin: self.tensor("rope.sin", &sin, &[hp * wp, hd])?,
+            },
+        })
+    }
+}
+
+/// One batch's activations (rows = batch · tokens, or batch · output cells).
+struct Activations {
+    /// normalized images [B, 3, H, W]
+    image: GpuTensor,
+    /// [B·patches, C·p·p]
+    patches: GpuTensor,
+    /// the residual stream [B·N, D]: CLS, registers, patches row-major, per image
+    x: GpuTensor,
+    /// LayerNorm's output [B·N, D]
+    xn: GpuTensor,
+    /// [B·N, 3D]
+    qkv: GpuTensor,
+    /// attention's output [B·N, D]
+    att: GpuTensor,
+    /// the MLP's hidden activation [B·N, I]
+    hidden: GpuTensor,
+    /// the gated MLP's gate | up [B·N, 2I]
+    gate_up: Option<GpuTensor>,
+    /// patch tokens pooled to the output grid [B·cells, D]
+    pooled: GpuTensor,
+    /// φ [B·cells, C′]
+    phi: GpuTensor,
+    /// π [B·cells]
+    pi: GpuTensor,
+    /// d [B·cells]
+    d: GpuTensor,
+    /// the split-key attention's partials, when the key range is split
+    partials: Option<wgpu::Buffer>,
+}
+
+/// What each launch of a batch's plan needs: sizes, the attention's split, the cost units.
+struct Batch {
+    size: usize,
+    /// token rows, batch · tokens
+    m: usize,
+    /// output cells, batch · grid_h · grid_w
+    cells: usize,
+    rope: rope::Shape,
+    /// key ranges of the attention (1: not split)
+    splits: usize,
+    /// bytes per weight element, for the counted memory traffic
+    wb: usize,
+}
+
+impl Batch {
+    fn ln_cost(&self, d: usize) -> Cost {
+        Cost::pass(self.m * d, 8.0)
+    }
 }
 
 /// Activation buffers and the recorded dispatches for one batch size.
 struct Plan {
-    image: wgpu::Buffer,
-    pi: wgpu::Buffer,
-    d: wgpu::Buffer,
-    phi: wgpu::Buffer,
+    acts: Activations,
     readback: wgpu::Buffer,
     dispatches: Vec<Dispatch>,
-    _keep: Vec<wgpu::Buffer>,
     /// raw frames' bytes and one frame launch per image (grown only for a bigger batch of bytes)
     staging: Option<Staging>,
     /// submitted, not yet read back
@@ -239,7 +499,7 @@ pub struct Student {
     pub config: ModelConfig,
     precision: Precision,
     kernels: Kernels,
-    w: WeightBuffers,
+    w: Weights,
     head_rows: (Vec<f32>, [f32; 2]),
     /// by (batch size, slot): slots let one batch be in flight while the next is uploaded
     plans: HashMap<(usize, usize), Plan>,
@@ -306,137 +566,17 @@ impl Student {
         weights.validate_shapes()?;
         let c = weights.config.clone();
         // every buffer sized on the CPU first: a model that cannot fit is refused before upload
-        let weight_bytes = match precision {
-            Precision::F32 => 4,
-            Precision::F16 => 2,
-        };
-        super::sizes::check_fits(&c, weight_bytes, gpu.max_binding())?;
-        let b = &c.backbone;
-        let (d, inter, hd) = (b.hidden_size, b.intermediate_size, b.head_dim());
-        let act = b.activation()?;
+        super::sizes::check_fits(&c, DType::from(precision).size() as u64, gpu.max_binding())?;
         let bytes_before = gpu.buffer_bytes();
         let t = std::time::Instant::now();
-        let linear = match coop {
-            true => {
-                precision.check(&gpu)?;
-                match coop::CoopLinear::new(&gpu) {
-                    Ok(c) => Gemm::Coop(c),
-                    // Auto: whatever keeps the coop kernel from building falls back
-                    Err(_) if options.gemm == GemmPath::Auto => {
-                        Gemm::Portable(linear::Linear::with_config(&gpu, precision, options.tile)?)
-                    }
-                    Err(e) => return Err(e),
-                }
-            }
-            false => Gemm::Portable(linear::Linear::with_config(&gpu, precision, options.tile)?),
-        };
-        // the cooperative-matrix attention only where the GEMM resolved to cooperative matrices
-        let coop_gemm = matches!(linear, Gemm::Coop(_));
-        let kernels = Kernels {
-            linear,
-            layernorm: layernorm::LayerNorm::new(&gpu)?,
-            embed: embed::Embed::new(&gpu)?,
-            attention: AttentionKernel::new(&gpu, hd, coop_gemm)?,
-            glu: if b.use_gated_mlp {
-                Some(glu::Glu::new(&gpu, act)?)
-            } else {
-                None
-            },
-            pool: pool::Pool::new(&gpu)?,
-            heads: heads::Heads::new(&gpu)?,
-            frame: FrameOp::new(&gpu)?,
-        };
-        if let Gemm::Portable(l) = &kernels.linear {
-            // every GEMM pipeline the plans will use, compiled now (start-up, pipeline cache)
-            let (cp, pk) = (
-                c.heads.channels,
-                b.num_channels * b.patch_size * b.patch_size,
-            );
-            let up = if b.use_gated_mlp {
-                (Epilogue::Bias, 2 * inter)
-            } else {
-                match act {
-                    glu::Act::Gelu => (Epilogue::Gelu, inter),
-                    glu::Act::Silu => (Epilogue::Silu, inter),
-                }
-            };
-            for (epi, n, k) in [
-                (Epilogue::Bias, d, pk),
-                (Epilogue::Bias, 3 * d, d),
-                (Epilogue::Residual, d, d),
-                (up.0, up.1, d),
-                (Epilogue::Residual, d, inter),
-                (Epilogue::Gelu, cp, d),
-            ] {
-                l.prepare(&gpu, epi, n, k)?;
-            }
-        }
+        let kernels = Kernels::new(&gpu, &c, options, coop)?;
         let compile_s = t.elapsed().as_secs_f64();
-        let up = |name: &str| gpu.upload(name, &weights.get(name).data);
-        // GEMM weights: f32, or f16 (the format `linear` reads at Precision::F16)
-        let gemm_w = |name: &str, data: &[f32]| match precision {
-            Precision::F32 => gpu.upload(name, data),
-            Precision::F16 => gpu.upload_f16(name, data),
+        let uploader = Uploader {
+            gpu: &gpu,
+            weights,
+            gemm: precision.into(),
         };
-        let up_or_zeros =
-            |name: &str, len: usize| gpu.upload(name, &weights.get_or_zeros(name, len));
-        let pair = |prefix: &str, len: usize| -> Result<(wgpu::Buffer, wgpu::Buffer)> {
-            Ok((
-                up(&format!("{prefix}.weight"))?,
-                up_or_zeros(&format!("{prefix}.bias"), len)?,
-            ))
-        };
-        let gemm_pair = |prefix: &str, len: usize| -> Result<(wgpu::Buffer, wgpu::Buffer)> {
-            let name = format!("{prefix}.weight");
-            Ok((
-                gemm_w(&name, &weights.get(&name).data)?,
-                up_or_zeros(&format!("{prefix}.bias"), len)?,
-            ))
-        };
-        let mut layers = Vec::with_capacity(b.num_hidden_layers);
-        for l in 0..b.num_hidden_layers {
-            let n = |s: &str| format!("layer.{l}.{s}");
-            let qkv_w = concat(&[
-                &weights.get(&n("attention.q_proj.weight")).data,
-                &weights.get(&n("attention.k_proj.weight")).data,
-                &weights.get(&n("attention.v_proj.weight")).data,
-            ]);
-            let qkv_b = concat(&[
-                &weights.get_or_zeros(&n("attention.q_proj.bias"), d),
-                &weights.get_or_zeros(&n("attention.k_proj.bias"), d),
-                &weights.get_or_zeros(&n("attention.v_proj.bias"), d),
-            ]);
-            let up_pair = if b.use_gated_mlp {
-                let w = concat(&[
-                    &weights.get(&n("mlp.gate_proj.weight")).data,
-                    &weights.get(&n("mlp.up_proj.weight")).data,
-                ]);
-                let bb = concat(&[
-                    &weights.get_or_zeros(&n("mlp.gate_proj.bias"), inter),
-                    &weights.get_or_zeros(&n("mlp.up_proj.bias"), inter),
-                ]);
-                (gemm_w("gate_up", &w)?, gpu.upload("gate_up.bias", &bb)?)
-            } else {
-                gemm_pair(&n("mlp.up_proj"), inter)?
-            };
-            layers.push(LayerBuffers {
-                norm1: pair(&n("norm1"), d)?,
-                qkv: (gemm_w("qkv", &qkv_w)?, gpu.upload("qkv.bias", &qkv_b)?),
-                o: gemm_pair(&n("attention.o_proj"), d)?,
-                ls1: up(&n("layer_scale1.lambda1"))?,
-                norm2: pair(&n("norm2"), d)?,
-                up: up_pair,
-                down: gemm_pair(&n("mlp.down_proj"), d)?,
-                ls2: up(&n("layer_scale2.lambda1"))?,
-            });
-        }
-        let prefix = concat(&[
-            &weights.get("embeddings.cls_token").data,
-            &weights.get_or_zeros("embeddings.register_tokens", 0),
-        ]);
-        let (hp, wp) = c.patch_grid();
-        let (cos, sin) = rope::tables(hp, wp, hd, b.rope_theta);
-        let cp = c.heads.channels;
+        let w = uploader.weights(&c)?;
         let head_rows = (
             concat(&[
                 &weights.get("nonground.weight").data,
@@ -447,17 +587,7 @@ impl Student {
                 weights.get("preference.bias").data[0],
             ],
         );
-        let w = WeightBuffers {
-            prefix: gpu.upload("prefix", &prefix)?,
-            patch: gemm_pair("embeddings.patch_embeddings", d)?,
-            layers,
-            norm: pair("norm", d)?,
-            proj: gemm_pair("proj", cp)?,
-            head_w: gpu.storage("head_w", (3 * cp * 4) as u64)?,
-            head_b: gpu.storage("head_b", 16)?,
-            cos: gpu.upload("rope.cos", &cos)?,
-            sin: gpu.upload("rope.sin", &sin)?,
-        };
+        let env = |name: &str| std::env::var(name).ok().and_then(|v| v.parse().ok());
         let mut s = Student {
             gpu,
             config: c,
@@ -471,12 +601,8 @@ impl Student {
             mapped_uploads: 0,
             queue_waits: 0,
             submits: 0,
-            fail_submit: std::env::var("TRAVPRO_TEST_FAIL_SUBMIT")
-                .ok()
-                .and_then(|v| v.parse().ok()),
-            lose_device: std::env::var("TRAVPRO_TEST_LOSE_DEVICE")
-                .ok()
-                .and_then(|v| v.parse().ok()),
+            fail_submit: env("TRAVPRO_TEST_FAIL_SUBMIT"),
+            lose_device: env("TRAVPRO_TEST_LOSE_DEVICE"),
         };
         s.weight_bytes = s.gpu.buffer_bytes() - bytes_before;
         s.set_site(None)?;
@@ -494,8 +620,8 @@ impl Student {
     /// `+ coop attention` where the attention runs on cooperative matrices too.
     pub fn gemm_path(&self) -> String {
         let gemm = match &self.kernels.linear {
-            Gemm::Portable(l) => format!("portable ({:?} tiles)", l.tile()),
-            Gemm::Coop(_) => "coop".into(),
+            GemmKernel::Portable(l) => format!("portable ({:?} tiles)", l.tile()),
+            GemmKernel::Coop(_) => "coop".into(),
         };
         match self.kernels.attention {
             AttentionKernel::Coop(_) => format!("{gemm} + coop attention"),
@@ -526,12 +652,14 @@ impl Student {
             }
             None => w.extend(std::iter::repeat_n(0.0, cp)),
         }
+        self.gpu.queue.write_buffer(
+            &self.w.heads.heads.weight.buffer,
+            0,
+            bytemuck::cast_slice(&w),
+        );
         self.gpu
             .queue
-            .write_buffer(&self.w.head_w, 0, bytemuck::cast_slice(&w));
-        self.gpu
-            .queue
-            .write_buffer(&self.w.head_b, 0, bytemuck::cast_slice(&b));
+            .write_buffer(&self.w.heads.heads.bias.buffer, 0, bytemuck::cast_slice(&b));
         Ok(())
     }
 
@@ -555,53 +683,109 @@ impl Student {
         self.config.backbone.num_channels * h.image_h * h.image_w
     }
 
+    /// A batch's activation tensors, each the size Student::new checked (checked arithmetic).
+    fn activations(&self, batch: usize, partials: Option<wgpu::Buffer>) -> Result<Activations> {
+        let (g, c) = (&self.gpu, &self.config);
+        let b = &c.backbone;
+        let (d, inter) = (b.hidden_size, b.intermediate_size);
+        let (m, cells, np) = (
+            batch * c.tokens(),
+            batch * c.cells(),
+            c.patch_grid().0 * c.patch_grid().1,
+        );
+        let sz = super::sizes::plan_sizes(c, batch, 4)?;
+        let t =
+            |name: &str, shape: &[usize]| GpuTensor::storage(g, name, shape, sz.activation(name));
+        let (h, w, ch, p) = (
+            c.heads.image_h,
+            c.heads.image_w,
+            b.num_channels,
+            b.patch_size,
+        );
+        Ok(Activations {
+            image: t("image", &[batch, ch, h, w])?,
+            patches: t("patches", &[batch * np, ch * p * p])?,
+            x: t("x", &[m, d])?,
+            xn: t("xn", &[m, d])?,
+            qkv: t("qkv", &[m, 3 * d])?,
+            att: t("att", &[m, d])?,
+            hidden: t("mlp", &[m, inter])?,
+            gate_up: match b.use_gated_mlp {
+                true => Some(t("gate_up", &[m, 2 * inter])?),
+                false => None,
+            },
+            pooled: t("pooled", &[cells, d])?,
+            phi: t("phi", &[cells, c.heads.channels])?,
+            pi: t("pi", &[cells])?,
+            d: t("d", &[cells])?,
+            partials,
+        })
+    }
+
+    /// The attention's key ranges for `rs` (batch 1 gives too few workgroups for a big GPU:
+    /// split the key range, as far as the partials fit one binding) and their partials buffer.
+    fn attention_split(&self, rs: &rope::Shape) -> Result<(usize, Option<wgpu::Buffer>)> {
+        let (a, g) = (&self.kernels.attention, &self.gpu);
+        let mut splits = a.splits_for(rs);
+        while splits > 1 && a.scratch_bytes(rs, splits) > g.max_binding() {
+            splits -= 1;
+        }
+        let partials = match a.scratch_bytes(rs, splits) {
+            0 => None,
+            bytes => Some(g.storage("attention.partials", bytes)?),
+        };
+        Ok((splits, partials))
+    }
+
     fn build_plan(&self, batch: usize) -> Result<Plan> {
-        let g = &self.gpu;
         let c = &self.config;
         let b = &c.backbone;
-        let k = &self.kernels;
-        let (d, inter, heads) = (b.hidden_size, b.intermediate_size, b.num_attention_heads);
         let (hp, wp) = c.patch_grid();
-        let (n, r1, np) = (c.tokens(), c.prefix_tokens(), hp * wp);
-        let m = batch * n;
-        let cp = c.heads.channels;
-        let cells = batch * c.cells();
-        let p = b.patch_size;
-        // the sizes Student::new checked, for this batch (checked arithmetic)
+        let rope = rope::Shape {
+            batch,
+            tokens: c.tokens(),
+            prefix: c.prefix_tokens(),
+            hp,
+            wp,
+            heads: b.num_attention_heads,
+            head_dim: b.head_dim(),
+        };
+        let (splits, partials) = self.attention_split(&rope)?;
+        let bt = Batch {
+            size: batch,
+            m: batch * c.tokens(),
+            cells: batch * c.cells(),
+            rope,
+            splits,
+            wb: DType::from(self.precision).size(),
+        };
+        let acts = self.activations(batch, partials)?;
         let sz = super::sizes::plan_sizes(c, batch, 4)?;
-        let buf = |name: &str| g.storage(name, sz.activation(name));
-        let image = buf("image")?;
-        let patches = buf("patches")?;
-        let x = buf("x")?;
-        let xn = buf("xn")?;
-        let qkv = buf("qkv")?;
-        let att = buf("att")?;
-        let hidden = buf("mlp")?;
-        let gated = if b.use_gated_mlp {
-            Some(buf("gate_up")?)
-        } else {
-            None
-        };
-        let pooled = buf("pooled")?;
-        let phi = buf("phi")?;
-        let pi = buf("pi")?;
-        let dd = buf("d")?;
-        let readback = g.readback("readback", sz.activation("readback"));
-        let eps = b.layer_norm_eps as f32;
-        let w = &self.w;
-        // bytes per weight element, for the counted memory traffic
-        let wb = match self.precision {
-            Precision::F32 => 4,
-            Precision::F16 => 2,
-        };
-        let hd = b.head_dim();
-        let mlp_width = if b.use_gated_mlp { 2 * inter } else { inter };
-        let (f_pe, f_ln, f_h) = (Family::PatchEmbed, Family::LayerNorm, Family::Heads);
-        let ln_cost = Cost::pass(m * d, 8.0);
-        let pixels = batch * np * b.num_channels * p * p;
-
+        let readback = self.gpu.readback("readback", sz.activation("readback"));
         let mut ds = Vec::new();
-        // tokens: [CLS, registers…, patches row-major]; patch embedding = patchify + GEMM
+        self.record_embed(&acts, &bt, &mut ds)?;
+        for block in &self.w.layers {
+            self.record_block(block, &acts, &bt, &mut ds)?;
+        }
+        self.record_heads(&acts, &bt, &mut ds)?;
+        Ok(Plan {
+            acts,
+            readback,
+            dispatches: ds,
+            staging: None,
+            busy: false,
+        })
+    }
+
+    /// Tokens [CLS, registers…, patches row-major] per image into x: patchify, the patch
+    /// embedding GEMM scattered behind each image's prefix rows, then the prefix tokens.
+    fn record_embed(&self, a: &Activations, bt: &Batch, ds: &mut Vec<Dispatch>) -> Result<()> {
+        let (g, k, c) = (&self.gpu, &self.kernels, &self.config);
+        let b = &c.backbone;
+        let (batch, d, p) = (bt.size, b.hidden_size, b.patch_size);
+        let (n, r1, np) = (bt.rope.tokens, bt.rope.prefix, bt.rope.hp * bt.rope.wp);
+        let pk = b.num_channels * p * p;
+        let f_pe = Family::PatchEmbed;
         let es = embed::Shape {
             batch,
             channels: b.num_channels,
@@ -611,9 +795,10 @@ impl Student {
             prefix: r1,
             hidden: d,
         };
+        let pixels = batch * np * pk;
         ds.push(
             k.embed
-                .record_patchify(g, &es, &image, &patches)
+                .record_patchify(g, &es, &a.image.buffer, &a.patches.buffer)
                 .tagged(f_pe, Cost::pass(pixels, 0.0)),
         );
         let into_seq = Scatter {
@@ -621,228 +806,190 @@ impl Student {
             group_stride: n,
             group_offset: r1,
         };
-        ds.push(
-            k.linear
-                .try_record(
-                    g,
-                    Epilogue::Bias,
-                    &patches,
-                    &w.patch.0,
-                    &w.patch.1,
-                    &w.patch.1,
-                    &x,
-                    (batch * np, d, b.num_channels * p * p),
-                    into_seq,
-                )?
-                .tagged(
-                    f_pe,
-                    Cost::gemm(batch * np, d, b.num_channels * p * p, wb, false),
-                ),
-        );
+        let patch = GemmArgs {
+            epi: Epilogue::Bias,
+            x: &a.patches,
+            affine: &self.w.embeddings.patch_embeddings,
+            gamma: None,
+            y: &a.x,
+            scatter: into_seq,
+        };
+        let cost = Cost::gemm(batch * np, d, pk, bt.wb, false);
+        ds.push(k.linear.record(g, patch)?.tagged(f_pe, cost));
         ds.push(
             k.embed
-                .record_prefix(g, &es, &w.prefix, &x)
+                .record_prefix(g, &es, &self.w.embeddings.prefix.buffer, &a.x.buffer)
                 .tagged(f_pe, Cost::pass(batch * r1 * d, 0.0)),
         );
+        Ok(())
+    }
 
-        let rs = rope::Shape {
-            batch,
-            tokens: n,
-            prefix: r1,
-            hp,
-            wp,
-            heads,
-            head_dim: b.head_dim(),
-        };
-        // batch 1 gives too few attention workgroups for a big GPU: split the key range
-        let mut splits = k.attention.splits_for(&rs);
-        while splits > 1 && k.attention.scratch_bytes(&rs, splits) > g.max_binding() {
-            splits -= 1;
-        }
-        let partials = match k.attention.scratch_bytes(&rs, splits) {
-            0 => None,
-            bytes => Some(g.storage("attention.partials", bytes)?),
-        };
-        let partial_len = (k.attention.scratch_bytes(&rs, splits) / 4) as usize;
-        let all = Scatter::contiguous(m);
-        for l in &w.layers {
-            // x += γ₁ ⊙ o_proj(attn(LN₁ x))
-            ds.push(
-                k.layernorm
-                    .record(g, &x, &l.norm1.0, &l.norm1.1, &xn, m, d, eps)
-                    .tagged(f_ln, ln_cost),
-            );
-            ds.push(
-                k.linear
-                    .try_record(
-                        g,
-                        Epilogue::Bias,
-                        &xn,
-                        &l.qkv.0,
-                        &l.qkv.1,
-                        &l.qkv.1,
-                        &qkv,
-                        (m, 3 * d, d),
-                        all,
-                    )?
-                    .tagged(Family::Qkv, Cost::gemm(m, 3 * d, d, wb, false)),
-            );
-            // RoPE on the patch tokens' q and k is applied inside the attention kernel
-            let att_cost = Cost {
-                flops: 4.0 * (batch * heads * n * n * hd) as f64,
-                bytes: 4.0 * (m * 4 * d) as f64,
-            };
-            let part = partials.as_ref();
-            let launches = k
-                .attention
-                .record_split(g, &rs, &qkv, &w.cos, &w.sin, &att, part, splits);
-            for (i, a) in launches.into_iter().enumerate() {
-                // the partial launch carries the work; the merge reads and writes the partials
-                let cost = if i == 0 {
-                    att_cost
-                } else {
-                    Cost::pass(partial_len, 4.0)
-                };
-                ds.push(a.tagged(Family::Attention, cost));
-            }
-            ds.push(
-                k.linear
-                    .try_record(
-                        g,
-                        Epilogue::Residual,
-                        &att,
-                        &l.o.0,
-                        &l.o.1,
-                        &l.ls1,
-                        &x,
-                        (m, d, d),
-                        all,
-                    )?
-                    .tagged(Family::OutProj, Cost::gemm(m, d, d, wb, true)),
-            );
-            // x += γ₂ ⊙ down(act(up(LN₂ x)))   (or down(act(gate)·up) when gated)
-            ds.push(
-                k.layernorm
-                    .record(g, &x, &l.norm2.0, &l.norm2.1, &xn, m, d, eps)
-                    .tagged(f_ln, ln_cost),
-            );
-            let up_cost = Cost::gemm(m, mlp_width, d, wb, false);
-            match (&k.glu, &gated) {
-                (Some(glu), Some(gu)) => {
-                    ds.push(
-                        k.linear
-                            .try_record(
-                                g,
-                                Epilogue::Bias,
-                                &xn,
-                                &l.up.0,
-                                &l.up.1,
-                                &l.up.1,
-                                gu,
-                                (m, 2 * inter, d),
-                                all,
-                            )?
-                            .tagged(Family::Mlp, up_cost),
-                    );
-                    ds.push(
-                        glu.record(g, gu, &hidden, m, inter)
-                            .tagged(Family::Mlp, Cost::pass(m * inter, 6.0)),
-                    );
-                }
-                _ => {
-                    let epi = match b.activation()? {
-                        glu::Act::Gelu => Epilogue::Gelu,
-                        glu::Act::Silu => Epilogue::Silu,
-                    };
-                    ds.push(
-                        k.linear
-                            .try_record(
-                                g,
-                                epi,
-                                &xn,
-                                &l.up.0,
-                                &l.up.1,
-                                &l.up.1,
-                                &hidden,
-                                (m, inter, d),
-                                all,
-                            )?
-                            .tagged(Family::Mlp, up_cost),
-                    );
-                }
-            }
-            ds.push(
-                k.linear
-                    .try_record(
-                        g,
-                        Epilogue::Residual,
-                        &hidden,
-                        &l.down.0,
-                        &l.down.1,
-                        &l.ls2,
-                        &x,
-                        (m, d, inter),
-                        all,
-                    )?
-                    .tagged(Family::Mlp, Cost::gemm(m, d, inter, wb, true)),
-            );
-        }
-        // final LayerNorm, patch tokens pooled to the grid, φ = GELU(proj), heads
+    /// One transformer layer on x: x += γ₁ ⊙ o_proj(attn(norm1 x)); x += γ₂ ⊙ mlp(norm2 x).
+    fn record_block(
+        &self,
+        block: &Block,
+        a: &Activations,
+        bt: &Batch,
+        ds: &mut Vec<Dispatch>,
+    ) -> Result<()> {
+        let (g, k) = (&self.gpu, &self.kernels);
+        let (d, eps) = (
+            self.config.backbone.hidden_size,
+            self.config.backbone.layer_norm_eps as f32,
+        );
         ds.push(
             k.layernorm
-                .record(g, &x, &w.norm.0, &w.norm.1, &xn, m, d, eps)
-                .tagged(f_ln, ln_cost),
+                .record(g, &a.x, &block.norm1, &a.xn, eps)
+                .tagged(Family::LayerNorm, bt.ln_cost(d)),
+        );
+        self.record_attention(block, a, bt, ds)?;
+        ds.push(
+            k.layernorm
+                .record(g, &a.x, &block.norm2, &a.xn, eps)
+                .tagged(Family::LayerNorm, bt.ln_cost(d)),
+        );
+        self.record_mlp(block, a, bt, ds)
+    }
+
+    /// x += γ₁ ⊙ o_proj(attention(qkv(xn))), RoPE on the patch tokens' q and k inside the
+    /// attention kernel.
+    fn record_attention(
+        &self,
+        block: &Block,
+        a: &Activations,
+        bt: &Batch,
+        ds: &mut Vec<Dispatch>,
+    ) -> Result<()> {
+        let (g, k) = (&self.gpu, &self.kernels);
+        let (m, s, d) = (bt.m, &bt.rope, self.config.backbone.hidden_size);
+        let all = Scatter::contiguous(m);
+        let qkv = GemmArgs {
+            epi: Epilogue::Bias,
+            x: &a.xn,
+            affine: &block.attention.qkv,
+            gamma: None,
+            y: &a.qkv,
+            scatter: all,
+        };
+        let cost = Cost::gemm(m, 3 * d, d, bt.wb, false);
+        ds.push(k.linear.record(g, qkv)?.tagged(Family::Qkv, cost));
+        let att_cost = Cost {
+            flops: 4.0 * (s.batch * s.heads * s.tokens * s.tokens * s.head_dim) as f64,
+            bytes: 4.0 * (m * 4 * d) as f64,
+        };
+        let partial_len = (k.attention.scratch_bytes(s, bt.splits) / 4) as usize;
+        let split = a.partials.as_ref().map(|p| (p, bt.splits));
+        let io = (&a.qkv, &self.w.rope, &a.att);
+        for (i, l) in k.attention.record(g, s, io, split).into_iter().enumerate() {
+            // the partial launch carries the work; the merge reads and writes the partials
+            let cost = if i == 0 {
+                att_cost
+            } else {
+                Cost::pass(partial_len, 4.0)
+            };
+            ds.push(l.tagged(Family::Attention, cost));
+        }
+        let o = GemmArgs {
+            epi: Epilogue::Residual,
+            x: &a.att,
+            affine: &block.attention.o_proj,
+            gamma: Some(&block.layer_scale1),
+            y: &a.x,
+            scatter: all,
+        };
+        let cost = Cost::gemm(m, d, d, bt.wb, true);
+        ds.push(k.linear.record(g, o)?.tagged(Family::OutProj, cost));
+        Ok(())
+    }
+
+    /// x += γ₂ ⊙ down(act(up(xn))), or down(act(gate)·up) for the gated MLP.
+    fn record_mlp(
+        &self,
+        block: &Block,
+        a: &Activations,
+        bt: &Batch,
+        ds: &mut Vec<Dispatch>,
+    ) -> Result<()> {
+        let (g, k, b) = (&self.gpu, &self.kernels, &self.config.backbone);
+        let (m, d, inter) = (bt.m, b.hidden_size, b.intermediate_size);
+        let all = Scatter::contiguous(m);
+        let mlp_width = if b.use_gated_mlp { 2 * inter } else { inter };
+        let up_cost = Cost::gemm(m, mlp_width, d, bt.wb, false);
+        let gated = k.glu.as_ref().zip(a.gate_up.as_ref());
+        let (epi, y) = match gated {
+            Some((_, gu)) => (Epilogue::Bias, gu),
+            None => (up_epilogue(b.activation()?), &a.hidden),
+        };
+        let up = GemmArgs {
+            epi,
+            x: &a.xn,
+            affine: &block.mlp.up,
+            gamma: None,
+            y,
+            scatter: all,
+        };
+        ds.push(k.linear.record(g, up)?.tagged(Family::Mlp, up_cost));
+        if let Some((glu, gu)) = gated {
+            ds.push(
+                glu.record(g, &gu.buffer, &a.hidden.buffer, m, inter)
+                    .tagged(Family::Mlp, Cost::pass(m * inter, 6.0)),
+            );
+        }
+        let down = GemmArgs {
+            epi: Epilogue::Residual,
+            x: &a.hidden,
+            affine: &block.mlp.down_proj,
+            gamma: Some(&block.layer_scale2),
+            y: &a.x,
+            scatter: all,
+        };
+        let cost = Cost::gemm(m, d, inter, bt.wb, true);
+        ds.push(k.linear.record(g, down)?.tagged(Family::Mlp, cost));
+        Ok(())
+    }
+
+    /// The final LayerNorm, patch tokens pooled to the grid, φ = GELU(proj), then π and d.
+    fn record_heads(&self, a: &Activations, bt: &Batch, ds: &mut Vec<Dispatch>) -> Result<()> {
+        let (g, k, c) = (&self.gpu, &self.kernels, &self.config);
+        let b = &c.backbone;
+        let (d, cp, cells, s) = (b.hidden_size, c.heads.channels, bt.cells, &bt.rope);
+        let f_h = Family::Heads;
+        ds.push(
+            k.layernorm
+                .record(g, &a.x, &self.w.norm, &a.xn, b.layer_norm_eps as f32)
+                .tagged(Family::LayerNorm, bt.ln_cost(d)),
         );
         let ps = pool::Shape {
-            batch,
-            tokens: n,
-            prefix: r1,
-            hp,
-            wp,
+            batch: bt.size,
+            tokens: s.tokens,
+            prefix: s.prefix,
+            hp: s.hp,
+            wp: s.wp,
             gh: c.heads.grid_h,
             gw: c.heads.grid_w,
             d,
         };
         ds.push(
             k.pool
-                .record(g, &ps, &xn, &pooled)
-                .tagged(f_h, Cost::pass(batch * np * d, 1.0)),
+                .record(g, &ps, &a.xn.buffer, &a.pooled.buffer)
+                .tagged(f_h, Cost::pass(bt.size * s.hp * s.wp * d, 1.0)),
         );
-        ds.push(
-            k.linear
-                .try_record(
-                    g,
-                    Epilogue::Gelu,
-                    &pooled,
-                    &w.proj.0,
-                    &w.proj.1,
-                    &w.proj.1,
-                    &phi,
-                    (cells, cp, d),
-                    Scatter::contiguous(cells),
-                )?
-                .tagged(f_h, Cost::gemm(cells, cp, d, wb, false)),
-        );
+        let proj = GemmArgs {
+            epi: Epilogue::Gelu,
+            x: &a.pooled,
+            affine: &self.w.heads.proj,
+            gamma: None,
+            y: &a.phi,
+            scatter: Scatter::contiguous(cells),
+        };
+        let cost = Cost::gemm(cells, cp, d, bt.wb, false);
+        ds.push(k.linear.record(g, proj)?.tagged(f_h, cost));
         ds.push(
             k.heads
-                .record(g, &phi, &w.head_w, &w.head_b, &pi, &dd, cells, cp)
+                .record(g, &a.phi, &self.w.heads.heads, &a.pi, &a.d)
                 .tagged(f_h, Cost::pass(cells * cp, 6.0)),
         );
-
-        let mut keep = vec![patches, x, xn, qkv, att, hidden, pooled];
-        keep.extend(gated);
-        keep.extend(partials);
-        Ok(Plan {
-            image,
-            pi,
-            d: dd,
-            phi,
-            readback,
-            dispatches: ds,
-            _keep: keep,
-            staging: None,
-            busy: false,
-        })
+        Ok(())
     }
 
     fn ensure_plan(&mut self, key: (usize, usize)) -> Result<()> {
@@ -895,7 +1042,7 @@ impl Student {
         }
         self.gpu
             .queue
-            .write_buffer(&plan.image, 0, bytemuck::cast_slice(images));
+            .write_buffer(&plan.acts.image.buffer, 0, bytemuck::cast_slice(images));
         let pending = self
             .submit(key, want_features, false)
             .map_err(|e| self.lost_or(e))?;
@@ -996,81 +1143,110 @@ impl Student {
         if need as u64 >= u32::MAX as u64 {
             bail!("frames of {need} bytes in one batch: at most 4 GiB");
         }
+        self.ensure_staging(key, frames, need)?;
+        if self.gpu.unified_memory {
+            self.write_mapped(key, frames)?;
+            self.mapped_uploads += 1;
+        } else {
+            self.write_queued(key, frames)?;
+        }
+        self.submit(key, want_features, true)
+    }
+
+    /// Slot `key`'s frame buffer (`need` bytes at least) and its frame launches, built on the
+    /// slot's first frames and rebuilt only when a batch needs more bytes.
+    fn ensure_staging(&mut self, key: (usize, usize), frames: &[Frame], need: usize) -> Result<()> {
         let (g, per) = (self.gpu.clone(), self.input_len());
         let (w, h) = (self.config.heads.image_w, self.config.heads.image_h);
         let plan = self.plans.get_mut(&key).expect("plan was built");
-        if plan.staging.as_ref().is_none_or(|s| s.bytes < need) {
-            let bytes = need.div_ceil(1 << 16) << 16;
-            let buf = if g.unified_memory {
-                g.mapped_storage("frames", bytes as u64)?
-            } else {
-                g.storage("frames", bytes as u64)?
-            };
-            let dispatches = (0..key.0)
-                .map(|i| {
-                    let p = frame::Params::new(&frames[i], 0, w, h, i * per);
-                    let cost = Cost::pass(per, 20.0);
-                    self.kernels
-                        .frame
-                        .record(&g, &p, &buf, &plan.image)
-                        .tagged(Family::Preprocess, cost)
-                })
-                .collect();
-            plan.staging = Some(Staging {
-                buf,
-                bytes,
-                dispatches,
-                mapped: Arc::new(AtomicBool::new(g.unified_memory)),
-                map_requested: false,
-            });
+        if plan.staging.as_ref().is_some_and(|s| s.bytes >= need) {
+            return Ok(());
         }
-        if g.unified_memory {
-            let st = plan.staging.as_mut().expect("staging was built");
-            // mapped again by `finish` right after its readback, so this is normally set; if
-            // not (the slot was never finished since), a non-blocking poll, then a wait
+        let bytes = need.div_ceil(1 << 16) << 16;
+        let buf = if g.unified_memory {
+            g.mapped_storage("frames", bytes as u64)?
+        } else {
+            g.storage("frames", bytes as u64)?
+        };
+        let dispatches = (0..key.0)
+            .map(|i| {
+                let p = frame::Params::new(&frames[i], 0, w, h, i * per);
+                let cost = Cost::pass(per, 20.0);
+                self.kernels
+                    .frame
+                    .record(&g, &p, &buf, &plan.acts.image.buffer)
+                    .tagged(Family::Preprocess, cost)
+            })
+            .collect();
+        plan.staging = Some(Staging {
+            buf,
+            bytes,
+            dispatches,
+            mapped: Arc::new(AtomicBool::new(g.unified_memory)),
+            map_requested: false,
+        });
+        Ok(())
+    }
+
+    /// Unified memory: writes `frames` into slot `key`'s mapped frame buffer (waiting for the
+    /// mapping if it is not done yet) and unmaps it.
+    fn write_mapped(&mut self, key: (usize, usize), frames: &[Frame]) -> Result<()> {
+        let (g, per) = (self.gpu.clone(), self.input_len());
+        let (w, h) = (self.config.heads.image_w, self.config.heads.image_h);
+        let plan = self.plans.get_mut(&key).expect("plan was built");
+        let st = plan.staging.as_mut().expect("staging was built");
+        // mapped again by `finish` right after its readback, so this is normally set; if
+        // not (the slot was never finished since), a non-blocking poll, then a wait
+        if !st.mapped.load(Ordering::Acquire) {
+            if !st.map_requested {
+                map_for_writing(st);
+                st.map_requested = true;
+            }
+            g.device
+                .poll(wgpu::PollType::Poll)
+                .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
             if !st.mapped.load(Ordering::Acquire) {
-                if !st.map_requested {
-                    map_for_writing(st);
-                    st.map_requested = true;
-                }
+                self.queue_waits += 1;
                 g.device
-                    .poll(wgpu::PollType::Poll)
+                    .poll(wgpu::PollType::wait_indefinitely())
                     .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
-                if !st.mapped.load(Ordering::Acquire) {
-                    self.queue_waits += 1;
-                    g.device
-                        .poll(wgpu::PollType::wait_indefinitely())
-                        .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
-                }
             }
-            st.map_requested = false;
-            let st = plan.staging.as_ref().expect("staging was built");
-            if !st.mapped.load(Ordering::Acquire) {
-                bail!("mapping the frame buffer for writing failed");
-            }
-            let mut offset = 0;
-            for (i, f) in frames.iter().enumerate() {
-                let len = frame::staged_len(f);
-                let span = f.span();
-                {
-                    let mut view = st
-                        .buf
-                        .get_mapped_range_mut(offset as u64..(offset + len) as u64)
-                        .map_err(|e| anyhow!("writing frame {i}: {e:?}"))?;
-                    view.slice(..span).copy_from_slice(&f.pixels[..span]);
-                    if len > span {
-                        view.slice(span..).copy_from_slice(&[0u8; 4][..len - span]);
-                    }
-                }
-                st.dispatches[i].write_params(&g, &frame::Params::new(f, offset, w, h, i * per));
-                offset += len;
-            }
-            st.buf.unmap();
-            st.mapped.store(false, Ordering::Release);
-            self.mapped_uploads += 1;
-            return self.submit(key, want_features, true);
         }
+        st.map_requested = false;
         let st = plan.staging.as_ref().expect("staging was built");
+        if !st.mapped.load(Ordering::Acquire) {
+            bail!("mapping the frame buffer for writing failed");
+        }
+        let mut offset = 0;
+        for (i, f) in frames.iter().enumerate() {
+            let len = frame::staged_len(f);
+            let span = f.span();
+            {
+                let mut view = st
+                    .buf
+                    .get_mapped_range_mut(offset as u64..(offset + len) as u64)
+                    .map_err(|e| anyhow!("writing frame {i}: {e:?}"))?;
+                view.slice(..span).copy_from_slice(&f.pixels[..span]);
+                if len > span {
+                    view.slice(span..).copy_from_slice(&[0u8; 4][..len - span]);
+                }
+            }
+            st.dispatches[i].write_params(&g, &frame::Params::new(f, offset, w, h, i * per));
+            offset += len;
+        }
+        st.buf.unmap();
+        st.mapped.store(false, Ordering::Release);
+        Ok(())
+    }
+
+    /// The copy path: writes `frames` into slot `key`'s frame buffer through the queue.
+    fn write_queued(&self, key: (usize, usize), frames: &[Frame]) -> Result<()> {
+        let (g, per) = (&self.gpu, self.input_len());
+        let (w, h) = (self.config.heads.image_w, self.config.heads.image_h);
+        let st = self.plans[&key]
+            .staging
+            .as_ref()
+            .expect("staging was built");
         let mut offset = 0;
         for (i, f) in frames.iter().enumerate() {
             let len = frame::staged_len(f);
@@ -1085,10 +1261,10 @@ impl Student {
                 view.slice(span..).copy_from_slice(&[0u8; 4][..len - span]);
             }
             drop(view);
-            st.dispatches[i].write_params(&g, &frame::Params::new(f, offset, w, h, i * per));
+            st.dispatches[i].write_params(g, &frame::Params::new(f, offset, w, h, i * per));
             offset += len;
         }
-        self.submit(key, want_features, true)
+        Ok(())
     }
 
     /// Encodes (frame unpacking first when `frames`) the plan and the copies into its readback
@@ -1137,9 +1313,15 @@ impl Student {
             }
         }
         let fb = 4u64;
-        enc.copy_buffer_to_buffer(&plan.pi, 0, &plan.readback, 0, Some(total as u64 * fb));
         enc.copy_buffer_to_buffer(
-            &plan.d,
+            &plan.acts.pi.buffer,
+            0,
+            &plan.readback,
+            0,
+            Some(total as u64 * fb),
+        );
+        enc.copy_buffer_to_buffer(
+            &plan.acts.d.buffer,
             0,
             &plan.readback,
             total as u64 * fb,
@@ -1147,7 +1329,7 @@ impl Student {
         );
         if want_features {
             enc.copy_buffer_to_buffer(
-                &plan.phi,
+                &plan.acts.phi.buffer,
                 0,
                 &plan.readback,
                 2 * total as u64 * fb,

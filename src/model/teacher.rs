@@ -389,15 +389,17 @@ impl Teacher {
         };
         let dispatch = self.op.record(
             g,
-            &self.tokens,
-            &self.mean,
-            &self.std,
-            &self.bank,
-            &self.scores,
-            &self.dhat,
-            alpha_bufs.map(|(a, _)| a),
-            (n, k, c),
-            self.scalars,
+            &crate::ops::teacher::Launch {
+                tokens: &self.tokens,
+                mean: &self.mean,
+                std: &self.std,
+                bank: &self.bank,
+                scores: &self.scores,
+                dhat: &self.dhat,
+                alpha: alpha_bufs.map(|(a, _)| a),
+                nkc: (n, k, c),
+                scalars: self.scalars,
+            },
         );
         let mut enc = g.device.create_command_encoder(&Default::default());
         {

@@ -134,27 +134,23 @@ impl Attention {
         sin: &wgpu::Buffer,
         out: &wgpu::Buffer,
     ) -> Dispatch {
-        let mut v = self.record_split(gpu, s, qkv, cos, sin, out, None, 1);
+        let mut v = self.record_split(gpu, s, [qkv, cos, sin, out], None);
         v.pop().expect("one launch")
     }
 
-    /// `splits` key ranges (1: one launch, like [`Attention::record`]; more: the partial launch
-    /// then the merge, with `scratch` holding [`Attention::scratch_bytes`]).
-    #[allow(clippy::too_many_arguments)]
+    /// `split` = (scratch, splits): `splits` key ranges (1: one launch, like
+    /// [`Attention::record`]; more: the partial launch then the merge, with `scratch` holding
+    /// [`Attention::scratch_bytes`]); `None`: one launch. `bufs` are qkv, cos, sin, out as for
+    /// [`Attention::record`].
     pub fn record_split(
         &self,
         gpu: &Gpu,
         s: &rope::Shape,
-        qkv: &wgpu::Buffer,
-        cos: &wgpu::Buffer,
-        sin: &wgpu::Buffer,
-        out: &wgpu::Buffer,
-        scratch: Option<&wgpu::Buffer>,
-        splits: usize,
+        bufs: [&wgpu::Buffer; 4],
+        split: Option<(&wgpu::Buffer, usize)>,
     ) -> Vec<Dispatch> {
-        let bufs = [qkv, cos, sin, out];
         let kernel = (&self.kernel, self.tk, "attention");
-        self.record_with(gpu, kernel, s, bufs, scratch, splits)
+        self.record_with(gpu, kernel, s, bufs, split)
     }
 
     /// [`Attention::record_split`] for `kernel` = (a kernel with this one's bindings and
@@ -166,9 +162,12 @@ impl Attention {
         (kernel, tk, what): (&Kernel, usize, &str),
         s: &rope::Shape,
         [qkv, cos, sin, out]: [&wgpu::Buffer; 4],
-        scratch: Option<&wgpu::Buffer>,
-        splits: usize,
+        split: Option<(&wgpu::Buffer, usize)>,
     ) -> Vec<Dispatch> {
+        let (scratch, splits) = match split {
+            Some((p, n)) => (Some(p), n),
+            None => (None, 1),
+        };
         assert_eq!(s.head_dim, self.head_dim, "{what}: head_dim");
         assert_eq!(
             s.tokens,

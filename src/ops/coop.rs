@@ -10,7 +10,8 @@
 //! the f32 output holding every scattered row. The CPU reference is [`cpu`] (f16-rounded x and w,
 //! f64 accumulation).
 
-use super::linear::{self, Epilogue, Scatter};
+use super::linear::{self, Epilogue, GemmArgs, HostLaunch, Launch};
+use super::tensor::DType;
 use super::{Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
@@ -122,19 +123,8 @@ impl CoopLinear {
     /// Records `y[scatter(r), :] = epi(x[r, :] · wᵀ + bias)` for `r < m`; `w` is [n, k] f16.
     /// `gamma` is read only by [`Epilogue::Residual`] (pass any buffer otherwise). Panics when a
     /// buffer is smaller than the shape needs.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record(
-        &self,
-        gpu: &Gpu,
-        epi: Epilogue,
-        x: &wgpu::Buffer,
-        w: &wgpu::Buffer,
-        bias: &wgpu::Buffer,
-        gamma: &wgpu::Buffer,
-        y: &wgpu::Buffer,
-        (m, n, k): (usize, usize, usize),
-        scatter: Scatter,
-    ) -> Dispatch {
+    pub fn record(&self, gpu: &Gpu, launch: &Launch) -> Dispatch {
+        let (epi, (m, n, k)) = (launch.epi, launch.mnk);
         let kernel = &self
             .kernels
             .iter()
@@ -143,28 +133,24 @@ impl CoopLinear {
             .1;
         // w is read in 16-byte units: the f16 matrix padded to 16 bytes
         let w_bytes = (n * k * 2).max(1).div_ceil(16) * 16;
-        let bufs = [x, w, bias, gamma, y];
-        let params = linear::launch_params(epi, &bufs, (m, n, k), scatter, w_bytes, false)
+        let params = linear::launch_params(launch, w_bytes, false)
             .unwrap_or_else(|e| panic!("coop linear: {e:#}"));
         let grid = [n.div_ceil(TILE) as u32, m.div_ceil(TILE) as u32, 1];
-        kernel.dispatch(gpu, &params, &bufs, grid)
+        kernel.dispatch(gpu, &params, &launch.buffers(), grid)
+    }
+
+    /// [`CoopLinear::record`] of a GEMM on tensors (f16 weights), shapes checked first.
+    pub fn record_gemm(&self, gpu: &Gpu, gemm: &GemmArgs) -> Result<Dispatch> {
+        gemm.expect_weights(DType::F16)?;
+        Ok(self.record(gpu, &gemm.launch()?))
     }
 }
 
 /// CPU reference: [`linear::cpu`](super::linear::cpu) on x and w rounded to f16 (what the kernel
 /// multiplies), f64 accumulation.
-#[allow(clippy::too_many_arguments)]
-pub fn cpu(
-    epi: Epilogue,
-    x: &[f32],
-    w: &[f32],
-    bias: &[f32],
-    gamma: &[f32],
-    y: &mut [f32],
-    mnk: (usize, usize, usize),
-    scatter: Scatter,
-) {
+pub fn cpu(l: &HostLaunch, y: &mut [f32]) {
     let h =
         |v: &[f32]| -> Vec<f32> { v.iter().map(|&a| half::f16::from_f32(a).to_f32()).collect() };
-    super::linear::cpu(epi, &h(x), &h(w), bias, gamma, y, mnk, scatter);
+    let (x, w) = (h(l.x), h(l.w));
+    super::linear::cpu(&HostLaunch { x: &x, w: &w, ..*l }, y);
 }

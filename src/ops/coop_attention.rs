@@ -177,22 +177,15 @@ impl CoopAttention {
     /// launch then the portable kernel's merge, `scratch` holding
     /// [`CoopAttention::scratch_bytes`]). Panics when the shape does not add up or a buffer is
     /// too small (the kernel has no bounds checks).
-    #[allow(clippy::too_many_arguments)]
     pub fn record_split(
         &self,
         gpu: &Gpu,
         s: &rope::Shape,
-        qkv: &wgpu::Buffer,
-        cos: &wgpu::Buffer,
-        sin: &wgpu::Buffer,
-        out: &wgpu::Buffer,
-        scratch: Option<&wgpu::Buffer>,
-        splits: usize,
+        bufs: [&wgpu::Buffer; 4],
+        split: Option<(&wgpu::Buffer, usize)>,
     ) -> Vec<Dispatch> {
         let kernel = (&self.kernel, TK, "coop attention");
-        let bufs = [qkv, cos, sin, out];
-        self.portable
-            .record_with(gpu, kernel, s, bufs, scratch, splits)
+        self.portable.record_with(gpu, kernel, s, bufs, split)
     }
 }
 

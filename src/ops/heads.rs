@@ -1,6 +1,7 @@
 //! The two heads at every cell: `π = σ(nonground·φ + b)` and `d = preference·φ + b`, plus the
 //! site adapter's `residual·φ + b` when one is active. Kernel: `shaders/heads.wgsl`.
 
+use super::tensor::{Affine, GpuTensor};
 use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
@@ -37,19 +38,27 @@ impl Heads {
         })
     }
 
-    /// `phi` [cells, C′], `w` [3, C′] (nonground, preference, residual), `b` [4] → `pi`, `d` [cells].
-    #[allow(clippy::too_many_arguments)]
+    /// `phi` [cells, C′], `head.weight` [3, C′] (nonground, preference, residual),
+    /// `head.bias` [4] (b_n, b_p, b_r, 0) → `pi`, `d` [cells]. Panics when the shapes disagree.
     pub fn record(
         &self,
         gpu: &Gpu,
-        phi: &wgpu::Buffer,
-        w: &wgpu::Buffer,
-        b: &wgpu::Buffer,
-        pi: &wgpu::Buffer,
-        d: &wgpu::Buffer,
-        cells: usize,
-        c: usize,
+        phi: &GpuTensor,
+        head: &Affine,
+        pi: &GpuTensor,
+        d: &GpuTensor,
     ) -> Dispatch {
+        let (cells, c) = (phi.rows(), phi.cols());
+        let check = |t: &GpuTensor, what: &str, shape: &[usize]| {
+            t.expect_shape(&format!("heads of phi {:?}: {what}", phi.shape), shape)
+                .unwrap_or_else(|e| panic!("{e:#}"))
+        };
+        check(&head.weight, "weight", &[3, c]);
+        check(&head.bias, "bias", &[4]);
+        check(pi, "pi", &[cells]);
+        check(d, "d", &[cells]);
+        let (phi, w, b) = (&phi.buffer, &head.weight.buffer, &head.bias.buffer);
+        let (pi, d) = (&pi.buffer, &d.buffer);
         let params = Params {
             cells: cells as u32,
             c: c as u32,

@@ -1,5 +1,6 @@
 //! LayerNorm over the last dimension (torch.nn.LayerNorm). Kernel: `shaders/layernorm.wgsl`.
 
+use super::tensor::{Affine, GpuTensor};
 use super::{grid_rows, Access, Dispatch, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
@@ -31,19 +32,30 @@ impl LayerNorm {
         })
     }
 
-    /// Records `y = layernorm(x)` for `rows` rows of width `d`.
-    #[allow(clippy::too_many_arguments)]
+    /// Records `y = layernorm(x) · weight + bias` row by row: x and y [rows, d], the
+    /// affine's weight and bias [d]. Panics when the shapes disagree.
     pub fn record(
         &self,
         gpu: &Gpu,
-        x: &wgpu::Buffer,
-        weight: &wgpu::Buffer,
-        bias: &wgpu::Buffer,
-        y: &wgpu::Buffer,
-        rows: usize,
-        d: usize,
+        x: &GpuTensor,
+        affine: &Affine,
+        y: &GpuTensor,
         eps: f32,
     ) -> Dispatch {
+        let (rows, d) = (x.rows(), x.cols());
+        let check = |t: &GpuTensor, what: &str, shape: &[usize]| {
+            t.expect_shape(&format!("layernorm of x {:?}: {what}", x.shape), shape)
+                .unwrap_or_else(|e| panic!("{e:#}"))
+        };
+        check(&affine.weight, "weight", &[d]);
+        check(&affine.bias, "bias", &[d]);
+        check(y, "y", &x.shape);
+        let (x, weight, bias, y) = (
+            &x.buffer,
+            &affine.weight.buffer,
+            &affine.bias.buffer,
+            &y.buffer,
+        );
         let params = Params {
             rows: rows as u32,
             d: d as u32,

@@ -8,6 +8,7 @@
 //! guarded in the kernel, buffer sizes are checked here); `shaders/linear.wgsl`, the previous
 //! 64 × 64 kernel ([`Tile::Legacy64`], f32 only), kept for comparison.
 
+use super::tensor::{Affine, DType, GpuTensor};
 use super::{Access, Dispatch, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
@@ -352,38 +353,15 @@ impl Linear {
     /// or f16 as written by [`Gpu::upload_f16`] when this is an f16 `Linear`). `gamma` is read
     /// only by [`Epilogue::Residual`] (otherwise any buffer of at least 16 bytes). Panics where
     /// [`Linear::try_record`] errors.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record(
-        &self,
-        gpu: &Gpu,
-        epi: Epilogue,
-        x: &wgpu::Buffer,
-        w: &wgpu::Buffer,
-        bias: &wgpu::Buffer,
-        gamma: &wgpu::Buffer,
-        y: &wgpu::Buffer,
-        mnk: (usize, usize, usize),
-        scatter: Scatter,
-    ) -> Dispatch {
-        self.try_record(gpu, epi, x, w, bias, gamma, y, mnk, scatter)
+    pub fn record(&self, gpu: &Gpu, launch: &Launch) -> Dispatch {
+        self.try_record(gpu, launch)
             .unwrap_or_else(|e| panic!("{e:#}"))
     }
 
     /// As [`Linear::record`]; errors when a buffer is too small for the shape or the kernel
     /// does not compile.
-    #[allow(clippy::too_many_arguments)]
-    pub fn try_record(
-        &self,
-        gpu: &Gpu,
-        epi: Epilogue,
-        x: &wgpu::Buffer,
-        w: &wgpu::Buffer,
-        bias: &wgpu::Buffer,
-        gamma: &wgpu::Buffer,
-        y: &wgpu::Buffer,
-        (m, n, k): (usize, usize, usize),
-        scatter: Scatter,
-    ) -> Result<Dispatch> {
+    pub fn try_record(&self, gpu: &Gpu, launch: &Launch) -> Result<Dispatch> {
+        let (m, n, k) = launch.mnk;
         let wb = match self.precision {
             Precision::F32 => 4,
             Precision::F16 => 2,
@@ -391,12 +369,120 @@ impl Linear {
         let tile = self.tile.resolve(m, n);
         let vec4 = tile != Tile::Legacy64 && vec4_path(n, k);
         // bound as vec4 arrays: even an unread gamma must hold one vec4
-        let bufs = [x, w, bias, gamma, y];
-        let params = launch_params(epi, &bufs, (m, n, k), scatter, n * k * wb, vec4)?;
-        let kernel = source(tile, self.precision, epi, vec4).compile(gpu)?;
+        let params = launch_params(launch, n * k * wb, vec4)?;
+        let kernel = source(tile, self.precision, launch.epi, vec4).compile(gpu)?;
         let s = tile.shape();
         let grid = [n.div_ceil(s.bn) as u32, m.div_ceil(s.bm) as u32, 1];
-        Ok(kernel.dispatch(gpu, &params, &bufs, grid))
+        Ok(kernel.dispatch(gpu, &params, &launch.buffers(), grid))
+    }
+
+    /// [`Linear::try_record`] of a GEMM on tensors: their shapes checked first, and the
+    /// weight's element type against this `Linear`'s precision.
+    pub fn record_gemm(&self, gpu: &Gpu, gemm: &GemmArgs) -> Result<Dispatch> {
+        gemm.expect_weights(self.precision.into())?;
+        self.try_record(gpu, &gemm.launch()?)
+    }
+}
+
+/// One GEMM launch on raw buffers: `y[scatter(r), :] = epi(x[r, :] · wᵀ + bias)` for `r < m`,
+/// `(m, n, k)` = `mnk`, `w` [n, k]; `gamma` is read by [`Epilogue::Residual`] only. The kernels
+/// check each buffer's bytes against `mnk`; [`GemmArgs`] checks tensors' shapes.
+#[derive(Clone, Copy)]
+pub struct Launch<'a> {
+    pub epi: Epilogue,
+    pub x: &'a wgpu::Buffer,
+    pub w: &'a wgpu::Buffer,
+    pub bias: &'a wgpu::Buffer,
+    pub gamma: &'a wgpu::Buffer,
+    pub y: &'a wgpu::Buffer,
+    pub mnk: (usize, usize, usize),
+    pub scatter: Scatter,
+}
+
+impl Launch<'_> {
+    /// x, w, bias, gamma, y: the kernel's binding order.
+    pub(crate) fn buffers(&self) -> [&wgpu::Buffer; 5] {
+        [self.x, self.w, self.bias, self.gamma, self.y]
+    }
+}
+
+/// One GEMM on tensors: `y[scatter(r), :] = epi(x[r, :] · affine.weightᵀ + affine.bias)`, with
+/// x [m, k], weight [n, k], bias [n], y [rows, n] (every scattered row inside), and `gamma` [n]
+/// for [`Epilogue::Residual`] (the layer scale), `None` otherwise.
+#[derive(Clone, Copy)]
+pub struct GemmArgs<'a> {
+    pub epi: Epilogue,
+    pub x: &'a GpuTensor,
+    pub affine: &'a Affine,
+    pub gamma: Option<&'a GpuTensor>,
+    pub y: &'a GpuTensor,
+    pub scatter: Scatter,
+}
+
+impl<'a> GemmArgs<'a> {
+    /// The launch on the tensors' buffers, once their shapes agree: (m, k) from x, n from the
+    /// weight. An error names the tensor and both shapes.
+    pub fn launch(&self) -> Result<Launch<'a>> {
+        let (x, w, b, y) = (self.x, &self.affine.weight, &self.affine.bias, self.y);
+        let (m, k, n) = (x.rows(), x.cols(), w.rows());
+        let what = format!("GEMM {m}×{n}×{k}");
+        if w.shape.len() != 2 || w.cols() != k {
+            bail!(
+                "{what}: weight {:?}, x {:?}: expected [n, {k}]",
+                w.shape,
+                x.shape
+            );
+        }
+        b.expect_shape(&format!("{what}: bias"), &[n])?;
+        if y.cols() != n {
+            bail!("{what}: y {:?} has not {n} columns", y.shape);
+        }
+        if m > 0 && (self.scatter.rows_per_group == 0 || self.scatter.max_row(m) >= y.rows()) {
+            bail!(
+                "{what}: y {:?} has {} rows, the scatter writes row {}",
+                y.shape,
+                y.rows(),
+                self.scatter.max_row(m)
+            );
+        }
+        let gamma = match (self.epi, self.gamma) {
+            (Epilogue::Residual, Some(g)) => {
+                g.expect_shape(&format!("{what}: gamma"), &[n])?;
+                &g.buffer
+            }
+            (Epilogue::Residual, None) => bail!("{what}: the residual epilogue needs gamma"),
+            (_, Some(_)) => bail!("{what}: gamma given to a {:?} epilogue", self.epi),
+            // bound but never read: the bias buffer takes its binding
+            (_, None) => &b.buffer,
+        };
+        for (t, name) in [(x, "x"), (b, "bias"), (y, "y")] {
+            if t.dtype != DType::F32 {
+                bail!("{what}: {name} is {:?}, the GEMM reads f32", t.dtype);
+            }
+        }
+        Ok(Launch {
+            epi: self.epi,
+            x: &x.buffer,
+            w: &w.buffer,
+            bias: &b.buffer,
+            gamma,
+            y: &y.buffer,
+            mnk: (m, n, k),
+            scatter: self.scatter,
+        })
+    }
+
+    /// An error unless the weight is stored as `dtype` (what the kernel reads).
+    pub fn expect_weights(&self, dtype: DType) -> Result<()> {
+        let w = &self.affine.weight;
+        if w.dtype != dtype {
+            bail!(
+                "GEMM weight {:?} is {:?}, the kernel reads {dtype:?}",
+                w.shape,
+                w.dtype
+            );
+        }
+        Ok(())
     }
 }
 
@@ -404,14 +490,8 @@ impl Linear {
 /// scatter, 32-bit sizes, and each buffer (x, w, bias, gamma, y, in binding order) against the
 /// shape (`w_bytes` for w; gamma only for the residual, and 16 bytes when `vec4` binds it as a
 /// vec4 array); returns the launch's uniform.
-pub(crate) fn launch_params(
-    epi: Epilogue,
-    bufs: &[&wgpu::Buffer; 5],
-    (m, n, k): (usize, usize, usize),
-    scatter: Scatter,
-    w_bytes: usize,
-    vec4: bool,
-) -> Result<Params> {
+pub(crate) fn launch_params(launch: &Launch, w_bytes: usize, vec4: bool) -> Result<Params> {
+    let (epi, (m, n, k), scatter) = (launch.epi, launch.mnk, launch.scatter);
     if scatter.rows_per_group == 0 {
         bail!("GEMM {m}×{n}×{k}: a scatter with 0 rows per group");
     }
@@ -429,7 +509,7 @@ pub(crate) fn launch_params(
     {
         bail!("GEMM {m}×{n}×{k}: sizes or scatter beyond 32 bits");
     }
-    let [x, w, bias, gamma, y] = *bufs;
+    let [x, w, bias, gamma, y] = launch.buffers();
     let rows = if m == 0 { 0 } else { scatter.max_row(m) + 1 };
     let mut need = vec![
         ("x", x, m * k * 4),
@@ -470,19 +550,30 @@ pub fn round_f16(v: &[f32]) -> Vec<f32> {
         .collect()
 }
 
+/// A GEMM on host slices, as [`Launch`] on buffers: the input of [`cpu`].
+#[derive(Clone, Copy)]
+pub struct HostLaunch<'a> {
+    pub epi: Epilogue,
+    pub x: &'a [f32],
+    pub w: &'a [f32],
+    pub bias: &'a [f32],
+    pub gamma: &'a [f32],
+    pub mnk: (usize, usize, usize),
+    pub scatter: Scatter,
+}
+
 /// CPU reference (f64 accumulation). `y` must hold the scattered rows; for `Residual` it holds the
 /// residual stream and is updated in place.
-#[allow(clippy::too_many_arguments)]
-pub fn cpu(
-    epi: Epilogue,
-    x: &[f32],
-    w: &[f32],
-    bias: &[f32],
-    gamma: &[f32],
-    y: &mut [f32],
-    (m, n, k): (usize, usize, usize),
-    scatter: Scatter,
-) {
+pub fn cpu(l: &HostLaunch, y: &mut [f32]) {
+    let HostLaunch {
+        epi,
+        x,
+        w,
+        bias,
+        gamma,
+        mnk: (m, n, k),
+        scatter,
+    } = *l;
     for r in 0..m {
         let out = scatter.row(r) * n;
         for c in 0..n {

@@ -24,8 +24,10 @@ pub mod pool;
 pub mod rope;
 pub mod source;
 pub mod teacher;
+pub mod tensor;
 
 pub use source::{KernelSource, Uniform};
+pub use tensor::{Affine, DType, GpuTensor};
 
 use crate::gpu::Gpu;
 use anyhow::Result;
@@ -53,7 +55,6 @@ pub struct Kernel {
 impl Kernel {
     /// Compiles `source` (with the shared math prepended) at `entry`, specialised by `constants`:
     /// what [`KernelSource::compile`] calls on a cache miss.
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn build(
         gpu: &Gpu,
         name: &str,

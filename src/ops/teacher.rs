@@ -67,20 +67,11 @@ impl Teacher {
 
     /// Records the readout of `n` tokens: `tokens` [n, C], `mean`/`std` [C], `bank` [K, C],
     /// `scores` [K] → `dhat` [n]; with `alpha` given, also α [n, K] into it.
-    #[allow(clippy::too_many_arguments)]
-    pub fn record(
-        &self,
-        gpu: &Gpu,
-        tokens: &wgpu::Buffer,
-        mean: &wgpu::Buffer,
-        std: &wgpu::Buffer,
-        bank: &wgpu::Buffer,
-        scores: &wgpu::Buffer,
-        dhat: &wgpu::Buffer,
-        alpha: Option<&wgpu::Buffer>,
-        (n, k, c): (usize, usize, usize),
-        s: Scalars,
-    ) -> Dispatch {
+    pub fn record(&self, gpu: &Gpu, l: &Launch) -> Dispatch {
+        let (n, k, c) = l.nkc;
+        let s = l.scalars;
+        let (tokens, mean, std, bank, scores, dhat) =
+            (l.tokens, l.mean, l.std, l.bank, l.scores, l.dhat);
         let params = Params {
             n: n as u32,
             k: k as u32,
@@ -91,7 +82,7 @@ impl Teacher {
             map_std: s.map_std,
             _pad1: 0,
         };
-        let (kernel, a) = match alpha {
+        let (kernel, a) = match l.alpha {
             Some(a) => (&self.with_alpha, a),
             None => (&self.plain, &self.unused_alpha),
         };
@@ -104,8 +95,22 @@ impl Teacher {
     }
 }
 
+/// One readout launch on raw buffers (see [`Teacher::record`]); `nkc` = (tokens, bank rows,
+/// channels).
+#[derive(Clone, Copy)]
+pub struct Launch<'a> {
+    pub tokens: &'a wgpu::Buffer,
+    pub mean: &'a wgpu::Buffer,
+    pub std: &'a wgpu::Buffer,
+    pub bank: &'a wgpu::Buffer,
+    pub scores: &'a wgpu::Buffer,
+    pub dhat: &'a wgpu::Buffer,
+    pub alpha: Option<&'a wgpu::Buffer>,
+    pub nkc: (usize, usize, usize),
+    pub scalars: Scalars,
+}
+
 /// CPU reference (f64 throughout): returns (d̂ [n], α [n, K]).
-#[allow(clippy::too_many_arguments)]
 pub fn cpu(
     tokens: &[f32],
     mean: &[f32],
