@@ -286,6 +286,72 @@ pub fn read_start_bank(path: &Path) -> Result<Bank> {
     Ok(b)
 }
 
+/// The tokens m and σ_f are taken over: `req.norm_tokens` when given, else the training images'
+/// token files (`images`: relative image path, token file), each with its ground mask.
+fn norm_token_set(
+    req: &FitRequest,
+    images: &[(PathBuf, PathBuf)],
+    channels: usize,
+) -> Result<TokenSet> {
+    if !req.norm_tokens.is_empty() {
+        let jobs = token_jobs(&req.norm_tokens, req.ground_masks.as_deref())?;
+        return TokenSet::open(
+            &jobs,
+            req.ground_masks.as_deref(),
+            req.missing_mask,
+            Some((channels, "the bank")),
+        );
+    }
+    let mut files = Vec::new();
+    let mut ground = Vec::new();
+    for (rel, tp) in images {
+        let f = TokenFile::open(tp)?;
+        ground.push(match &req.ground_masks {
+            Some(d) => {
+                let p = ground_mask_path(d, rel);
+                if !p.exists() && req.missing_mask == MissingMask::Ground {
+                    None
+                } else {
+                    Some(read_mask(&p)?.for_grid(f.grid_shape(), &p.display().to_string())?)
+                }
+            }
+            None => None,
+        });
+        files.push(f);
+    }
+    Ok(TokenSet { files, ground })
+}
+
+/// The fit's provenance in the bank's metadata; `(pairs_used, pairs_skipped, map_tokens)`.
+fn record_fit(
+    meta: &mut HashMap<String, String>,
+    req: &FitRequest,
+    fit: &FitResult,
+    (used, skipped, map_tokens): (usize, usize, u64),
+) {
+    meta.insert("pairs_used".into(), used.to_string());
+    meta.insert("pairs_skipped".into(), skipped.to_string());
+    meta.insert("steps".into(), fit.step_loss.len().to_string());
+    meta.insert("final_loss".into(), fit.final_loss.to_string());
+    meta.insert("train_accuracy".into(), fit.train_accuracy.to_string());
+    if let Some(&(_, a)) = fit.report_curve.last() {
+        meta.insert("report_accuracy".into(), a.to_string());
+    }
+    meta.insert("tau".into(), fit.readout.log_tau.exp().to_string());
+    meta.insert(
+        "prototypes_with_gradient".into(),
+        fit.prototypes_with_gradient.to_string(),
+    );
+    meta.insert("map_tokens".into(), map_tokens.to_string());
+    meta.insert(
+        "batch_pairs".into(),
+        req.opts.batch_pairs.map_or("all".into(), |b| b.to_string()),
+    );
+    meta.insert("lr".into(), req.opts.lr.to_string());
+    meta.insert("weight_decay".into(), req.opts.weight_decay.to_string());
+    meta.insert("fit_seed".into(), req.opts.seed.to_string());
+}
+
 /// Runs `fit-teacher` (the output is written even when some lines were skipped; the caller
 /// exits 1 then). `warn` gets warnings, `progress(step, loss)` each step.
 pub fn run_fit(
@@ -330,34 +396,7 @@ pub fn run_fit(
     )?;
     drop(scorer);
     // m, σ_f over the training ground tokens
-    let set = if req.norm_tokens.is_empty() {
-        let mut files = Vec::new();
-        let mut ground = Vec::new();
-        for (rel, tp) in &train.images {
-            let f = TokenFile::open(tp)?;
-            ground.push(match &req.ground_masks {
-                Some(d) => {
-                    let p = ground_mask_path(d, rel);
-                    if !p.exists() && req.missing_mask == MissingMask::Ground {
-                        None
-                    } else {
-                        Some(read_mask(&p)?.for_grid(f.grid_shape(), &p.display().to_string())?)
-                    }
-                }
-                None => None,
-            });
-            files.push(f);
-        }
-        TokenSet { files, ground }
-    } else {
-        let jobs = token_jobs(&req.norm_tokens, req.ground_masks.as_deref())?;
-        TokenSet::open(
-            &jobs,
-            req.ground_masks.as_deref(),
-            req.missing_mask,
-            Some((start.c, "the bank")),
-        )?
-    };
+    let set = norm_token_set(req, &train.images, start.c)?;
     if req.ground_masks.is_none() {
         warn("no --ground-masks: m and σ_f count every token, not only ground tokens");
     }
@@ -378,32 +417,10 @@ pub fn run_fit(
     if bank.map_std.is_nan() || bank.map_std <= 0.0 {
         bail!("f is constant over the ground tokens (σ_f = 0)");
     }
-    let meta = &mut bank.metadata;
-    meta.insert("pairs_used".into(), train.used.to_string());
-    meta.insert("pairs_skipped".into(), errors.len().to_string());
-    meta.insert("steps".into(), fit.step_loss.len().to_string());
-    meta.insert("final_loss".into(), fit.final_loss.to_string());
-    meta.insert("train_accuracy".into(), fit.train_accuracy.to_string());
-    if let Some(&(_, a)) = fit.report_curve.last() {
-        meta.insert("report_accuracy".into(), a.to_string());
-    }
-    meta.insert("tau".into(), fit.readout.log_tau.exp().to_string());
-    meta.insert(
-        "prototypes_with_gradient".into(),
-        fit.prototypes_with_gradient.to_string(),
-    );
-    meta.insert("map_tokens".into(), m.n.to_string());
-    meta.insert(
-        "batch_pairs".into(),
-        req.opts.batch_pairs.map_or("all".into(), |b| b.to_string()),
-    );
-    meta.insert("lr".into(), req.opts.lr.to_string());
-    meta.insert("weight_decay".into(), req.opts.weight_decay.to_string());
-    meta.insert("fit_seed".into(), req.opts.seed.to_string());
-    meta.insert(
-        "stats_hash".into(),
-        stats_hash(&bank.token_mean, &bank.token_std),
-    );
+    let counts = (train.used, errors.len(), m.n);
+    record_fit(&mut bank.metadata, req, &fit, counts);
+    let hash = stats_hash(&bank.token_mean, &bank.token_std);
+    bank.metadata.insert("stats_hash".into(), hash);
     bank.validate("the teacher")?;
     crate::model::weights::write_f32_tensors(&req.output, &bank.tensors(), bank.metadata.clone())?;
     let mut by_line: BTreeMap<(PathBuf, usize), LineError> = BTreeMap::new();
