@@ -146,7 +146,18 @@ fn bench_gemms(gpu: &Gpu, rng: &mut Rng, batch: usize, iters: usize, check: bool
                 let bv = rng.vec(n, 0.1);
                 let want = if check {
                     let mut y = vec![0.0; m * n];
-                    linear::cpu(epi, &xv, &wv, &bv, &bv, &mut y, (m, n, k), all);
+                    linear::cpu(
+                        &linear::HostLaunch {
+                            epi,
+                            x: &xv,
+                            w: &wv,
+                            bias: &bv,
+                            gamma: &bv,
+                            mnk: (m, n, k),
+                            scatter: all,
+                        },
+                        &mut y,
+                    );
                     y
                 } else {
                     Vec::new()
@@ -170,12 +181,33 @@ fn bench_gemms(gpu: &Gpu, rng: &mut Rng, batch: usize, iters: usize, check: bool
                     } else {
                         w32
                     };
-                    l.record(gpu, epi, x, w, b, b, y, shape, all)
+                    l.record(
+                        gpu,
+                        &linear::Launch {
+                            epi,
+                            x,
+                            w,
+                            bias: b,
+                            gamma: b,
+                            y,
+                            mnk: shape,
+                            scatter: all,
+                        },
+                    )
                 }
-                None => coop
-                    .as_ref()
-                    .unwrap()
-                    .record(gpu, epi, x, w16, b, b, y, shape, all),
+                None => coop.as_ref().unwrap().record(
+                    gpu,
+                    &linear::Launch {
+                        epi,
+                        x,
+                        w: w16,
+                        bias: b,
+                        gamma: b,
+                        y,
+                        mnk: shape,
+                        scatter: all,
+                    },
+                ),
             };
             let s = time(gpu, &d, iters);
             println!(
@@ -236,7 +268,7 @@ fn bench_attention(gpu: &Gpu, rng: &mut Rng, batch: usize, iters: usize, check: 
         let part = gpu
             .storage("partials", att.scratch_bytes(&rs, splits).max(4))
             .unwrap();
-        let ds = att.record_split(gpu, &rs, &qkv, &cos, &sin, &out_b, Some(&part), splits);
+        let ds = att.record_split(gpu, &rs, [&qkv, &cos, &sin, &out_b], Some((&part, splits)));
         let refs: Vec<&ops::Dispatch> = ds.iter().collect();
         let s = time_all(gpu, &refs, iters);
         println!(
@@ -302,18 +334,18 @@ fn bench_teacher_and_kmeans(gpu: &Gpu, rng: &mut Rng, iters: usize, check: bool)
     ];
     drive("bench teacher", &table, check, |cs, check| {
         let a = cs.shape.then_some(&alpha);
-        let d = op.record(
-            gpu,
-            &tokens,
-            &mean,
-            &std,
-            &bank,
-            &scores,
-            &dhat,
-            a,
-            (n, k, c),
+        let launch = teacher::Launch {
+            tokens: &tokens,
+            mean: &mean,
+            std: &std,
+            bank: &bank,
+            scores: &scores,
+            dhat: &dhat,
+            alpha: a,
+            nkc: (n, k, c),
             scalars,
-        );
+        };
+        let d = op.record(gpu, &launch);
         let s = time(gpu, &d, iters);
         println!(
             "teacher {n} tokens K={k} C={c}{}:  {:8.3} ms  {:8.0} tokens/s  {:8.1} GB/s of f32 tokens  {:8.1} GFLOP/s",

@@ -118,7 +118,7 @@ fn attention_op(g: &Gpu, a: &Att, qkv: &[f32], cos: &[f32], sin: &[f32]) -> Vec<
     let scratch = g
         .storage("partials", att.scratch_bytes(s, a.splits).max(4))
         .unwrap();
-    let launches = att.record_split(g, s, &bq, &bc, &bs, &bo, Some(&scratch), a.splits);
+    let launches = att.record_split(g, s, [&bq, &bc, &bs, &bo], Some((&scratch, a.splits)));
     ops::run(g, &launches);
     g.download(&bo, rows * d).unwrap()
 }

@@ -172,7 +172,19 @@ fn coop_op(g: &Gpu, op: &CoopLinear, c: &Gemm, [x, w, b, gm, y0]: [&[f32]; 5]) -
     let bb = g.upload("b", b).unwrap();
     let bg = g.upload("g", gm).unwrap();
     let by = g.upload("y", y0).unwrap();
-    let d = op.record(g, c.epi, &bx, &bw, &bb, &bg, &by, c.mnk, c.scatter);
+    let d = op.record(
+        g,
+        &linear::Launch {
+            epi: c.epi,
+            x: &bx,
+            w: &bw,
+            bias: &bb,
+            gamma: &bg,
+            y: &by,
+            mnk: c.mnk,
+            scatter: c.scatter,
+        },
+    );
     travpro::ops::run(g, &[d]);
     g.download(&by, y0.len()).unwrap()
 }
@@ -201,7 +213,18 @@ fn check_all(g: &Gpu, what: &str, op: &CoopLinear, tol: Tol) {
         let y0 = rng.vec(rows * n, 1.0);
         let got = coop_op(g, op, c, [&x, &w, &b, &gm, &y0]);
         let mut want = y0.clone();
-        coop::cpu(c.epi, &x, &w, &b, &gm, &mut want, c.mnk, c.scatter);
+        coop::cpu(
+            &linear::HostLaunch {
+                epi: c.epi,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &gm,
+                mnk: c.mnk,
+                scatter: c.scatter,
+            },
+            &mut want,
+        );
         let mut outs: Vec<Compare> = Vec::new();
         let skipped = skipped_rows(c, &got);
         if !skipped.is_empty() {
@@ -227,17 +250,17 @@ fn f16_rounding_is_visible() {
     let (mut exact, mut rounded) = (vec![0.0; m * n], vec![0.0; m * n]);
     let all = Scatter::contiguous(m);
     let mnk = (m, n, k);
-    linear::cpu(Epilogue::Bias, &x, &w, &zeros, &zeros, &mut exact, mnk, all);
-    coop::cpu(
-        Epilogue::Bias,
-        &x,
-        &w,
-        &zeros,
-        &zeros,
-        &mut rounded,
+    let host = linear::HostLaunch {
+        epi: Epilogue::Bias,
+        x: &x,
+        w: &w,
+        bias: &zeros,
+        gamma: &zeros,
         mnk,
-        all,
-    );
+        scatter: all,
+    };
+    linear::cpu(&host, &mut exact);
+    coop::cpu(&host, &mut rounded);
     let e = rel_err(&rounded, &exact);
     assert!(e > 1e-5 && e < 1e-2, "f16 rounding error {e}");
 }

@@ -198,7 +198,7 @@ fn coop_attention_op(
     let scratch = g
         .storage("partials", op.scratch_bytes(s, a.splits).max(4))
         .unwrap();
-    let launches = op.record_split(g, s, &bq, &bc, &bs, &bo, Some(&scratch), a.splits);
+    let launches = op.record_split(g, s, [&bq, &bc, &bs, &bo], Some((&scratch, a.splits)));
     // more splits than 16-key tiles are clamped; one range needs no merge
     let used = a.splits.min(s.tokens.div_ceil(op.key_tile()));
     assert_eq!(launches.len(), if used > 1 { 2 } else { 1 });

@@ -191,7 +191,19 @@ fn gemm_op(g: &Gpu, lin: &Linear, c: &Gemm, o: &Operands) -> Vec<f32> {
     let bg = g.upload("g", &o.gamma).unwrap();
     let by = g.upload("y", &o.y0).unwrap();
     let d = lin
-        .try_record(g, c.epi, &bx, &bw, &bb, &bg, &by, c.mnk, c.scatter)
+        .try_record(
+            g,
+            &linear::Launch {
+                epi: c.epi,
+                x: &bx,
+                w: &bw,
+                bias: &bb,
+                gamma: &bg,
+                y: &by,
+                mnk: c.mnk,
+                scatter: c.scatter,
+            },
+        )
         .unwrap();
     ops::run(g, &[d]);
     g.download(&by, o.y0.len()).unwrap()
@@ -200,7 +212,18 @@ fn gemm_op(g: &Gpu, lin: &Linear, c: &Gemm, o: &Operands) -> Vec<f32> {
 /// The reference: `linear::cpu` in f64 on (x, w), into a copy of `o.y0`.
 fn reference(c: &Gemm, o: &Operands, x: &[f32], w: &[f32]) -> Vec<f32> {
     let mut want = o.y0.clone();
-    linear::cpu(c.epi, x, w, &o.bias, &o.gamma, &mut want, c.mnk, c.scatter);
+    linear::cpu(
+        &linear::HostLaunch {
+            epi: c.epi,
+            x,
+            w,
+            bias: &o.bias,
+            gamma: &o.gamma,
+            mnk: c.mnk,
+            scatter: c.scatter,
+        },
+        &mut want,
+    );
     want
 }
 
@@ -355,7 +378,19 @@ fn undersized_buffers_are_refused() {
     let small = g.storage("y", ((m - 1) * n * 4) as u64).unwrap();
     let sc = Scatter::contiguous(m);
     let e = lin
-        .try_record(&g, Epilogue::Bias, &x, &w, &b, &b, &small, (m, n, k), sc)
+        .try_record(
+            &g,
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &b,
+                y: &small,
+                mnk: (m, n, k),
+                scatter: sc,
+            },
+        )
         .err()
         .expect("a y buffer one row short must be refused")
         .to_string();
@@ -368,20 +403,34 @@ fn undersized_buffers_are_refused() {
         group_offset: 1,
     };
     assert!(lin
-        .try_record(&g, Epilogue::Bias, &x, &w, &b, &b, &y, (m, n, k), sc)
+        .try_record(
+            &g,
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &b,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: sc
+            }
+        )
         .is_err());
     assert_eq!(sc.max_row(m), 11);
     let e = lin
         .try_record(
             &g,
-            Epilogue::Residual,
-            &x,
-            &w,
-            &b,
-            &small,
-            &y,
-            (m, n, k),
-            Scatter::contiguous(m),
+            &linear::Launch {
+                epi: Epilogue::Residual,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &small,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: Scatter::contiguous(m),
+            },
         )
         .map(|_| ());
     assert!(e.is_ok(), "gamma of n floats is enough");
@@ -389,14 +438,16 @@ fn undersized_buffers_are_refused() {
     let e = lin
         .try_record(
             &g,
-            Epilogue::Residual,
-            &x,
-            &w,
-            &b,
-            &tiny,
-            &y,
-            (m, n, k),
-            Scatter::contiguous(m),
+            &linear::Launch {
+                epi: Epilogue::Residual,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &tiny,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: Scatter::contiguous(m),
+            },
         )
         .err()
         .expect("a gamma shorter than n must be refused for Residual")
@@ -406,14 +457,16 @@ fn undersized_buffers_are_refused() {
     let e = lin
         .try_record(
             &g,
-            Epilogue::Bias,
-            &x,
-            &w,
-            &b,
-            &tiny,
-            &y,
-            (m, n, k),
-            Scatter::contiguous(m),
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &tiny,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: Scatter::contiguous(m),
+            },
         )
         .err()
         .expect("a 4-byte gamma cannot bind as vec4")
@@ -426,7 +479,19 @@ fn undersized_buffers_are_refused() {
         group_offset: 0,
     };
     let e = lin
-        .try_record(&g, Epilogue::Bias, &x, &w, &b, &b, &y, (m, n, k), zero)
+        .try_record(
+            &g,
+            &linear::Launch {
+                epi: Epilogue::Bias,
+                x: &x,
+                w: &w,
+                bias: &b,
+                gamma: &b,
+                y: &y,
+                mnk: (m, n, k),
+                scatter: zero,
+            },
+        )
         .err()
         .expect("0 rows per group")
         .to_string();

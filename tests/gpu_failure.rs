@@ -206,13 +206,14 @@ fn a_shared_device_keeps_the_applications_lost_callback() {
     let frame = travpro::Frame::rgb(img.as_raw(), img.width(), img.height());
     // the application's own device (the features and limits travpro asks for), with its callback
     let mine = travpro::gpu::Gpu::new().unwrap();
-    let (device, queue) = pollster::block_on(mine.adapter.request_device(&wgpu::DeviceDescriptor {
-        label: Some("application"),
-        required_features: mine.device.features(),
-        required_limits: mine.limits.clone(),
-        ..Default::default()
-    }))
-    .unwrap();
+    let (device, queue) =
+        pollster::block_on(mine.adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("application"),
+            required_features: mine.device.features(),
+            required_limits: mine.limits.clone(),
+            ..Default::default()
+        }))
+        .unwrap();
     let heard = std::sync::Arc::new(std::sync::Mutex::new(None));
     let cell = heard.clone();
     device.set_device_lost_callback(move |reason, _| *cell.lock().unwrap() = Some(reason));

@@ -10,6 +10,7 @@ use common::gpu;
 use common::op::{case, out, run_cases, Case, Tol, F32_SUM};
 use travpro::gpu::Gpu;
 use travpro::ops::{self, embed, glu, heads, layernorm, pool, rope, teacher};
+use travpro::ops::{Affine, DType, GpuTensor};
 use travpro::seed::Rng;
 
 /// LayerNorm: f32 mean and variance over up to 1000 values, then a division by σ.
@@ -61,6 +62,11 @@ fn layernorm_cases() -> Vec<Case<(usize, usize)>> {
         .collect()
 }
 
+/// An f32 tensor of `shape` on a copy of the handle `b`.
+fn tensor(b: &wgpu::Buffer, shape: &[usize]) -> GpuTensor {
+    GpuTensor::new(b.clone(), shape, DType::F32).unwrap()
+}
+
 fn layernorm_op(g: &Gpu, x: &[f32], w: &[f32], b: &[f32], (rows, d): (usize, usize)) -> Vec<f32> {
     let ln = layernorm::LayerNorm::new(g).unwrap();
     let (bx, bw, bb, by) = (
@@ -69,7 +75,12 @@ fn layernorm_op(g: &Gpu, x: &[f32], w: &[f32], b: &[f32], (rows, d): (usize, usi
         g.upload("b", b).unwrap(),
         g.storage("y", (rows * d * 4) as u64).unwrap(),
     );
-    ops::run(g, &[ln.record(g, &bx, &bw, &bb, &by, rows, d, 1e-5)]);
+    let affine = Affine {
+        weight: tensor(&bw, &[d]),
+        bias: tensor(&bb, &[d]),
+    };
+    let (tx, ty) = (tensor(&bx, &[rows, d]), tensor(&by, &[rows, d]));
+    ops::run(g, &[ln.record(g, &tx, &affine, &ty, 1e-5)]);
     g.download(&by, rows * d).unwrap()
 }
 
@@ -378,10 +389,16 @@ fn heads_op(
         g.storage("pi", cells as u64 * 4).unwrap(),
         g.storage("d", cells as u64 * 4).unwrap(),
     );
-    ops::run(
-        g,
-        &[hk.record(g, &bufs[0], &bufs[1], &bufs[2], &bpi, &bd, cells, c)],
+    let head = Affine {
+        weight: tensor(&bufs[1], &[3, c]),
+        bias: tensor(&bufs[2], &[4]),
+    };
+    let (tphi, tpi, td) = (
+        tensor(&bufs[0], &[cells, c]),
+        tensor(&bpi, &[cells]),
+        tensor(&bd, &[cells]),
     );
+    ops::run(g, &[hk.record(g, &tphi, &head, &tpi, &td)]);
     (
         g.download(&bpi, cells).unwrap(),
         g.download(&bd, cells).unwrap(),
@@ -468,7 +485,18 @@ fn teacher_op(
     let bd = g.storage("dhat", (n * 4) as u64).unwrap();
     let ba = g.storage("alpha", (n * k * 4) as u64).unwrap();
     let a = alpha.then_some(&ba);
-    ops::run(g, &[op.record(g, &bt, &bm, &bs, &bb, &bsc, &bd, a, nkc, s)]);
+    let launch = teacher::Launch {
+        tokens: &bt,
+        mean: &bm,
+        std: &bs,
+        bank: &bb,
+        scores: &bsc,
+        dhat: &bd,
+        alpha: a,
+        nkc,
+        scalars: s,
+    };
+    ops::run(g, &[op.record(g, &launch)]);
     let d = g.download(&bd, n).unwrap();
     (d, alpha.then(|| g.download(&ba, n * k).unwrap()))
 }
