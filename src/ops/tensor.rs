@@ -2,12 +2,11 @@
 //! bias ([`Affine`]): what the model hands the ops, so that an op checks shapes (rows, columns,
 //! element type), not only byte sizes.
 
-use super::linear::Precision;
 use crate::gpu::Gpu;
 use anyhow::{bail, Result};
 
 /// Element type of a [`GpuTensor`]: f32, or f16 as [`Gpu::upload_f16`] writes it (padded to
-/// 16 bytes).
+/// 16 bytes). A GEMM [`Precision`](super::linear::Precision) converts into it.
 #[derive(Clone, Copy, PartialEq, Eq, Debug)]
 pub enum DType {
     F32,
@@ -20,15 +19,6 @@ impl DType {
         match self {
             DType::F32 => 4,
             DType::F16 => 2,
-        }
-    }
-}
-
-impl From<Precision> for DType {
-    fn from(p: Precision) -> DType {
-        match p {
-            Precision::F32 => DType::F32,
-            Precision::F16 => DType::F16,
         }
     }
 }

@@ -63,18 +63,25 @@ impl AttentionKernel {
         }
     }
 
-    /// `qkv` [B·N, 3D] → `out` [B·N, D], RoPE from `rope` on the patch tokens' q and k.
+    /// `qkv` [B·N, 3D] → `out` [B·N, D], RoPE from `rope` ([hp·wp, head_dim] each) on the
+    /// patch tokens' q and k; an error when a tensor's shape is not `s`'s.
     pub(super) fn record(
         &self,
         gpu: &Gpu,
         s: &rope::Shape,
         (qkv, rope, out): (&GpuTensor, &Rope, &GpuTensor),
         split: Option<(&wgpu::Buffer, usize)>,
-    ) -> Vec<Dispatch> {
+    ) -> Result<Vec<Dispatch>> {
+        let (rows, d) = (s.batch * s.tokens, s.heads * s.head_dim);
+        qkv.expect_shape("attention: qkv", &[rows, 3 * d])?;
+        out.expect_shape("attention: out", &[rows, d])?;
+        let table = [s.hp * s.wp, s.head_dim];
+        rope.cos.expect_shape("attention: rope.cos", &table)?;
+        rope.sin.expect_shape("attention: rope.sin", &table)?;
         let bufs = [&qkv.buffer, &rope.cos.buffer, &rope.sin.buffer, &out.buffer];
         match self {
-            AttentionKernel::Portable(a) => a.record_split(gpu, s, bufs, split),
-            AttentionKernel::Coop(a) => a.record_split(gpu, s, bufs, split),
+            AttentionKernel::Portable(a) => Ok(a.record_split(gpu, s, bufs, split)),
+            AttentionKernel::Coop(a) => Ok(a.record_split(gpu, s, bufs, split)),
         }
     }
 }

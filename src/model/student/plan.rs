@@ -288,7 +288,7 @@ impl Student {
         let partial_len = (k.attention.scratch_bytes(s, bt.splits) / 4) as usize;
         let split = a.partials.as_ref().map(|p| (p, bt.splits));
         let io = (&a.qkv, &self.w.rope, &a.att);
-        for (i, l) in k.attention.record(g, s, io, split).into_iter().enumerate() {
+        for (i, l) in k.attention.record(g, s, io, split)?.into_iter().enumerate() {
             // the partial launch carries the work; the merge reads and writes the partials
             let cost = if i == 0 {
                 att_cost
