@@ -250,17 +250,30 @@ fn f16_rounding_is_visible() {
     let (mut exact, mut rounded) = (vec![0.0; m * n], vec![0.0; m * n]);
     let all = Scatter::contiguous(m);
     let mnk = (m, n, k);
-    let host = linear::HostLaunch {
-        epi: Epilogue::Bias,
-        x: &x,
-        w: &w,
-        bias: &zeros,
-        gamma: &zeros,
-        mnk,
-        scatter: all,
-    };
-    linear::cpu(&host, &mut exact);
-    coop::cpu(&host, &mut rounded);
+    linear::cpu(
+        &linear::HostLaunch {
+            epi: Epilogue::Bias,
+            x: &x,
+            w: &w,
+            bias: &zeros,
+            gamma: &zeros,
+            mnk,
+            scatter: all,
+        },
+        &mut exact,
+    );
+    coop::cpu(
+        &linear::HostLaunch {
+            epi: Epilogue::Bias,
+            x: &x,
+            w: &w,
+            bias: &zeros,
+            gamma: &zeros,
+            mnk,
+            scatter: all,
+        },
+        &mut rounded,
+    );
     let e = rel_err(&rounded, &exact);
     assert!(e > 1e-5 && e < 1e-2, "f16 rounding error {e}");
 }

@@ -11,6 +11,11 @@ use common::op::{case, out, run_cases, Case, Tol, F32_SUM};
 use travpro::gpu::Gpu;
 use travpro::ops::{self, embed, glu, heads, layernorm, pool, rope, teacher};
 use travpro::ops::{Affine, DType, GpuTensor};
+
+/// An f32 tensor of `shape` on a copy of the handle `b`.
+fn tensor(b: &wgpu::Buffer, shape: &[usize]) -> GpuTensor {
+    GpuTensor::new(b.clone(), shape, DType::F32).unwrap()
+}
 use travpro::seed::Rng;
 
 /// LayerNorm: f32 mean and variance over up to 1000 values, then a division by σ.
@@ -60,11 +65,6 @@ fn layernorm_cases() -> Vec<Case<(usize, usize)>> {
         .into_iter()
         .map(|(r, d)| case(format!("{r}x{d}"), (r, d), LAYERNORM))
         .collect()
-}
-
-/// An f32 tensor of `shape` on a copy of the handle `b`.
-fn tensor(b: &wgpu::Buffer, shape: &[usize]) -> GpuTensor {
-    GpuTensor::new(b.clone(), shape, DType::F32).unwrap()
 }
 
 fn layernorm_op(g: &Gpu, x: &[f32], w: &[f32], b: &[f32], (rows, d): (usize, usize)) -> Vec<f32> {
