@@ -399,3 +399,71 @@ fn merge_math_is_w_plus_scaled_ba() {
         }
     }
 }
+
+/// `travpro convert` on the same parts writes the same bytes every time (each process hashes the
+/// metadata map with its own random seed, so two keys came out in either order: 8 runs all alike
+/// by chance 1 in 128; the header is now written with sorted keys), and the file reads back as the
+/// weights it was made from.
+#[test]
+fn convert_is_reproducible() {
+    let tmp = tempfile::tempdir().unwrap();
+    let f = fixture("a_hd48_reg4");
+    let mut files = Vec::new();
+    for run in 0..8 {
+        let out = tmp.path().join(format!("run{run}.safetensors"));
+        let o = travpro(&[
+            "convert",
+            "--backbone",
+            f.join("backbone").to_str().unwrap(),
+            "--lora",
+            f.join("lora").to_str().unwrap(),
+            "--heads",
+            f.join("heads.safetensors").to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        files.push(std::fs::read(&out).unwrap());
+    }
+    assert!(
+        files.iter().all(|b| b == &files[0]),
+        "convert wrote different bytes"
+    );
+    let parsed = TensorFile::parse(&files[0], "run0").unwrap();
+    assert!(parsed.metadata.len() >= 2, "{:?}", parsed.metadata.keys());
+    let (_, want) = packed_a(tmp.path());
+    let got = StudentWeights::parse_packed(&files[0], "run0").unwrap();
+    assert_eq!(got.fingerprint(), want.fingerprint());
+}
+
+/// The header of a written safetensors file lists its keys in order (the metadata's too).
+#[test]
+fn safetensors_headers_are_sorted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let meta: HashMap<String, String> = (0..40)
+        .map(|i| (format!("k{i:02}"), i.to_string()))
+        .collect();
+    let p = tmp.path().join("t.safetensors");
+    travpro::model::weights::write_f32_tensors(
+        &p,
+        &[("b", vec![2], &[1.0, 2.0]), ("a", vec![1], &[3.0])],
+        meta.clone(),
+    )
+    .unwrap();
+    let bytes = std::fs::read(&p).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    assert_eq!(n % 8, 0);
+    let header = std::str::from_utf8(&bytes[8..8 + n]).unwrap();
+    let positions: Vec<usize> = (0..40)
+        .map(|i| header.find(&format!("\"k{i:02}\"")).unwrap())
+        .collect();
+    assert!(
+        positions.windows(2).all(|w| w[0] < w[1]),
+        "metadata keys out of order: {header}"
+    );
+    assert!(header.find("\"a\"").unwrap() < header.find("\"b\"").unwrap());
+    let back = TensorFile::parse(&bytes, "t").unwrap();
+    assert_eq!(back.metadata, meta);
+    assert_eq!(back.tensors["b"].data, vec![1.0, 2.0]);
+    assert_eq!(back.tensors["a"].data, vec![3.0]);
+}

@@ -72,7 +72,7 @@ impl Site {
                 )?,
             ),
         ];
-        let bytes = safetensors::serialize(views, Some(self.metadata.clone()))?;
+        let bytes = super::tensor::serialize(views, self.metadata.clone())?;
         crate::util::write_atomic(path, &bytes)
     }
 }

@@ -90,3 +90,35 @@ pub(crate) fn find_layer(name: &str) -> Option<usize> {
     }
     None
 }
+
+/// `safetensors::serialize` with a reproducible header: safetensors writes the metadata map in
+/// `HashMap` order, which differs from process to process, so the same model converted twice gave
+/// different bytes. The header is written again with every object's keys sorted (the data and
+/// its offsets, relative to the data section, are untouched; padded with spaces to 8 bytes, as
+/// safetensors pads).
+pub fn serialize<'a>(
+    views: Vec<(String, safetensors::tensor::TensorView<'a>)>,
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let out = safetensors::serialize(views, Some(metadata))?;
+    let n = u64::from_le_bytes(out[..8].try_into()?) as usize;
+    let header: BTreeMap<String, serde_json::Value> = serde_json::from_slice(&out[8..8 + n])?;
+    let sorted: BTreeMap<&String, BTreeMap<&String, &serde_json::Value>> = header
+        .iter()
+        .map(|(k, v)| {
+            (
+                k,
+                v.as_object()
+                    .map(|o| o.iter().collect())
+                    .unwrap_or_default(),
+            )
+        })
+        .collect();
+    let mut json = serde_json::to_vec(&sorted)?;
+    json.resize(json.len().div_ceil(8) * 8, b' ');
+    let mut file = Vec::with_capacity(8 + json.len() + out.len() - 8 - n);
+    file.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    file.extend_from_slice(&json);
+    file.extend_from_slice(&out[8 + n..]);
+    Ok(file)
+}

@@ -245,7 +245,7 @@ impl StudentWeights {
                 ))
             })
             .collect::<Result<_, safetensors::SafeTensorError>>()?;
-        let out = safetensors::serialize(views, Some(meta))?;
+        let out = super::tensor::serialize(views, meta)?;
         crate::util::write_atomic(path, &out)
     }
 
@@ -292,6 +292,6 @@ pub fn write_f32_tensors(
             ))
         })
         .collect::<Result<_, safetensors::SafeTensorError>>()?;
-    let out = safetensors::serialize(views, Some(metadata))?;
+    let out = super::tensor::serialize(views, metadata)?;
     crate::util::write_atomic(path, &out)
 }
