@@ -138,9 +138,13 @@ fn embed_op(
     let len = s.batch * np * s.channels * s.patch * s.patch;
     let bimg = g.upload("img", img).unwrap();
     let bpat = g.storage("pat", (len * 4) as u64).unwrap();
-    ops::run(g, &[emb.record_patchify(g, s, &bimg, &bpat)]);
+    let timg = tensor(&bimg, &[s.batch, s.channels, s.height, s.width]);
+    let tpat = tensor(&bpat, &[s.batch * np, s.channels * s.patch * s.patch]);
+    ops::run(g, &[emb.record_patchify(g, s, &timg, &tpat)]);
     let (bpre, bx) = (g.upload("pre", pre).unwrap(), g.upload("x", x).unwrap());
-    ops::run(g, &[emb.record_prefix(g, s, &bpre, &bx)]);
+    let tpre = tensor(&bpre, &[s.prefix, s.hidden]);
+    let tx = tensor(&bx, &[s.batch * s.tokens(), s.hidden]);
+    ops::run(g, &[emb.record_prefix(g, s, &tpre, &tx)]);
     (
         g.download(&bpat, len).unwrap(),
         g.download(&bx, x.len()).unwrap(),
@@ -199,7 +203,10 @@ fn rope_op(g: &Gpu, s: &rope::Shape, cos: &[f32], sin: &[f32], qkv: &[f32]) -> V
         g.upload("s", sin).unwrap(),
         g.upload("q", qkv).unwrap(),
     );
-    ops::run(g, &[rp.record(g, s, &bc, &bs, &bq)]);
+    let table = [s.hp * s.wp, s.head_dim];
+    let (tc, ts) = (tensor(&bc, &table), tensor(&bs, &table));
+    let tq = tensor(&bq, &[s.batch * s.tokens, 3 * s.heads * s.head_dim]);
+    ops::run(g, &[rp.record(g, s, &tc, &ts, &tq)]);
     g.download(&bq, qkv.len()).unwrap()
 }
 
@@ -274,7 +281,8 @@ fn glu_op(g: &Gpu, act: glu::Act, x: &[f32], rows: usize, inter: usize) -> Vec<f
         g.upload("g", x).unwrap(),
         g.storage("y", (rows * inter * 4) as u64).unwrap(),
     );
-    ops::run(g, &[k.record(g, &bx, &by, rows, inter)]);
+    let (tx, ty) = (tensor(&bx, &[rows, 2 * inter]), tensor(&by, &[rows, inter]));
+    ops::run(g, &[k.record(g, &tx, &ty)]);
     g.download(&by, rows * inter).unwrap()
 }
 
@@ -329,7 +337,9 @@ fn pool_op(g: &Gpu, s: &pool::Shape, src: &[f32]) -> Vec<f32> {
         g.upload("s", src).unwrap(),
         g.storage("d", (len * 4) as u64).unwrap(),
     );
-    ops::run(g, &[pl.record(g, s, &bs, &bd)]);
+    let tsrc = tensor(&bs, &[s.batch * s.tokens, s.d]);
+    let tdst = tensor(&bd, &[s.batch * s.gh * s.gw, s.d]);
+    ops::run(g, &[pl.record(g, s, &tsrc, &tdst)]);
     g.download(&bd, len).unwrap()
 }
 

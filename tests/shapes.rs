@@ -1,13 +1,14 @@
 //! The ops check tensors' shapes, not only byte sizes: a GEMM on [`GpuTensor`]s whose shapes
 //! disagree is refused with the tensor and both shapes named (even when every buffer is big
-//! enough), LayerNorm and the heads panic on a mismatched affine, and a tensor is never wrapped
+//! enough), LayerNorm, the heads, patchify/prefix, pool, GLU and RoPE panic on a mismatched
+//! tensor, and a tensor is never wrapped
 //! around a buffer smaller than its shape. The one positive case checks the tensor GEMM
 //! against the f64 CPU reference.
 
 mod common;
 use common::{check, gpu, F32_SUM};
 use travpro::ops::linear::{self, Epilogue, GemmArgs, HostLaunch, Linear, Scatter};
-use travpro::ops::{self, heads, layernorm, Affine, DType, GpuTensor};
+use travpro::ops::{self, embed, glu, heads, layernorm, pool, rope, Affine, DType, GpuTensor};
 use travpro::seed::Rng;
 
 fn t(data: &[f32], shape: &[usize]) -> GpuTensor {
@@ -190,4 +191,94 @@ fn heads_refuse_a_missing_row() {
     };
     let (phi, pi, d) = (zeros(&[6, 5]), zeros(&[6]), zeros(&[6]));
     let _ = h.record(&g, &phi, &a, &pi, &d);
+}
+
+// The embedding, pooling, GLU and RoPE launches check their tensors too: each case below has
+// buffers big enough for the kernel, only the shape is wrong (a transposed or short tensor).
+
+/// A zeroed f32 tensor of `shape` on a buffer of `floats` values (more than the shape needs).
+fn roomy(shape: &[usize], floats: usize) -> GpuTensor {
+    GpuTensor::new(
+        gpu().storage("roomy", floats as u64 * 4).unwrap(),
+        shape,
+        DType::F32,
+    )
+    .unwrap()
+}
+
+#[test]
+#[should_panic(expected = "patchify: image: shape [1, 3, 32, 16], expected [1, 3, 16, 32]")]
+fn patchify_refuses_a_transposed_image() {
+    let g = gpu();
+    let e = embed::Embed::new(&g).unwrap();
+    let s = embed::Shape {
+        batch: 1,
+        channels: 3,
+        height: 16,
+        width: 32,
+        patch: 16,
+        prefix: 1,
+        hidden: 4,
+    };
+    let _ = e.record_patchify(&g, &s, &zeros(&[1, 3, 32, 16]), &zeros(&[2, 768]));
+}
+
+#[test]
+#[should_panic(expected = "prefix: x: shape [3, 4], expected [6, 4]")]
+fn prefix_refuses_a_short_residual_stream() {
+    let g = gpu();
+    let e = embed::Embed::new(&g).unwrap();
+    let s = embed::Shape {
+        batch: 2,
+        channels: 3,
+        height: 32,
+        width: 16,
+        patch: 16,
+        prefix: 1,
+        hidden: 4,
+    };
+    let _ = e.record_prefix(&g, &s, &zeros(&[1, 4]), &roomy(&[3, 4], 24));
+}
+
+#[test]
+#[should_panic(expected = "pool: cells: shape [2, 8], expected [4, 4]")]
+fn pool_refuses_a_wrong_grid() {
+    let g = gpu();
+    let p = pool::Pool::new(&g).unwrap();
+    let s = pool::Shape {
+        batch: 1,
+        tokens: 5,
+        prefix: 1,
+        hp: 2,
+        wp: 2,
+        gh: 2,
+        gw: 2,
+        d: 4,
+    };
+    let _ = p.record(&g, &s, &zeros(&[5, 4]), &zeros(&[2, 8]));
+}
+
+#[test]
+#[should_panic(expected = "glu: gate and up: shape [3, 8], expected [3, 12]")]
+fn glu_refuses_gate_up_of_another_width() {
+    let g = gpu();
+    let k = glu::Glu::new(&g, glu::Act::Silu).unwrap();
+    let _ = k.record(&g, &roomy(&[3, 8], 36), &zeros(&[3, 6]));
+}
+
+#[test]
+#[should_panic(expected = "rope: cos: shape [8, 4], expected [4, 8]")]
+fn rope_refuses_transposed_tables() {
+    let g = gpu();
+    let r = rope::Rope::new(&g).unwrap();
+    let s = rope::Shape {
+        batch: 1,
+        tokens: 5,
+        prefix: 1,
+        hp: 2,
+        wp: 2,
+        heads: 1,
+        head_dim: 8,
+    };
+    let _ = r.record(&g, &s, &zeros(&[8, 4]), &zeros(&[4, 8]), &zeros(&[5, 24]));
 }

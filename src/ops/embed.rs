@@ -1,7 +1,7 @@
 //! Token embedding: unfold the image into patch rows (the patch-embed Conv2d becomes one GEMM,
 //! see [`super::linear`]) and write the CLS and register tokens. Kernel: `shaders/embed.wgsl`.
 
-use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
+use super::{grid_1d, Access, Dispatch, GpuTensor, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
@@ -86,12 +86,15 @@ impl Embed {
         &self,
         gpu: &Gpu,
         s: &Shape,
-        image: &wgpu::Buffer,
-        patches: &wgpu::Buffer,
+        image: &GpuTensor,
+        patches: &GpuTensor,
     ) -> Dispatch {
-        let n = s.batch * s.hp() * s.wp() * s.channels * s.patch * s.patch;
+        let (np, cpp) = (s.batch * s.hp() * s.wp(), s.channels * s.patch * s.patch);
+        image.assert_shape("patchify: image", &[s.batch, s.channels, s.height, s.width]);
+        patches.assert_shape("patchify: patches", &[np, cpp]);
+        let (image, patches) = (&image.buffer, &patches.buffer);
         self.patchify
-            .dispatch(gpu, &s.params(), &[image, patches], grid_1d(n, 256))
+            .dispatch(gpu, &s.params(), &[image, patches], grid_1d(np * cpp, 256))
     }
 
     /// `prefix_tokens` [1 + R, D] → the first 1 + R rows of every sequence in `x` [B, N, D].
@@ -99,9 +102,12 @@ impl Embed {
         &self,
         gpu: &Gpu,
         s: &Shape,
-        prefix_tokens: &wgpu::Buffer,
-        x: &wgpu::Buffer,
+        prefix_tokens: &GpuTensor,
+        x: &GpuTensor,
     ) -> Dispatch {
+        prefix_tokens.assert_shape("prefix: tokens", &[s.prefix, s.hidden]);
+        x.assert_shape("prefix: x", &[s.batch * s.tokens(), s.hidden]);
+        let (prefix_tokens, x) = (&prefix_tokens.buffer, &x.buffer);
         let n = s.batch * s.prefix * s.hidden;
         self.prefix
             .dispatch(gpu, &s.params(), &[prefix_tokens, x], grid_1d(n, 256))

@@ -1,7 +1,7 @@
 //! Gated MLP activation `act(gate) · up` (DINOv3's SwiGLU variant, `use_gated_mlp`).
 //! Kernel: `shaders/glu.wgsl`.
 
-use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
+use super::{grid_1d, Access, Dispatch, GpuTensor, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
@@ -44,14 +44,10 @@ impl Glu {
     }
 
     /// `g` [rows, 2·I] (gate | up) → `y` [rows, I].
-    pub fn record(
-        &self,
-        gpu: &Gpu,
-        g: &wgpu::Buffer,
-        y: &wgpu::Buffer,
-        rows: usize,
-        inter: usize,
-    ) -> Dispatch {
+    pub fn record(&self, gpu: &Gpu, g: &GpuTensor, y: &GpuTensor) -> Dispatch {
+        let (rows, inter) = (y.rows(), y.cols());
+        g.assert_shape("glu: gate and up", &[rows, 2 * inter]);
+        let (g, y) = (&g.buffer, &y.buffer);
         let params = Params {
             rows: rows as u32,
             i: inter as u32,

@@ -1,7 +1,7 @@
 //! Adaptive average pooling of the patch-token map to the output grid, with PyTorch's
 //! `adaptive_avg_pool2d` windows. Kernel: `shaders/pool.wgsl`.
 
-use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
+use super::{grid_1d, Access, Dispatch, GpuTensor, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
@@ -55,7 +55,10 @@ impl Pool {
     }
 
     /// `src` [B·N, D] → `dst` [B·gh·gw, D].
-    pub fn record(&self, gpu: &Gpu, s: &Shape, src: &wgpu::Buffer, dst: &wgpu::Buffer) -> Dispatch {
+    pub fn record(&self, gpu: &Gpu, s: &Shape, src: &GpuTensor, dst: &GpuTensor) -> Dispatch {
+        src.assert_shape("pool: tokens", &[s.batch * s.tokens, s.d]);
+        dst.assert_shape("pool: cells", &[s.batch * s.gh * s.gw, s.d]);
+        let (src, dst) = (&src.buffer, &dst.buffer);
         let params = Params {
             b: s.batch as u32,
             n: s.tokens as u32,

@@ -2,7 +2,7 @@
 //! qkv buffer. Kernel: `shaders/rope.wgsl`. The cos/sin tables are built once per model by
 //! [`tables`], exactly as transformers' `DINOv3ViTRotaryEmbedding` does (in f32).
 
-use super::{grid_1d, Access, Dispatch, Kernel, KernelSource};
+use super::{grid_1d, Access, Dispatch, GpuTensor, Kernel, KernelSource};
 use crate::gpu::Gpu;
 use anyhow::Result;
 
@@ -103,10 +103,15 @@ impl Rope {
         &self,
         gpu: &Gpu,
         s: &Shape,
-        cos: &wgpu::Buffer,
-        sin: &wgpu::Buffer,
-        qkv: &wgpu::Buffer,
+        cos: &GpuTensor,
+        sin: &GpuTensor,
+        qkv: &GpuTensor,
     ) -> Dispatch {
+        let hd = s.head_dim;
+        cos.assert_shape("rope: cos", &[s.hp * s.wp, hd]);
+        sin.assert_shape("rope: sin", &[s.hp * s.wp, hd]);
+        qkv.assert_shape("rope: qkv", &[s.batch * s.tokens, 3 * s.heads * hd]);
+        let (cos, sin, qkv) = (&cos.buffer, &sin.buffer, &qkv.buffer);
         let n = s.batch * s.hp * s.wp * s.heads * s.head_dim;
         self.kernel
             .dispatch(gpu, &s.params(), &[cos, sin, qkv], grid_1d(n, 256))

@@ -114,6 +114,13 @@ impl GpuTensor {
         }
         Ok(())
     }
+
+    /// Panics (naming `what`) unless the tensor is `shape`: for ops whose `record` returns a
+    /// dispatch, where a wrong shape is a bug in the caller's plan.
+    pub fn assert_shape(&self, what: &str, shape: &[usize]) {
+        self.expect_shape(what, shape)
+            .unwrap_or_else(|e| panic!("{e:#}"))
+    }
 }
 
 /// `y = x · weightᵀ + bias` (a projection; weight [out, in], bias [out]), or LayerNorm's scale

@@ -206,7 +206,7 @@ impl Student {
         let pixels = batch * np * pk;
         ds.push(
             k.embed
-                .record_patchify(g, &es, &a.image.buffer, &a.patches.buffer)
+                .record_patchify(g, &es, &a.image, &a.patches)
                 .tagged(f_pe, Cost::pass(pixels, 0.0)),
         );
         let into_seq = Scatter {
@@ -226,7 +226,7 @@ impl Student {
         ds.push(k.linear.record(g, patch)?.tagged(f_pe, cost));
         ds.push(
             k.embed
-                .record_prefix(g, &es, &self.w.embeddings.prefix.buffer, &a.x.buffer)
+                .record_prefix(g, &es, &self.w.embeddings.prefix, &a.x)
                 .tagged(f_pe, Cost::pass(batch * r1 * d, 0.0)),
         );
         Ok(())
@@ -339,7 +339,7 @@ impl Student {
         ds.push(k.linear.record(g, up)?.tagged(Family::Mlp, up_cost));
         if let Some((glu, gu)) = gated {
             ds.push(
-                glu.record(g, &gu.buffer, &a.hidden.buffer, m, inter)
+                glu.record(g, gu, &a.hidden)
                     .tagged(Family::Mlp, Cost::pass(m * inter, 6.0)),
             );
         }
@@ -379,7 +379,7 @@ impl Student {
         };
         ds.push(
             k.pool
-                .record(g, &ps, &a.xn.buffer, &a.pooled.buffer)
+                .record(g, &ps, &a.xn, &a.pooled)
                 .tagged(f_h, Cost::pass(bt.size * s.hp * s.wp * d, 1.0)),
         );
         let proj = GemmArgs {
