@@ -10,7 +10,7 @@
 # evaluation of the trained student. Writes OUT/report.json and OUT/report.md. Creates its environment when
 # needed (the pinned venv through .ci/venv.sh, cargo build --release); OUT/timings.txt times each stage.
 #
-# Knobs (environment): STEPS (student steps, default 2000), K (prototypes, 48), HIDDEN/LAYERS/HEADS (the tiny
+# Knobs (environment): STEPS (student steps, default 4000), SEED (the student's --seed, 0), K (prototypes, 48), HIDDEN/LAYERS/HEADS (the tiny
 # DINOv3: 96/3/3), LR_LORA/LR_HEADS (1e-3/3e-3), SCENES/CLOSEUPS (training split: 120/60), AUGMENT (1: the student
 # trains with --augment, 0: without), AUG_STRENGTH/AUG_HUE (its --augment-strength/--augment-hue: 1/60).
 set -euo pipefail
@@ -27,14 +27,28 @@ TT="$PY -m travpro_train"
 export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
 # one PyTorch thread: on a shared 2-core machine two threads spin against each other (20 steps: 2.0 s vs 75 s)
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-STEPS=${STEPS:-2000}
+STEPS=${STEPS:-4000}
 K=${K:-48}
 SIZE=128x224
 GRID=8x14
 DS=$OUT/data
-T0=$(date +%s)
+SEED=${SEED:-0}
+# per stage: wall seconds and the CPU seconds (user + sys) of the commands it ran (bash's `times`, run in this
+# shell so it sees its children); on a shared machine wall time is inflated, CPU time is not
+cpu_now() {  # sets CPU (not through $(...): a subshell's `times` does not see this shell's children)
+  times > "$OUT/.times"
+  { read -r _; read -r u s; } < "$OUT/.times"
+  CPU=$(echo "$u $s" | awk '{ t = 0; for (i = 1; i <= 2; i++) { split($i, a, /[ms]/); t += a[1] * 60 + a[2] } printf "%.2f", t }')
+}
+cpu_now; T0=$(date +%s.%N); TS=$T0; C0=$CPU; CS=$CPU
 : > "$OUT/timings.txt"
-stage() { echo "$1 $(( $(date +%s) - T0 )) s" | tee -a "$OUT/timings.txt"; }
+stage() {
+  local t c; t=$(date +%s.%N); cpu_now; c=$CPU
+  awk -v n="$1" -v t="$t" -v ts="$TS" -v t0="$T0" -v c="$c" -v cs="$CS" 'BEGIN {
+    printf "%-8s wall %6.1f s  cpu %6.1f s  (since start: wall %6.1f s)\n", n, t - ts, c - cs, t - t0 }' \
+    | tee -a "$OUT/timings.txt"
+  TS=$t; CS=$c
+}
 
 # 1. the procedural dataset (train domain + held-out domain)
 rm -rf "$DS"
@@ -74,7 +88,7 @@ rm -rf "$OUT/backbone" "$OUT/run" "$OUT/run_untrained"
 $PY -m travpro_train.mini.report backbone "$OUT/backbone" --hidden ${HIDDEN:-96} --layers ${LAYERS:-3} --heads ${HEADS:-3}
 $TT student -q --data "$OUT/manifest.jsonl" --backbone "$OUT/backbone" -o "$OUT/run" --steps $STEPS --batch 8 \
     --lr-lora ${LR_LORA:-1e-3} --lr-heads ${LR_HEADS:-3e-3} --cdim 64 --grid $GRID --size $SIZE \
-    --save-every $STEPS --log-every 50 \
+    --seed $SEED --save-every $STEPS --log-every 50 \
     $( [ "${AUGMENT:-1}" = 1 ] && echo --augment --augment-strength ${AUG_STRENGTH:-1} --augment-hue ${AUG_HUE:-60} )
 stage student
 
@@ -94,4 +108,8 @@ stage eval
 
 $PY -m travpro_train.mini.report assemble "$OUT"
 cat "$OUT/report.md"
-stage total
+stage report
+t=$(date +%s.%N); cpu_now
+awk -v t="$t" -v t0="$T0" -v c="$CPU" -v c0="$C0" 'BEGIN { printf "total    wall %6.1f s  cpu %6.1f s\n", t - t0, c - c0 }' \
+  | tee -a "$OUT/timings.txt"
+rm -f "$OUT/.times"

@@ -87,6 +87,31 @@ def test_hue_rotation_against_the_published_yiq_matrices():
     assert float(aug.hue_matrix(0.0).__sub__(np.eye(3)).__abs__().max()) < 1e-12
 
 
+def sequential(x, f):
+    """The augmentation step by step in numpy f64, in its documented order (the fused code's reference)."""
+    x = np.asarray(x, np.float64)
+    luma = np.array(aug.LUMA)[None, :, None, None]
+    x = x * f["gain"][:, None, None, None] * f["channel"][:, :, None, None]
+    y = (x * luma).sum(1, keepdims=True)
+    x = y + f["saturation"][:, None, None, None] * (x - y)
+    yiq = np.einsum("ij,njhw->nihw", aug.RGB2YIQ, x)
+    c, s = np.cos(f["hue"])[:, None, None], np.sin(f["hue"])[:, None, None]
+    yiq = np.stack([yiq[:, 0], c * yiq[:, 1] - s * yiq[:, 2], s * yiq[:, 1] + c * yiq[:, 2]], 1)
+    x = np.einsum("ij,njhw->nihw", np.linalg.inv(aug.RGB2YIQ), yiq)
+    mean = (x * luma).sum(1, keepdims=True).mean((2, 3), keepdims=True)
+    x = mean + f["contrast"][:, None, None, None] * (x - mean)
+    return np.clip(x, 0.0, 1.0)
+
+
+def test_fused_augmentation_equals_the_step_by_step_one():
+    x = torch.rand((6, 3, 16, 24), generator=torch.Generator().manual_seed(3))
+    f = aug.sample(6, seed=11, step=2, strength=1.5, hue_deg=180.0)
+    want = sequential(x.numpy(), f)
+    assert (want == 0.0).any() and (want == 1.0).any()  # both clamps exercised
+    np.testing.assert_allclose(aug.photometric(x.double(), f).numpy(), want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(aug.photometric(x, f).numpy(), want, rtol=0, atol=2e-6)
+
+
 def test_training_with_augment_is_reproducible_and_differs(dataset, backbone, tmp_path):
     assert main(args_for(dataset, backbone, tmp_path / "a", "--augment", "--augment-hue", "180")) == 0
     assert main(args_for(dataset, backbone, tmp_path / "b", "--augment", "--augment-hue", "180")) == 0

@@ -26,6 +26,26 @@ def test_take_visits_every_item_once_per_epoch_and_is_repeatable():
     assert seq != [i for s in range(6) for i in student.take(7, 3, s, 6, 0)]
 
 
+def test_decoded_images_equal_the_files_and_are_read_once(dataset, monkeypatch):
+    man = mf.load(dataset, GRID)
+    paths = [e.image for e in man.entries]
+    reads = []
+    real = student.load_rgb
+    monkeypatch.setattr(student, "load_rgb", lambda p, size: reads.append(p) or real(p, size))
+    for _ in range(3):
+        x = student.decoded(man, paths, (64, 96), False)
+        x01 = student.decoded(man, paths[::-1], (64, 96), True)
+    assert sorted(reads) == sorted(paths)  # each file once, whichever kind is asked for
+    assert torch.equal(x, torch.stack([pixels(p, (64, 96)) for p in paths]))  # bit for bit
+    from travpro_train.images import load_rgb
+    want = np.stack([load_rgb(p, (64, 96)) for p in paths[::-1]]).transpose(0, 3, 1, 2) / np.float32(255)
+    assert torch.equal(x01, torch.from_numpy(want.astype(np.float32)))
+    monkeypatch.setattr(student, "CACHE_BYTES", 0)  # over the budget: read again each time, same values
+    man2 = mf.load(dataset, GRID)
+    assert torch.equal(student.decoded(man2, paths, (64, 96), False), x) and man2.decoded == {}
+    assert len(reads) == 2 * len(paths)
+
+
 def cfg_for(data, backbone, **kw):
     c = {"data": os.path.abspath(data), "backbone": backbone, "steps": 10, "batch": 3, "lr_lora": 1e-4,
          "lr_heads": 3e-4, "wd": 3.0, "wr": 2.0, "lora_rank": 4, "lora_alpha": 8.0, "cdim": 16, "grid": list(GRID),

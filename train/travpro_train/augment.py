@@ -50,20 +50,30 @@ def hue_matrix(theta: float) -> np.ndarray:
     return np.linalg.inv(RGB2YIQ) @ rot @ RGB2YIQ
 
 
+def matrices(f: dict[str, np.ndarray]) -> np.ndarray:
+    """The linear part of gain, channel gains, saturation and hue rotation for each image: f64 [n, 3, 3]
+    (x' = M x per pixel). Saturation is y + s·(x − y) = (s·I + (1 − s)·1·Lᵀ) x with L the luma row."""
+    n = len(f["gain"])
+    luma = np.asarray(LUMA, np.float64)
+    s = np.asarray(f["saturation"], np.float64)[:, None, None]
+    sat = s * np.eye(3) + (1.0 - s) * np.outer(np.ones(3), luma)[None]
+    gains = np.asarray(f["gain"], np.float64)[:, None] * np.asarray(f["channel"], np.float64).reshape(n, 3)
+    hue = np.stack([hue_matrix(float(a)) for a in f["hue"]])
+    return hue @ sat @ (gains[:, :, None] * np.eye(3))
+
+
 def photometric(x: torch.Tensor, f: dict[str, np.ndarray]) -> torch.Tensor:
-    """x: [N, 3, H, W] RGB in [0, 1]; f: sample()'s factors for N images. Returns [N, 3, H, W] in [0, 1]."""
-    n = x.shape[0]
+    """x: [N, 3, H, W] RGB in [0, 1]; f: sample()'s factors for N images. Returns [N, 3, H, W] in [0, 1].
+
+    Every step before the clamp is affine per image, so they run fused as one x' = c·M x + (1 − c)·ȳ with M
+    from matrices(), c the contrast and ȳ = Lᵀ M x̄ the mean luminance of M x (x̄ the image's mean colour):
+    one pass over the pixels instead of six."""
+    n, _, h, w = x.shape
     dt, dev = x.dtype, x.device
-
-    def t(a, shape):
-        return torch.as_tensor(np.asarray(a, np.float64).reshape(shape), dtype=dt, device=dev)
-
-    luma = t(LUMA, (1, 3, 1, 1))
-    x = x * t(f["gain"], (n, 1, 1, 1)) * t(f["channel"], (n, 3, 1, 1))
-    y = (x * luma).sum(1, keepdim=True)
-    x = y + t(f["saturation"], (n, 1, 1, 1)) * (x - y)
-    m = t(np.stack([hue_matrix(float(a)) for a in f["hue"]]), (n, 3, 3))
-    x = torch.einsum("nij,njhw->nihw", m, x)
-    mean = (x * luma).sum(1, keepdim=True).mean((2, 3), keepdim=True)
-    x = mean + t(f["contrast"], (n, 1, 1, 1)) * (x - mean)
-    return x.clamp(0.0, 1.0)
+    m = matrices(f)
+    c = np.asarray(f["contrast"], np.float64)
+    xbar = x.mean((2, 3), dtype=torch.float64).cpu().numpy()  # [n, 3]
+    ybar = np.einsum("j,nji,ni->n", np.asarray(LUMA, np.float64), m, xbar)
+    a = torch.as_tensor(c[:, None, None] * m, dtype=dt, device=dev)
+    b = torch.as_tensor(((1.0 - c) * ybar)[:, None, None], dtype=dt, device=dev)
+    return torch.baddbmm(b, a, x.reshape(n, 3, h * w)).reshape(n, 3, h, w).clamp_(0.0, 1.0)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -70,6 +70,9 @@ class Manifest:
     entries: list[Entry]
     pairs: list[Pair]
     path: str
+    # the training images decoded to 8-bit RGB by (image, size), filled by student.decoded (read once a run)
+    decoded: dict = field(default_factory=dict, repr=False, compare=False)
+    decoded_bytes: int = field(default=0, repr=False, compare=False)
 
     def pair_images(self) -> list[str]:
         seen: dict[str, None] = {}

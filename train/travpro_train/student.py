@@ -13,7 +13,7 @@ from tqdm import tqdm
 from . import augment as aug
 from . import losses
 from . import manifest as mf
-from .images import MEAN, STD, load_rgb, pixels
+from .images import MEAN, STD, load_rgb
 from .model import Student, load_backbone, resolve_backbone
 
 # options that define the run: --resume refuses to continue a run made with others
@@ -70,6 +70,29 @@ def _write_json(path: str, obj):
     os.replace(tmp, path)
 
 
+CACHE_BYTES = 2 << 30  # decoded images kept in memory, at most (the mini run's take ~16 MB)
+
+
+def decoded(man: mf.Manifest, paths: list[str], size: tuple[int, int], rgb01: bool) -> torch.Tensor:
+    """The images at `paths` as a batch [N, 3, H, W] f32: RGB in [0, 1] (rgb01, the augmentation's input) or
+    travpro's normalised pixels (images.normalize's values). Each file is read, decoded and resized once a
+    run and kept as 8-bit [3, H, W] in man.decoded (up to CACHE_BYTES; images beyond that are read again each
+    time), not once a step."""
+    u8 = []
+    for p in paths:
+        a = man.decoded.get((p, size))
+        if a is None:
+            a = np.ascontiguousarray(load_rgb(p, size).transpose(2, 0, 1))
+            if man.decoded_bytes + a.nbytes <= CACHE_BYTES:
+                man.decoded[(p, size)] = a
+                man.decoded_bytes += a.nbytes
+        u8.append(a)
+    x = torch.from_numpy(np.stack(u8)).float() / 255.0
+    if rgb01:
+        return x
+    return (x - torch.from_numpy(MEAN)[:, None, None]) / torch.from_numpy(STD)[:, None, None]
+
+
 def step_loss(model: Student, man: mf.Manifest, cfg: dict, step: int, device):
     """One step's loss terms on the step's batch and pairs: (total, L_ng, L_dist, L_rank)."""
     size = tuple(cfg["size"])
@@ -87,12 +110,12 @@ def step_loss(model: Student, man: mf.Manifest, cfg: dict, step: int, device):
                 slot[r.image] = len(paths)
                 paths.append(r.image)
     if cfg.get("augment"):
-        x01 = torch.stack([torch.tensor(load_rgb(p, size)).permute(2, 0, 1) for p in paths]).float() / 255.0
+        x01 = decoded(man, paths, size, True)
         x01 = aug.photometric(x01, aug.sample(len(paths), cfg["seed"], step, cfg["augment_strength"],
                                                cfg["augment_hue"]))
         x = ((x01 - torch.from_numpy(MEAN)[:, None, None]) / torch.from_numpy(STD)[:, None, None]).to(device)
     else:
-        x = torch.stack([pixels(p, size) for p in paths]).to(device)
+        x = decoded(man, paths, size, False).to(device)
     logits, d, _ = model(x)
     b = len(entries)
     y = torch.from_numpy(np.stack([e.nonground for e in entries])).to(device)
