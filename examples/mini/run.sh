@@ -10,9 +10,10 @@
 # evaluation of the trained student. Writes OUT/report.json and OUT/report.md. Creates its environment when
 # needed (the pinned venv through .ci/venv.sh, cargo build --release); OUT/timings.txt times each stage.
 #
-# Knobs (environment): STEPS (student steps, default 4000), SEED (the student's --seed, 0), K (prototypes, 48), HIDDEN/LAYERS/HEADS (the tiny
-# DINOv3: 96/3/3), LR_LORA/LR_HEADS (1e-3/3e-3), SCENES/CLOSEUPS (training split: 120/60), AUGMENT (1: the student
-# trains with --augment, 0: without), AUG_STRENGTH/AUG_HUE (its --augment-strength/--augment-hue: 1/60).
+# Knobs (environment): STEPS (student steps, default 4000), SEED (the student's --seed, 0; the dataset is
+# fixed), K (prototypes, 48), HIDDEN/LAYERS/HEADS (the tiny DINOv3: 96/3/3), LR_LORA/LR_HEADS (1e-3/3e-3),
+# SCENES/CLOSEUPS (training split: 120/60), AUGMENT (1: the student trains with --augment, 0: without),
+# AUG_STRENGTH/AUG_HUE (its --augment-strength/--augment-hue: 1/60).
 set -euo pipefail
 OUT=${1:?usage: bash examples/mini/run.sh OUT}
 ROOT=$(cd "$(dirname "$0")/../.." && pwd)
