@@ -16,6 +16,7 @@ pub use model::Maps;
 pub use ops::frame::{Frame, PixelFormat};
 pub use pipeline::engine::{Engine, EngineOptions, SiteId};
 
-/// The untrained demo model shipped in `weights/` (its maps mean nothing; it makes the README's
-/// first command work on a fresh clone).
+/// The demo model shipped in `weights/`: the mini pipeline's student (`examples/mini/run.sh`, a tiny
+/// DINOv3 trained on the procedural mini dataset at 128 × 224; not the paper's model). It makes the
+/// README's first command work on a fresh clone; `tools/make_demo.sh` reproduces it.
 pub const DEMO_MODEL: &[u8] = include_bytes!("../weights/demo.safetensors");

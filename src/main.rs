@@ -34,7 +34,7 @@ struct Cli {
 /// Where the model comes from, and how it is checked.
 #[derive(clap::Args)]
 struct ModelArg {
-    /// packed model (from `travpro convert`); default: the embedded untrained demo model
+    /// packed model (from `travpro convert`); default: the embedded demo model (the mini run's student)
     #[arg(long)]
     model: Option<PathBuf>,
     /// skip the NaN/Inf scan of the weights at load (shapes and bounds are always checked)

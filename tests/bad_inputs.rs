@@ -449,7 +449,7 @@ fn bad_images_beside_good_ones() {
         "one_pixel",
         "below_one_patch",
     ] {
-        complete(&out.join(stem), [7, 13]);
+        complete(&out.join(stem), [8, 14]);
     }
     // CMYK is converted, not garbled: C=10 M=200 Y=30 K=5 is about RGB (240, 53, 220)
     let c = travpro::pipeline::preprocess::decode(&input.join("cmyk.jpg")).unwrap();
@@ -569,7 +569,7 @@ fn output_problems() {
         "{}",
         text(&o)
     );
-    complete(&out.join("top"), [7, 13]);
+    complete(&out.join("top"), [8, 14]);
 
     // two inputs, one output name
     let (a, b) = (tmp.path().join("x1"), tmp.path().join("x2"));
@@ -608,7 +608,7 @@ fn a_symlink_loop_is_reported_and_the_rest_scored() {
     no_panic(&o);
     assert_eq!(o.status.code(), Some(1), "{}", text(&o));
     assert!(text(&o).contains("loop"), "{}", text(&o));
-    complete(&out.join("x"), [7, 13]);
+    complete(&out.join("x"), [8, 14]);
 }
 
 #[test]
@@ -665,7 +665,7 @@ fn a_full_disk_leaves_no_truncated_file() {
                     .into_vec::<f32>()
                     .unwrap()
                     .len(),
-                7 * 13,
+                8 * 14, // the demo model's grid: 128 × 224 pixels / 16
                 "{name}"
             );
             whole += 1;
@@ -807,7 +807,7 @@ fn a_photo_larger_than_one_gpu_binding_is_scored_beside_small_ones() {
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     for stem in ["big", "small"] {
         let (shape, d) = npy(&out.join(format!("{stem}.preference.npy")));
-        assert_eq!(shape, vec![7, 13]);
+        assert_eq!(shape, vec![8, 14]);
         assert!(d.iter().all(|v| v.is_finite()));
     }
     let img = image::RgbImage::from_pixel(100, 80, image::Rgb([1, 2, 3]));

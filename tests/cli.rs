@@ -268,12 +268,12 @@ fn the_embedded_demo_model_scores_the_examples() {
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(
-        t.contains("untrained") && t.contains("scored 3 images"),
+        t.contains("the mini pipeline's student") && t.contains("scored 3 images"),
         "{t}"
     );
     for stem in ["grass", "gravel", "rocket"] {
         let (shape, d) = npy(&out.join(format!("{stem}.preference.npy")));
-        assert_eq!(shape, vec![7, 13]);
+        assert_eq!(shape, vec![8, 14]); // the demo: 128 × 224 pixels, patch 16
         assert!(d.iter().all(|v| v.is_finite()));
         let (_, pi) = npy(&out.join(format!("{stem}.nonground.npy")));
         assert!(pi.iter().all(|&p| (0.0..=1.0).contains(&p)));

@@ -186,13 +186,22 @@ fn other_sizes_are_resized_on_the_gpu_close_to_the_cpu_path() {
             "{}: inputs differ by {dx}",
             p.display()
         );
-        let want = s.run(&x, false).unwrap().remove(0);
-        let ed = rel_err(&got.preference, &want.preference);
-        let ep = rel_err(&got.nonground, &want.nonground);
-        println!("{}: d {ed:.2e}, π {ep:.2e}", p.display());
-        // the CPU path rounds the resized image to 8 bits (±0.5 level), the GPU path does not;
-        // the untrained demo model turns that into a few % of the maps' spread
-        assert!(ed < 0.1 && ep < 0.1, "{}: d {ed}, π {ep}", p.display());
+        // the maps: the engine's equal the student's on the GPU-resized input (bit for bit, both at
+        // batch 1); against the CPU path's (rounded to 8 bits, ±0.5 level) they differ by what the
+        // model makes of that rounding, which for a trained model with π near 0 or 1 can exceed the
+        // map's own small spread (printed only)
+        let same_input = s.run(&gx, false).unwrap().remove(0);
+        let ed = rel_err(&got.preference, &same_input.preference);
+        let ep = rel_err(&got.nonground, &same_input.nonground);
+        let cpu = s.run(&x, false).unwrap().remove(0);
+        println!(
+            "{}: vs the GPU-resized input d {ed:.2e}, π {ep:.2e}; vs the CPU path d {:.2e}, π {:.2e}",
+            p.display(),
+            rel_err(&got.preference, &cpu.preference),
+            rel_err(&got.nonground, &cpu.nonground)
+        );
+        assert_eq!(got.preference, same_input.preference, "{}", p.display());
+        assert_eq!(got.nonground, same_input.nonground, "{}", p.display());
     }
 }
 
@@ -219,7 +228,7 @@ fn streaming_returns_the_synchronous_maps_one_frame_later() {
         assert!(rel_err(&a.preference, &b.preference) < 1e-5);
         assert_eq!(
             a.features.as_ref().unwrap().len(),
-            7 * 13 * w.config.heads.channels
+            8 * 14 * w.config.heads.channels
         );
     }
     let mut got = Vec::new();

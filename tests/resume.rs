@@ -23,7 +23,11 @@ fn parses(p: &Path) -> bool {
     if name.ends_with(".npy") {
         let b = std::fs::read(p).unwrap();
         npyz::NpyFile::new(&b[..])
-            .map(|f| f.into_vec::<f32>().map(|v| v.len() == 91).unwrap_or(false))
+            .map(|f| {
+                f.into_vec::<f32>()
+                    .map(|v| v.len() == 8 * 14)
+                    .unwrap_or(false)
+            })
             .unwrap_or(false)
     } else {
         image::open(p).is_ok()

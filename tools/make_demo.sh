@@ -1,14 +1,45 @@
 #!/usr/bin/env bash
-# Packs the demo model's parts (written by `python tools/make_fixtures.py` under
-# target/demo-parts/) into weights/demo.safetensors, the model embedded in the binary.
+# Makes weights/demo.safetensors, the model embedded in the binary: the student of the pipeline in
+# miniature (examples/mini/run.sh at its defaults, SEED=0: a tiny DINOv3, hidden 96, 3 layers, LoRA + heads
+# trained on the procedural mini dataset at 128 × 224, grid 8 × 14), packed by `travpro convert` (f32). It
+# is not the paper's model.
+#
+#   bash tools/make_demo.sh [OUT]     OUT: the mini run's directory (default target/demo-mini); ~12 min of
+#                                     CPU on 2 cores, creating the pinned venv first if needed
+#
+# The file committed was made this way; the SHA-256 of its content (the travpro config and every tensor's
+# name and bytes, in name order: the file's own bytes are not reproducible, as `travpro convert` writes the
+# safetensors metadata map in hash-map order) is checked below. PyTorch's CPU kernels may round differently
+# on another CPU, so there the weights can differ in their last bits: the script says so, writes the file
+# anyway, and OUT/report.md shows whether the student is as good.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-parts=target/demo-parts
-if [ ! -f "$parts/heads.safetensors" ] || [ ! -d "$parts/backbone" ]; then
-  echo "make_demo: $parts/ is missing; run: python tools/make_fixtures.py" >&2
-  exit 1
+OUT=${1:-target/demo-mini}
+WANT_SHA256=d60a7704cc80c18c9a24a180a96cafd8d746196ddf99005106638d68ac2f8934
+source .ci/venv.sh
+content_sha256() {
+  "$VENV/bin/python" - "$1" <<'PY'
+import hashlib, sys
+from safetensors import safe_open
+h = hashlib.sha256()
+with safe_open(sys.argv[1], "np") as f:
+    h.update(f.metadata()["travpro"].encode())
+    for k in sorted(f.keys()):
+        t = f.get_tensor(k)
+        h.update(f"{k} {t.dtype} {list(t.shape)}".encode() + t.tobytes())
+print(h.hexdigest())
+PY
+}
+# the run.sh defaults, whatever the caller's environment holds
+env -u STEPS -u K -u HIDDEN -u LAYERS -u HEADS -u LR_LORA -u LR_HEADS -u SCENES -u CLOSEUPS -u AUGMENT \
+  -u AUG_STRENGTH -u AUG_HUE SEED=0 bash examples/mini/run.sh "$OUT"
+cp "$OUT/run.safetensors" weights/demo.safetensors
+got=$(content_sha256 weights/demo.safetensors)
+bytes=$(stat -c %s weights/demo.safetensors)
+if [ "$got" = "$WANT_SHA256" ]; then
+  echo "make_demo: wrote weights/demo.safetensors ($bytes bytes): its content equals the committed one's"
+else
+  echo "make_demo: wrote weights/demo.safetensors ($bytes bytes, content sha256 $got): it differs from the" \
+    "committed one's ($WANT_SHA256); see $OUT/report.md for its accuracy" >&2
 fi
-cargo build --release --locked -q
-./target/release/travpro convert --backbone "$parts/backbone" --heads "$parts/heads.safetensors" \
-  --dtype f16 -o weights/demo.safetensors
-echo "make_demo: wrote weights/demo.safetensors (rebuild travpro to embed it)"
+echo "make_demo: rebuild travpro to embed it (cargo build --release)"

@@ -12,8 +12,8 @@ Writes tests/fixtures/<name>/ (backbone/, lora/, heads.safetensors, site.safeten
 expected.safetensors) and tests/fixtures/vitb16_512/expected.safetensors, whose weights are not
 stored: both this script and the Rust test derive them from the counter-based hash in
 `seeded()` (src/seed.rs is its twin). Also writes tests/fixtures/resize/ (PIL resize truth) and
-the demo model's parts under target/demo-parts/ (tools/make_demo.sh packs them into
-weights/demo.safetensors).
+an untrained model's parts under target/demo-parts/ (the demo model before the mini run's student
+replaced it; tools/make_demo.sh no longer reads them).
 
 Requires: torch transformers peft safetensors pillow numpy
 """

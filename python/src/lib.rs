@@ -203,7 +203,8 @@ struct Inner {
 ///
 /// Engine(model=None, site=None, precision="f32", gpu=None)
 ///
-/// model: a packed model file (`travpro convert`), or None for the embedded untrained demo model.
+/// model: a packed model file (`travpro convert`), or None for the embedded demo model
+/// (the mini pipeline's student, trained on procedural terrain; not the paper's model).
 /// site: a site adapter file (d′ = d + wᵀφ + b), or None.
 /// precision: "f32" (what `travpro score` computes), "f16" (needs SHADER_F16) or "auto".
 /// gpu: the adapter index `travpro info` prints, or None for the environment's choice

@@ -11,7 +11,7 @@ import travpro
 from conftest import cli, read_npy, write_png, write_safetensors
 
 # odd sizes: the GPU resizes them to the model's input; one at the input size is not resized
-SIZES = [(61, 97), (224, 224), (130, 75)]
+SIZES = [(61, 97), (128, 224), (130, 75)]  # (128, 224): the demo model's input
 
 
 def frames(seed=0):

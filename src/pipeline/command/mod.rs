@@ -40,11 +40,16 @@ impl Outcome {
     }
 }
 
+/// What `ModelSource::load` prints when it falls back on the embedded demo model.
+pub const DEMO_NOTE: &str =
+    "travpro: no --model given: using the embedded demo model (the mini pipeline's \
+student, trained on procedural terrain by examples/mini/run.sh; not the paper's model)";
+
 /// Where the student comes from, and how it is checked and run (`--model`, `--no-check-finite`,
 /// `--precision`, `--input-size`).
 #[derive(Clone, Debug)]
 pub struct ModelSource {
-    /// packed model file; `None`: the embedded untrained demo model
+    /// packed model file; `None`: the embedded demo model (the mini run's student)
     pub model: Option<PathBuf>,
     /// scan the weights for NaN/Inf at load
     pub check_finite: bool,
@@ -72,7 +77,7 @@ impl ModelSource {
         let mut w = match &self.model {
             Some(p) => StudentWeights::read_packed_with(p, &opts)?,
             None => {
-                eprintln!("travpro: no --model given: using the embedded demo model (untrained: its maps mean nothing)");
+                eprintln!("{DEMO_NOTE}");
                 StudentWeights::parse_packed(crate::DEMO_MODEL, "embedded demo model")?
             }
         };
