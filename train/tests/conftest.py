@@ -34,8 +34,16 @@ def randomize(model, gen):
 def make_backbone(path, seed=3):
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
-    cfg = DINOv3ViTConfig(hidden_size=48, num_hidden_layers=2, num_attention_heads=2, intermediate_size=96,
-                          patch_size=16, num_register_tokens=4, image_size=list(SIZE), rope_theta=100.0)
+    cfg = DINOv3ViTConfig(
+        hidden_size=48,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=96,
+        patch_size=16,
+        num_register_tokens=4,
+        image_size=list(SIZE),
+        rope_theta=100.0,
+    )
     model = DINOv3ViTModel(cfg).eval()
     randomize(model, torch.Generator().manual_seed(seed))
     model.save_pretrained(path, safe_serialization=True)

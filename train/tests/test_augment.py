@@ -13,9 +13,13 @@ from travpro_train.cli import main
 
 
 def factors(n, gain=1.0, channel=(1.0, 1.0, 1.0), saturation=1.0, hue_deg=0.0, contrast=1.0):
-    return {"gain": np.full(n, gain), "channel": np.tile(np.asarray(channel, float), (n, 1)),
-            "saturation": np.full(n, saturation), "hue": np.full(n, math.radians(hue_deg)),
-            "contrast": np.full(n, contrast)}
+    return {
+        "gain": np.full(n, gain),
+        "channel": np.tile(np.asarray(channel, float), (n, 1)),
+        "saturation": np.full(n, saturation),
+        "hue": np.full(n, math.radians(hue_deg)),
+        "contrast": np.full(n, contrast),
+    }
 
 
 def test_shape_range_and_determinism_for_a_seed():

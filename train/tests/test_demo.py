@@ -58,8 +58,12 @@ def scored(tmp_path_factory):
     held = data / "heldout"
     assert os.path.isfile(BIN), f"no travpro binary at {BIN} (cargo build --release, or set TRAVPRO_BIN)"
     for k in ("scenes", "closeup"):
-        r = subprocess.run([BIN, "score", "-q", "--save", "preference,nonground", "-o", str(root / "maps" / k),
-                            str(held / k)], capture_output=True, text=True, timeout=600)
+        r = subprocess.run(
+            [BIN, "score", "-q", "--save", "preference,nonground", "-o", str(root / "maps" / k), str(held / k)],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert r.returncode == 0, r.stderr
         assert "the mini pipeline's student" in r.stderr  # the embedded model, and what it says it is
     return held, root / "maps"

@@ -32,9 +32,37 @@ def travpro(*args):
 def trained(dataset, backbone, tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
     # a large LoRA lr so that B moves far from its zero init and the merge is really tested
-    assert main(["student", "--data", dataset, "-o", str(run), "--backbone", backbone, "--grid", "3x4",
-                 "--size", "64x96", "--steps", "8", "--cdim", "16", "--lora-rank", "4", "--lora-alpha", "8",
-                 "--lr-lora", "5e-2", "--lr-heads", "1e-2", "-q"]) == 0
+    assert (
+        main(
+            [
+                "student",
+                "--data",
+                dataset,
+                "-o",
+                str(run),
+                "--backbone",
+                backbone,
+                "--grid",
+                "3x4",
+                "--size",
+                "64x96",
+                "--steps",
+                "8",
+                "--cdim",
+                "16",
+                "--lora-rank",
+                "4",
+                "--lora-alpha",
+                "8",
+                "--lr-lora",
+                "5e-2",
+                "--lr-heads",
+                "1e-2",
+                "-q",
+            ]
+        )
+        == 0
+    )
     out = tmp_path_factory.mktemp("export")
     assert main(["export", str(run), "-o", str(out), "--force"]) == 0
     return run, out
@@ -57,8 +85,14 @@ def test_export_layout(trained, backbone):
     with safe_open(out / "heads.safetensors", "pt") as f:
         assert f.metadata() == {"grid_h": "3", "grid_w": "4", "image_h": "64", "image_w": "96"}
         shapes = {k: list(f.get_slice(k).get_shape()) for k in f.keys()}
-    assert shapes == {"proj.weight": [16, 48], "proj.bias": [16], "nonground.weight": [1, 16], "nonground.bias": [1],
-                      "preference.weight": [1, 16], "preference.bias": [1]}
+    assert shapes == {
+        "proj.weight": [16, 48],
+        "proj.bias": [16],
+        "nonground.weight": [1, 16],
+        "nonground.bias": [1],
+        "preference.weight": [1, 16],
+        "preference.bias": [1],
+    }
     info = json.loads((out / "export.json").read_text())
     assert info["step"] == 8 and info["grid"] == [3, 4] and info["backbone"] == os.path.abspath(backbone)
     # an existing non-empty DIR is not overwritten without --force
@@ -68,12 +102,30 @@ def test_export_layout(trained, backbone):
 def test_travpro_score_of_the_converted_student_equals_pytorch(trained, dataset, tmp_path):
     run, out = trained
     model_file = tmp_path / "student.safetensors"
-    travpro("convert", "--backbone", str(out / "backbone"), "--lora", str(out / "lora"),
-            "--heads", str(out / "heads.safetensors"), "-o", str(model_file))
+    travpro(
+        "convert",
+        "--backbone",
+        str(out / "backbone"),
+        "--lora",
+        str(out / "lora"),
+        "--heads",
+        str(out / "heads.safetensors"),
+        "-o",
+        str(model_file),
+    )
     root = os.path.dirname(dataset)
     imgs = [os.path.join(root, "img", f) for f in ("s0.png", "s3.png", "c1.png")]  # already 64 × 96
-    travpro("score", "--model", str(model_file), "-o", str(tmp_path / "maps"), "--save",
-            "preference,nonground,features", "-q", *imgs)
+    travpro(
+        "score",
+        "--model",
+        str(model_file),
+        "-o",
+        str(tmp_path / "maps"),
+        "--save",
+        "preference,nonground,features",
+        "-q",
+        *imgs,
+    )
     model, cfg, _ = load_run(str(run))
     model = model.double()
     x = torch.stack([pixels(p, SIZE) for p in imgs]).double()

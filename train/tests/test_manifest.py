@@ -51,9 +51,15 @@ def test_pair_file_include_and_mask_regions(data, tmp_path):
     lab = np.zeros(SIZE, np.uint8)
     lab[:, : SIZE[1] // 2] = 7
     Image.fromarray(lab).save(os.path.join(root, "pairs", "lab.png"))
-    write(os.path.join(root, "pairs", "p.jsonl"), [
-        {"pos": {"image": "../img/s0.png", "mask": "lab.png", "label": 7}, "neg": {"image": "../img/s1.png",
-                                                                            "point": [95.5, 0]}}])
+    write(
+        os.path.join(root, "pairs", "p.jsonl"),
+        [
+            {
+                "pos": {"image": "../img/s0.png", "mask": "lab.png", "label": 7},
+                "neg": {"image": "../img/s1.png", "point": [95.5, 0]},
+            }
+        ],
+    )
     ls = lines(data) + [{"pairs": "pairs/p.jsonl"}]
     write(data, ls)
     m = mf.load(data, GRID)
@@ -70,23 +76,55 @@ BAD = [
     ("not an object", None, ["[1, 2]"], "must be a JSON object"),
     ("no teacher", {"image": "img/s0.png", "nonground": "img/s0.mask.png"}, [], "missing 'teacher'"),
     ("no mask", {"image": "img/s0.png", "teacher": "maps/s0.teacher.npy"}, [], "missing 'nonground'"),
-    ("both", {"image": "img/s0.png", "closeup": True, "nonground": "img/s0.mask.png",
-              "teacher": "maps/s0.teacher.npy"}, [], "not both"),
-    ("typo", {"image": "img/s0.png", "nongroud": "img/s0.mask.png", "teacher": "maps/s0.teacher.npy"}, [],
-     "unknown key(s) ['nongroud']"),
-    ("missing image", {"image": "img/nope.png", "closeup": True, "teacher": "maps/s0.teacher.npy"}, [],
-     "nope.png: no such file"),
-    ("not an image", {"image": "maps/s0.teacher.npy", "closeup": True, "teacher": "maps/s0.teacher.npy"}, [],
-     "not a readable image"),
-    ("wrong grid", {"image": "img/s0.png", "closeup": True, "teacher": "maps/wrong.teacher.npy"}, [],
-     "teacher map of shape [2, 2], expected the grid [3, 4]"),
+    (
+        "both",
+        {"image": "img/s0.png", "closeup": True, "nonground": "img/s0.mask.png", "teacher": "maps/s0.teacher.npy"},
+        [],
+        "not both",
+    ),
+    (
+        "typo",
+        {"image": "img/s0.png", "nongroud": "img/s0.mask.png", "teacher": "maps/s0.teacher.npy"},
+        [],
+        "unknown key(s) ['nongroud']",
+    ),
+    (
+        "missing image",
+        {"image": "img/nope.png", "closeup": True, "teacher": "maps/s0.teacher.npy"},
+        [],
+        "nope.png: no such file",
+    ),
+    (
+        "not an image",
+        {"image": "maps/s0.teacher.npy", "closeup": True, "teacher": "maps/s0.teacher.npy"},
+        [],
+        "not a readable image",
+    ),
+    (
+        "wrong grid",
+        {"image": "img/s0.png", "closeup": True, "teacher": "maps/wrong.teacher.npy"},
+        [],
+        "teacher map of shape [2, 2], expected the grid [3, 4]",
+    ),
     ("nan", {"image": "img/s0.png", "closeup": True, "teacher": "maps/nan.teacher.npy"}, [], "NaN or Inf"),
-    ("mask size", {"image": "img/s0.png", "nonground": "img/small.png", "teacher": "maps/s0.teacher.npy"}, [],
-     "mask of 10x10 for an image of 96x64"),
-    ("empty region", {"pos": {"image": "img/s0.png", "mask": "img/empty.png"}, "neg": {"image": "img/s1.png"}}, [],
-     "pos: empty region"),
-    ("point outside", {"pos": {"image": "img/s0.png"}, "neg": {"image": "img/s1.png", "point": [96, 3]}}, [],
-     "outside the 96x64 image"),
+    (
+        "mask size",
+        {"image": "img/s0.png", "nonground": "img/small.png", "teacher": "maps/s0.teacher.npy"},
+        [],
+        "mask of 10x10 for an image of 96x64",
+    ),
+    (
+        "empty region",
+        {"pos": {"image": "img/s0.png", "mask": "img/empty.png"}, "neg": {"image": "img/s1.png"}},
+        [],
+        "pos: empty region",
+    ),
+    (
+        "point outside",
+        {"pos": {"image": "img/s0.png"}, "neg": {"image": "img/s1.png", "point": [96, 3]}},
+        [],
+        "outside the 96x64 image",
+    ),
     ("no neg", {"pos": {"image": "img/s0.png"}}, [], "missing 'neg'"),
     ("missing pair file", {"pairs": "nope.jsonl"}, [], "no such pair file"),
     ("duplicate", {"image": "img/s0.png", "closeup": True, "teacher": "maps/s0.teacher.npy"}, [], "listed twice"),
@@ -132,8 +170,24 @@ def test_empty_and_missing_manifest(tmp_path):
 def test_cli_refuses_a_bad_manifest_before_training(data, backbone, tmp_path, capsys):
     write(data, lines(data) + [{"image": "img/s0.png", "closeup": True}])
     run = tmp_path / "run"
-    rc = main(["student", "--data", data, "-o", str(run), "--backbone", backbone, "--grid", "3x4",
-               "--size", "64x96", "--steps", "2", "-q"])
+    rc = main(
+        [
+            "student",
+            "--data",
+            data,
+            "-o",
+            str(run),
+            "--backbone",
+            backbone,
+            "--grid",
+            "3x4",
+            "--size",
+            "64x96",
+            "--steps",
+            "2",
+            "-q",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2
     assert "travpro-train student: error:" in err and "missing 'teacher'" in err and f"{data}:" in err

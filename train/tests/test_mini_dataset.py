@@ -19,8 +19,7 @@ SIZE = (64, 112)
 @pytest.fixture(scope="module")
 def mini(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("mini"))
-    meta = ds.generate(out, scenes=10, closeups=12, heldout_scenes=8, heldout_closeups=12, size=SIZE, pairs=4,
-                       seed=3)
+    meta = ds.generate(out, scenes=10, closeups=12, heldout_scenes=8, heldout_closeups=12, size=SIZE, pairs=4, seed=3)
     return out, meta
 
 
@@ -40,8 +39,11 @@ def test_labels_and_nonground_masks(mini, split):
     sc = rows(os.path.join(d, "scenes.jsonl"))
     assert len(sc) == (10 if split == "train" else 8)
     for r in sc:
-        img, lab, ng = png(os.path.join(d, r["image"])), png(os.path.join(d, r["labels"])), png(
-            os.path.join(d, r["nonground"]))
+        img, lab, ng = (
+            png(os.path.join(d, r["image"])),
+            png(os.path.join(d, r["labels"])),
+            png(os.path.join(d, r["nonground"])),
+        )
         assert img.shape == (*SIZE, 3) and lab.shape == ng.shape == SIZE and lab.dtype == np.uint8
         ids = set(np.unique(lab).tolist())
         assert ids <= set(ds.CLASSES) and sorted(ids) == r["classes"]
@@ -112,10 +114,12 @@ def test_conditions_and_domains_look_different(mini):
 
 def test_generation_is_deterministic(mini, tmp_path):
     out, _ = mini
-    ds.generate(str(tmp_path / "a"), scenes=2, closeups=1, heldout_scenes=1, heldout_closeups=1, size=SIZE,
-                pairs=1, seed=3)
-    ds.generate(str(tmp_path / "b"), scenes=2, closeups=1, heldout_scenes=1, heldout_closeups=1, size=SIZE,
-                pairs=1, seed=4)
+    ds.generate(
+        str(tmp_path / "a"), scenes=2, closeups=1, heldout_scenes=1, heldout_closeups=1, size=SIZE, pairs=1, seed=3
+    )
+    ds.generate(
+        str(tmp_path / "b"), scenes=2, closeups=1, heldout_scenes=1, heldout_closeups=1, size=SIZE, pairs=1, seed=4
+    )
     same = open(os.path.join(out, "train/scenes/0001.png"), "rb").read()
     assert open(tmp_path / "a/train/scenes/0001.png", "rb").read() == same
     assert open(tmp_path / "b/train/scenes/0001.png", "rb").read() != same
@@ -125,8 +129,20 @@ def test_travpro_eval_reads_the_pairs_and_masks(mini):
     out, meta = mini
     d = os.path.join(out, "heldout")
     assert os.path.isfile(BIN), f"no travpro binary at {BIN}"
-    r = subprocess.run([BIN, "eval", "--pairs", os.path.join(d, "pairs.jsonl"), "--nonground",
-                        os.path.join(d, "nonground.jsonl"), "--json"], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [
+            BIN,
+            "eval",
+            "--pairs",
+            os.path.join(d, "pairs.jsonl"),
+            "--nonground",
+            os.path.join(d, "nonground.jsonl"),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["pairs"] == meta["heldout"]["sem_pairs"] + meta["heldout"]["cond_pairs"] and not res["skipped"]
@@ -139,7 +155,8 @@ def test_student_manifest_for_a_split(mini, tmp_path):
     split = os.path.join(out, "train")
     maps = tmp_path / "maps"
     imgs = [r["image"] for r in rows(os.path.join(split, "scenes.jsonl"))] + [
-        r["image"] for r in rows(os.path.join(split, "closeups.jsonl"))]
+        r["image"] for r in rows(os.path.join(split, "closeups.jsonl"))
+    ]
     for p in imgs:
         os.makedirs(maps / os.path.dirname(p), exist_ok=True)
         np.save(maps / (os.path.splitext(p)[0] + ".teacher.npy"), np.zeros((2, 3), np.float32))

@@ -84,8 +84,15 @@ def test_lookup_paint_and_pair_classes(tmp_path):
     with open(split / "closeups.jsonl", "w") as f:
         f.write(json.dumps({"image": "closeup/0.png", "label": 7}) + "\n")
     with open(split / "pairs.jsonl", "w") as f:
-        f.write(json.dumps({"pos": {"image": "scenes/0.png", "mask": "labels/0.png", "label": 2},
-                            "neg": {"image": "closeup/0.png"}}) + "\n")
+        f.write(
+            json.dumps(
+                {
+                    "pos": {"image": "scenes/0.png", "mask": "labels/0.png", "label": 2},
+                    "neg": {"image": "closeup/0.png"},
+                }
+            )
+            + "\n"
+        )
     assert rp.pair_classes(str(split)) == [(2, 7)]
     values = np.arange(10, dtype=np.float64) / 10
     assert rp.paint_lookup(str(split), values, str(tmp_path / "maps")) == 2
@@ -127,12 +134,13 @@ def test_torch_eval_by_hand(tmp_path):
     base = (0 - 0.485) / 0.229  # the normalised red of a black pixel
     # whole image: mean of 0..5 = 2.5; mask: coverage (0,0) = 1 (2×2 of 2×2 px), (0,1) = 1/2 → (0 + 0.5)/1.5
     whole, masked, point = 2.5 + base, 1 / 3 + base, 5.0 + base
-    assert rp.region_score(np.array([[0, 1, 2], [3, 4, 5]], np.float32),
-                           mask.astype(bool)) == pytest.approx(1 / 3)
+    assert rp.region_score(np.array([[0, 1, 2], [3, 4, 5]], np.float32), mask.astype(bool)) == pytest.approx(1 / 3)
     r = rp.torch_eval(FakeStudent(), (4, 6), str(split))
     assert r["pairs"] == 3 and r["accuracy"] == pytest.approx(1 / 3)
-    assert r["relations"] == {"r1": {"pairs": 1, "accuracy": float(whole > masked)},
-                              "r2": {"pairs": 2, "accuracy": float(masked > point) / 2}}
+    assert r["relations"] == {
+        "r1": {"pairs": 1, "accuracy": float(whole > masked)},
+        "r2": {"pairs": 2, "accuracy": float(masked > point) / 2},
+    }
     from sklearn.metrics import roc_auc_score
 
     pi = torch.sigmoid(torch.tensor([[2.0, -2.0, 0.0], [-1.0, 1.0, 3.0]], dtype=torch.float64))
@@ -142,13 +150,22 @@ def test_torch_eval_by_hand(tmp_path):
 
 def test_report_shape(tmp_path):
     def ev(acc, rels, auroc):
-        return {"pairs": 10, "accuracy": acc, "skipped": 0, "nonground_auroc": auroc,
-                "relations": {k: {"pairs": 5, "accuracy": v} for k, v in rels.items()}}
+        return {
+            "pairs": 10,
+            "accuracy": acc,
+            "skipped": 0,
+            "nonground_auroc": auroc,
+            "relations": {k: {"pairs": 5, "accuracy": v} for k, v in rels.items()},
+        }
 
     rel = rp.ds.HELDOUT_SEM[0]
-    parts = {"teacher": ev(0.9, {rel: 0.8}, None), "student": ev(0.85, {rel: 0.7}, 0.95),
-             "lookup": ev(0.6, {rel: 0.5}, None), "untrained": ev(0.5, {rel: 0.4}, 0.5),
-             "student_torch": ev(0.851, {rel: 0.6985}, 0.95)}
+    parts = {
+        "teacher": ev(0.9, {rel: 0.8}, None),
+        "student": ev(0.85, {rel: 0.7}, 0.95),
+        "lookup": ev(0.6, {rel: 0.5}, None),
+        "untrained": ev(0.5, {rel: 0.4}, 0.5),
+        "student_torch": ev(0.851, {rel: 0.6985}, 0.95),
+    }
     for k, v in parts.items():
         with open(os.path.join(tmp_path, f"{k}.json"), "w") as f:
             json.dump(v, f)

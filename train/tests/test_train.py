@@ -38,6 +38,7 @@ def test_decoded_images_equal_the_files_and_are_read_once(dataset, monkeypatch):
     assert sorted(reads) == sorted(paths)  # each file once, whichever kind is asked for
     assert torch.equal(x, torch.stack([pixels(p, (64, 96)) for p in paths]))  # bit for bit
     from travpro_train.images import load_rgb
+
     want = np.stack([load_rgb(p, (64, 96)) for p in paths[::-1]]).transpose(0, 3, 1, 2) / np.float32(255)
     assert torch.equal(x01, torch.from_numpy(want.astype(np.float32)))
     monkeypatch.setattr(student, "CACHE_BYTES", 0)  # over the budget: read again each time, same values
@@ -47,9 +48,24 @@ def test_decoded_images_equal_the_files_and_are_read_once(dataset, monkeypatch):
 
 
 def cfg_for(data, backbone, **kw):
-    c = {"data": os.path.abspath(data), "backbone": backbone, "steps": 10, "batch": 3, "lr_lora": 1e-4,
-         "lr_heads": 3e-4, "wd": 3.0, "wr": 2.0, "lora_rank": 4, "lora_alpha": 8.0, "cdim": 16, "grid": list(GRID),
-         "size": [64, 96], "seed": 1, "pairs_per_step": 2, "weight_decay": 0.01}
+    c = {
+        "data": os.path.abspath(data),
+        "backbone": backbone,
+        "steps": 10,
+        "batch": 3,
+        "lr_lora": 1e-4,
+        "lr_heads": 3e-4,
+        "wd": 3.0,
+        "wr": 2.0,
+        "lora_rank": 4,
+        "lora_alpha": 8.0,
+        "cdim": 16,
+        "grid": list(GRID),
+        "size": [64, 96],
+        "seed": 1,
+        "pairs_per_step": 2,
+        "weight_decay": 0.01,
+    }
     c.update(kw)
     return c
 
@@ -73,9 +89,11 @@ def test_step_loss_equals_the_terms_computed_in_numpy(dataset, backbone, step):
     ents = [man.entries[i] for i in student.take(len(man.entries), 3, step, 1, 0)]
     prs = [man.pairs[i] for i in student.take(len(man.pairs), 2, step, 1, 1)]
     with torch.no_grad():
+
         def out(path):
             lg, d, _ = model(pixels(path, (64, 96))[None])
             return lg[0].double().numpy(), d[0].double().numpy()
+
         ng_terms, dist_terms = [], []
         for e in ents:
             lg, d = out(e.image)
@@ -104,8 +122,11 @@ def test_optimizer_groups_and_cosine_schedule(dataset, backbone):
     n_lora = sum(p.numel() for p in lora["params"])
     assert n_lora == 2 * 4 * (2 * 4 * 48)  # 2 layers × q,k,v,o × (A [4, 48] + B [48, 4])
     assert sum(p.numel() for p in heads["params"]) == 16 * 48 + 16 + 2 * (16 + 1)
-    assert all(not p.requires_grad for n, p in model.named_parameters() if "lora_" not in n
-               and not n.startswith(("proj.", "nonground.", "preference.")))
+    assert all(
+        not p.requires_grad
+        for n, p in model.named_parameters()
+        if "lora_" not in n and not n.startswith(("proj.", "nonground.", "preference."))
+    )
     model.train()  # the backbone stays in eval mode: no training-time RoPE rescale/jitter, no dropout
     assert model.proj.training and not any(m.training for m in model.net.modules())
     lrs = []
@@ -119,9 +140,36 @@ def test_optimizer_groups_and_cosine_schedule(dataset, backbone):
 
 def test_smoke_20_steps_through_the_console_entry(dataset, backbone, tmp_path):
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "travpro_train", "student", "--data", dataset, "-o", str(run),
-           "--backbone", backbone, "--grid", "3x4", "--size", "64x96", "--steps", "20", "--cdim", "16",
-           "--lora-rank", "4", "--lr-heads", "3e-3", "--lr-lora", "1e-3", "--log-every", "1", "--save-every", "10"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "travpro_train",
+        "student",
+        "--data",
+        dataset,
+        "-o",
+        str(run),
+        "--backbone",
+        backbone,
+        "--grid",
+        "3x4",
+        "--size",
+        "64x96",
+        "--steps",
+        "20",
+        "--cdim",
+        "16",
+        "--lora-rank",
+        "4",
+        "--lr-heads",
+        "3e-3",
+        "--lr-lora",
+        "1e-3",
+        "--log-every",
+        "1",
+        "--save-every",
+        "10",
+    ]
     env = dict(os.environ, PYTHONPATH=TRAIN + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 0, r.stderr
@@ -137,9 +185,33 @@ def test_smoke_20_steps_through_the_console_entry(dataset, backbone, tmp_path):
 
 
 def args_for(data, backbone, run, *extra):
-    return ["student", "--data", data, "-o", str(run), "--backbone", backbone, "--grid", "3x4", "--size", "64x96",
-            "--steps", "6", "--cdim", "16", "--lora-rank", "4", "--lr-lora", "1e-2", "--log-every", "1",
-            "--save-every", "3", "-q", *extra]
+    return [
+        "student",
+        "--data",
+        data,
+        "-o",
+        str(run),
+        "--backbone",
+        backbone,
+        "--grid",
+        "3x4",
+        "--size",
+        "64x96",
+        "--steps",
+        "6",
+        "--cdim",
+        "16",
+        "--lora-rank",
+        "4",
+        "--lr-lora",
+        "1e-2",
+        "--log-every",
+        "1",
+        "--save-every",
+        "3",
+        "-q",
+        *extra,
+    ]
 
 
 def test_resume_continues_exactly(dataset, backbone, tmp_path, monkeypatch):

@@ -20,9 +20,9 @@ SATURATION = (0.5, 1.5)
 HUE_DEG = 60.0
 CONTRAST = (0.7, 1.3)
 LUMA = (0.299, 0.587, 0.114)  # Rec. 601, the Y row of YIQ
-RGB2YIQ = np.array([[0.299, 0.587, 0.114],
-                    [0.595716, -0.274453, -0.321263],
-                    [0.211456, -0.522591, 0.311135]], dtype=np.float64)
+RGB2YIQ = np.array(
+    [[0.299, 0.587, 0.114], [0.595716, -0.274453, -0.321263], [0.211456, -0.522591, 0.311135]], dtype=np.float64
+)
 
 
 def _scaled(r: tuple[float, float], s: float) -> tuple[float, float]:

@@ -16,6 +16,7 @@ def _hw(what):
             return parse_hw(s, what)
         except ValueError as e:
             raise argparse.ArgumentTypeError(str(e)) from None
+
     return f
 
 
@@ -62,13 +63,24 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--grid", type=_hw("--grid"), default=(15, 28))
     s.add_argument("--size", type=_hw("--size"), default=(512, 512), help="the model's input HxW")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--augment", action="store_true",
-                   help="photometric augmentation of the training images (brightness, channel gains, saturation, "
-                        "hue, contrast; seeded from --seed): our addition, not the paper's recipe")
-    s.add_argument("--augment-strength", type=float, default=1.0,
-                   help="scales --augment's factor ranges about the identity (1: the defaults of augment.py)")
-    s.add_argument("--augment-hue", type=float, default=60.0,
-                   help="--augment's hue rotation bound in degrees: U(-DEG, DEG) (default 60)")
+    s.add_argument(
+        "--augment",
+        action="store_true",
+        help="photometric augmentation of the training images (brightness, channel gains, saturation, "
+        "hue, contrast; seeded from --seed): our addition, not the paper's recipe",
+    )
+    s.add_argument(
+        "--augment-strength",
+        type=float,
+        default=1.0,
+        help="scales --augment's factor ranges about the identity (1: the defaults of augment.py)",
+    )
+    s.add_argument(
+        "--augment-hue",
+        type=float,
+        default=60.0,
+        help="--augment's hue rotation bound in degrees: U(-DEG, DEG) (default 60)",
+    )
     s.add_argument("--save-every", type=int, default=1000, help="checkpoint every N steps (and at the end)")
     s.add_argument("--log-every", type=int, default=10)
     s.add_argument("--device", default="auto")

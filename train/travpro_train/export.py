@@ -52,11 +52,16 @@ def export(run: str, out: str, force: bool = False) -> int:
     heads = {k: v.detach().float().cpu().contiguous() for k, v in model.heads_state().items()}
     h, w = cfg["grid"]
     ih, iw = cfg["size"]
-    save_file(heads, os.path.join(out, "heads.safetensors"),
-              metadata={"grid_h": str(h), "grid_w": str(w), "image_h": str(ih), "image_w": str(iw)})
+    save_file(
+        heads,
+        os.path.join(out, "heads.safetensors"),
+        metadata={"grid_h": str(h), "grid_w": str(w), "image_h": str(ih), "image_w": str(iw)},
+    )
     with open(os.path.join(out, "export.json"), "w") as f:
         json.dump({"run": os.path.abspath(run), "step": step, **cfg}, f, indent=2)
         f.write("\n")
-    print(f"exported step {step} of {run} to {out}:\n  travpro convert --backbone {bdir} --lora {ldir} "
-          f"--heads {os.path.join(out, 'heads.safetensors')} -o MODEL.safetensors")
+    print(
+        f"exported step {step} of {run} to {out}:\n  travpro convert --backbone {bdir} --lora {ldir} "
+        f"--heads {os.path.join(out, 'heads.safetensors')} -o MODEL.safetensors"
+    )
     return 0

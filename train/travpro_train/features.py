@@ -145,8 +145,13 @@ def run(args) -> int:
         raise InputError("no images found (.png, .jpg, .jpeg)")
     if args.skip_existing:
         jobs = [(s, r) for s, r in jobs if not os.path.exists(os.path.join(args.out, r))]
-    meta = {"extractor": "travpro_train.features", "channels": str(CHANNELS), "patch": str(args.patch),
-            "size": f"{h}x{w}", "resize": "PIL bilinear"}
+    meta = {
+        "extractor": "travpro_train.features",
+        "channels": str(CHANNELS),
+        "patch": str(args.patch),
+        "size": f"{h}x{w}",
+        "resize": "PIL bilinear",
+    }
     failed = 0
     for src, rel in tqdm(jobs, disable=True if args.quiet else None, unit="img"):
         try:

@@ -191,8 +191,9 @@ def _pair_line(obj, base, grid, sizes, where) -> Pair:
     rel = obj.get("relation")
     if rel is not None and not isinstance(rel, str):
         raise InputError(f"'relation' must be a string, got {rel!r}")
-    return Pair(_region(obj["pos"], base, grid, sizes, "pos"), _region(obj["neg"], base, grid, sizes, "neg"),
-                rel, where)
+    return Pair(
+        _region(obj["pos"], base, grid, sizes, "pos"), _region(obj["neg"], base, grid, sizes, "neg"), rel, where
+    )
 
 
 def _lines(path: str):
@@ -254,8 +255,10 @@ def load(path: str, grid: tuple[int, int], max_errors: int = 20) -> Manifest:
                 seen[e.image] = where
                 entries.append(e)
             else:
-                raise InputError(f"not an image line ('image'), a pair line ('pos', 'neg') or an include "
-                                 f"('pairs'): keys {sorted(obj)}")
+                raise InputError(
+                    f"not an image line ('image'), a pair line ('pos', 'neg') or an include "
+                    f"('pairs'): keys {sorted(obj)}"
+                )
         except json.JSONDecodeError as e:
             errors.append(f"{where}: bad JSON: {e}")
         except InputError as e:

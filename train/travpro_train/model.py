@@ -10,8 +10,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj"]
-HEAD_NAMES = ["proj.weight", "proj.bias", "nonground.weight", "nonground.bias",
-              "preference.weight", "preference.bias"]
+HEAD_NAMES = ["proj.weight", "proj.bias", "nonground.weight", "nonground.bias", "preference.weight", "preference.bias"]
 
 
 def resolve_backbone(backbone: str) -> str:
@@ -49,8 +48,10 @@ class Student(nn.Module):
         self.patch = cfg.patch_size
         self.registers = cfg.num_register_tokens
         self.grid = tuple(grid)
-        self.net = get_peft_model(backbone, LoraConfig(r=lora_rank, lora_alpha=lora_alpha,
-                                                        target_modules=list(LORA_TARGETS), lora_dropout=0.0))
+        self.net = get_peft_model(
+            backbone,
+            LoraConfig(r=lora_rank, lora_alpha=lora_alpha, target_modules=list(LORA_TARGETS), lora_dropout=0.0),
+        )
         d = cfg.hidden_size
         self.proj = nn.Linear(d, cdim)
         self.nonground = nn.Linear(cdim, 1)
@@ -87,9 +88,12 @@ class Student(nn.Module):
 
     def heads_state(self) -> dict[str, torch.Tensor]:
         return {
-            "proj.weight": self.proj.weight, "proj.bias": self.proj.bias,
-            "nonground.weight": self.nonground.weight, "nonground.bias": self.nonground.bias,
-            "preference.weight": self.preference.weight, "preference.bias": self.preference.bias,
+            "proj.weight": self.proj.weight,
+            "proj.bias": self.proj.bias,
+            "nonground.weight": self.nonground.weight,
+            "nonground.bias": self.nonground.bias,
+            "preference.weight": self.preference.weight,
+            "preference.bias": self.preference.bias,
         }
 
     def pooled(self, pixel_values: torch.Tensor) -> torch.Tensor:
@@ -99,7 +103,7 @@ class Student(nn.Module):
             raise ValueError(f"input {hh}x{ww} is not a multiple of the patch size {self.patch}")
         last = self.net(pixel_values=pixel_values).last_hidden_state
         hp, wp = hh // self.patch, ww // self.patch
-        x = last[:, 1 + self.registers:, :]
+        x = last[:, 1 + self.registers :, :]
         x = x.transpose(1, 2).reshape(b, last.shape[-1], hp, wp)
         return F.adaptive_avg_pool2d(x, self.grid).permute(0, 2, 3, 1)
 

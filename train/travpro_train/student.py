@@ -17,9 +17,27 @@ from .images import MEAN, STD, load_rgb
 from .model import Student, load_backbone, resolve_backbone
 
 # options that define the run: --resume refuses to continue a run made with others
-RUN_KEYS = ["data", "backbone", "steps", "batch", "lr_lora", "lr_heads", "wd", "wr", "lora_rank", "lora_alpha",
-            "cdim", "grid", "size", "seed", "pairs_per_step", "weight_decay", "augment", "augment_strength",
-            "augment_hue"]
+RUN_KEYS = [
+    "data",
+    "backbone",
+    "steps",
+    "batch",
+    "lr_lora",
+    "lr_heads",
+    "wd",
+    "wr",
+    "lora_rank",
+    "lora_alpha",
+    "cdim",
+    "grid",
+    "size",
+    "seed",
+    "pairs_per_step",
+    "weight_decay",
+    "augment",
+    "augment_strength",
+    "augment_hue",
+]
 # what a run made before an option existed used (--resume compares against these when the key is missing)
 RUN_DEFAULTS = {"augment": False, "augment_strength": 1.0, "augment_hue": aug.HUE_DEG}
 CHECKPOINT = "checkpoint.pt"
@@ -48,10 +66,13 @@ def build(cfg: dict, device) -> Student:
 
 
 def optimizer_for(model: Student, cfg: dict):
-    opt = torch.optim.AdamW([
-        {"params": model.lora_parameters(), "lr": cfg["lr_lora"], "name": "lora"},
-        {"params": model.head_parameters(), "lr": cfg["lr_heads"], "name": "heads"},
-    ], weight_decay=cfg["weight_decay"])
+    opt = torch.optim.AdamW(
+        [
+            {"params": model.lora_parameters(), "lr": cfg["lr_lora"], "name": "lora"},
+            {"params": model.head_parameters(), "lr": cfg["lr_heads"], "name": "heads"},
+        ],
+        weight_decay=cfg["weight_decay"],
+    )
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg["steps"], eta_min=0.0)
     return opt, sched
 
@@ -111,8 +132,9 @@ def step_loss(model: Student, man: mf.Manifest, cfg: dict, step: int, device):
                 paths.append(r.image)
     if cfg.get("augment"):
         x01 = decoded(man, paths, size, True)
-        x01 = aug.photometric(x01, aug.sample(len(paths), cfg["seed"], step, cfg["augment_strength"],
-                                               cfg["augment_hue"]))
+        x01 = aug.photometric(
+            x01, aug.sample(len(paths), cfg["seed"], step, cfg["augment_strength"], cfg["augment_hue"])
+        )
         x = ((x01 - torch.from_numpy(MEAN)[:, None, None]) / torch.from_numpy(STD)[:, None, None]).to(device)
     else:
         x = decoded(man, paths, size, False).to(device)
@@ -123,10 +145,12 @@ def step_loss(model: Student, man: mf.Manifest, cfg: dict, step: int, device):
     l_ng = losses.loss_ng(logits[:b], y)
     l_dist = losses.loss_dist(d[:b], dhat, ~y)
     if pairs:
-        pos = torch.stack([losses.region_score(d[slot[p.pos.image]], torch.from_numpy(p.pos.cover).to(device))
-                           for p in pairs])
-        neg = torch.stack([losses.region_score(d[slot[p.neg.image]], torch.from_numpy(p.neg.cover).to(device))
-                           for p in pairs])
+        pos = torch.stack(
+            [losses.region_score(d[slot[p.pos.image]], torch.from_numpy(p.pos.cover).to(device)) for p in pairs]
+        )
+        neg = torch.stack(
+            [losses.region_score(d[slot[p.neg.image]], torch.from_numpy(p.neg.cover).to(device)) for p in pairs]
+        )
     else:
         pos = neg = d.new_zeros(0)
     l_rank = losses.loss_rank(pos, neg)
@@ -137,11 +161,23 @@ def run_config(args) -> dict:
     return {
         "data": os.path.abspath(args.data),
         "backbone": resolve_backbone(args.backbone),
-        "steps": args.steps, "batch": args.batch, "lr_lora": args.lr_lora, "lr_heads": args.lr_heads,
-        "wd": args.wd, "wr": args.wr, "lora_rank": args.lora_rank, "lora_alpha": args.lora_alpha,
-        "cdim": args.cdim, "grid": list(args.grid), "size": list(args.size), "seed": args.seed,
-        "pairs_per_step": args.pairs_per_step, "weight_decay": args.weight_decay,
-        "augment": args.augment, "augment_strength": args.augment_strength, "augment_hue": args.augment_hue,
+        "steps": args.steps,
+        "batch": args.batch,
+        "lr_lora": args.lr_lora,
+        "lr_heads": args.lr_heads,
+        "wd": args.wd,
+        "wr": args.wr,
+        "lora_rank": args.lora_rank,
+        "lora_alpha": args.lora_alpha,
+        "cdim": args.cdim,
+        "grid": list(args.grid),
+        "size": list(args.size),
+        "seed": args.seed,
+        "pairs_per_step": args.pairs_per_step,
+        "weight_decay": args.weight_decay,
+        "augment": args.augment,
+        "augment_strength": args.augment_strength,
+        "augment_hue": args.augment_hue,
     }
 
 
@@ -172,8 +208,10 @@ def train(args) -> int:
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         diff = [k for k in RUN_KEYS if ck["config"].get(k, RUN_DEFAULTS.get(k)) != cfg[k]]
         if diff:
-            raise RunError("--resume: the options differ from the run's: " + ", ".join(
-                f"{k} {ck['config'].get(k)!r} (now {cfg[k]!r})" for k in diff))
+            raise RunError(
+                "--resume: the options differ from the run's: "
+                + ", ".join(f"{k} {ck['config'].get(k)!r} (now {cfg[k]!r})" for k in diff)
+            )
         model.load_trainable_state(ck["trainable"])
         opt.load_state_dict(ck["optimizer"])
         sched.load_state_dict(ck["scheduler"])
@@ -182,6 +220,7 @@ def train(args) -> int:
     _write_json(os.path.join(run, "config.json"), cfg)
     log_path = os.path.join(run, "log.jsonl")
     if args.resume and os.path.exists(log_path):  # drop lines logged after the checkpoint
+
         def before_checkpoint(ln):
             try:
                 return json.loads(ln)["step"] <= start
@@ -198,8 +237,16 @@ def train(args) -> int:
         print("note: the manifest has no condition pairs: L_rank is 0")
 
     def save(step_done: int):
-        _atomic_save({"step": step_done, "trainable": model.trainable_state(), "optimizer": opt.state_dict(),
-                      "scheduler": sched.state_dict(), "config": cfg}, ckpt_path)
+        _atomic_save(
+            {
+                "step": step_done,
+                "trainable": model.trainable_state(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "config": cfg,
+            },
+            ckpt_path,
+        )
 
     model.train()
     t0 = time.time()
@@ -208,8 +255,10 @@ def train(args) -> int:
         for step in range(start, cfg["steps"]):
             loss, l_ng, l_dist, l_rank = step_loss(model, man, cfg, step, device)
             if not torch.isfinite(loss):
-                raise RunError(f"step {step + 1}: the loss is {loss.item()} (ng {l_ng.item()}, "
-                               f"dist {l_dist.item()}, rank {l_rank.item()})")
+                raise RunError(
+                    f"step {step + 1}: the loss is {loss.item()} (ng {l_ng.item()}, "
+                    f"dist {l_dist.item()}, rank {l_rank.item()})"
+                )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             lrs = [g["lr"] for g in opt.param_groups]
@@ -217,9 +266,21 @@ def train(args) -> int:
             sched.step()
             done = step + 1
             if done % args.log_every == 0 or done == cfg["steps"] or done == start + 1:
-                log.write(json.dumps({"step": done, "loss": loss.item(), "ng": l_ng.item(), "dist": l_dist.item(),
-                                      "rank": l_rank.item(), "lr_lora": lrs[0], "lr_heads": lrs[1],
-                                      "seconds": round(time.time() - t0, 3)}) + "\n")
+                log.write(
+                    json.dumps(
+                        {
+                            "step": done,
+                            "loss": loss.item(),
+                            "ng": l_ng.item(),
+                            "dist": l_dist.item(),
+                            "rank": l_rank.item(),
+                            "lr_lora": lrs[0],
+                            "lr_heads": lrs[1],
+                            "seconds": round(time.time() - t0, 3),
+                        }
+                    )
+                    + "\n"
+                )
                 log.flush()
             bar.set_postfix(loss=f"{loss.item():.4f}")
             bar.update(1)

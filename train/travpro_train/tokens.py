@@ -65,13 +65,15 @@ def load_vision(path: str, dtype=torch.float32):
         with safe_open(fn, framework="pt") as f:
             for k in f.keys():
                 for p in prefixes:
-                    if k.startswith(p) and k[len(p):] in want:
-                        sd[k[len(p):]] = f.get_tensor(k)
+                    if k.startswith(p) and k[len(p) :] in want:
+                        sd[k[len(p) :]] = f.get_tensor(k)
                         break
     missing = sorted(want - set(sd))
     if missing:
-        raise VisionError(f"{path}: the vision tower's weights are missing {len(missing)} tensors "
-                          f"(e.g. {missing[:3]}; looked under {prefixes})")
+        raise VisionError(
+            f"{path}: the vision tower's weights are missing {len(missing)} tensors "
+            f"(e.g. {missing[:3]}; looked under {prefixes})"
+        )
     model.load_state_dict(sd, strict=True)
     mean, std = QWEN_MEAN, QWEN_STD
     pp = os.path.join(path, "preprocessor_config.json")
@@ -113,8 +115,10 @@ class Reader:
         idx = list(cfg.deepstack_visual_indexes)
         if readout == "deepstack" and layer - 1 not in idx:
             ok = ", ".join(str(i + 1) for i in idx) or "none"
-            raise VisionError(f"--layer {layer}: block {layer - 1} (0-based) has no deepstack merger "
-                              f"(deepstack_visual_indexes {idx}: layers {ok}); use one of those or --readout hidden")
+            raise VisionError(
+                f"--layer {layer}: block {layer - 1} (0-based) has no deepstack merger "
+                f"(deepstack_visual_indexes {idx}: layers {ok}); use one of those or --readout hidden"
+            )
         if readout not in ("deepstack", "hidden"):
             raise VisionError(f"--readout {readout!r}: expected deepstack or hidden")
         self.model = model
@@ -163,11 +167,16 @@ def run(args) -> int:
     if args.skip_existing:
         jobs = [(s, r) for s, r in jobs if not os.path.exists(os.path.join(args.out, r))]
     failed = 0
-    meta = {"vlm": os.path.abspath(args.vlm), "layer": str(args.layer), "readout": args.readout,
-            "size": f"{args.size[0]}x{args.size[1]}", "resize": "PIL bicubic"}
+    meta = {
+        "vlm": os.path.abspath(args.vlm),
+        "layer": str(args.layer),
+        "readout": args.readout,
+        "size": f"{args.size[0]}x{args.size[1]}",
+        "resize": "PIL bicubic",
+    }
     bar = tqdm(total=len(jobs), disable=True if args.quiet else None, unit="img")
     for i in range(0, len(jobs), args.batch):
-        chunk = jobs[i:i + args.batch]
+        chunk = jobs[i : i + args.batch]
         ok, ims = [], []
         for src, rel in chunk:
             try:

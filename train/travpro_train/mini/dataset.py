@@ -54,28 +54,57 @@ def class_id(material: str, condition: str) -> int:
 CLASSES = {SKY: {"name": "sky", "ground": False}, OBSTACLE: {"name": "obstacle", "ground": False}}
 for _m in MATERIALS:
     for _c in CONDITIONS:
-        CLASSES[class_id(_m, _c)] = {"name": f"{_m}_{_c}", "material": _m, "condition": _c, "ground": True,
-                                     "utility": M_UTIL[_m] + C_UTIL[_c]}
+        CLASSES[class_id(_m, _c)] = {
+            "name": f"{_m}_{_c}",
+            "material": _m,
+            "condition": _c,
+            "ground": True,
+            "utility": M_UTIL[_m] + C_UTIL[_c],
+        }
 BY_NAME = {v["name"]: k for k, v in CLASSES.items()}
 
-TRAIN_SEM = ["asphalt_dry>gravel_dry", "gravel_dry>soil_dry", "asphalt_dry>soil_dry", "grass_dry>soil_dry",
-             "soil_dry>soil_puddle", "gravel_dry>gravel_puddle", "asphalt_dry>asphalt_puddle"]
-TRAIN_COND = ["asphalt_dry>asphalt_wet", "gravel_dry>gravel_wet", "soil_dry>soil_wet", "grass_dry>grass_wet",
-              "asphalt_wet>asphalt_puddle"]
+TRAIN_SEM = [
+    "asphalt_dry>gravel_dry",
+    "gravel_dry>soil_dry",
+    "asphalt_dry>soil_dry",
+    "grass_dry>soil_dry",
+    "soil_dry>soil_puddle",
+    "gravel_dry>gravel_puddle",
+    "asphalt_dry>asphalt_puddle",
+]
+TRAIN_COND = [
+    "asphalt_dry>asphalt_wet",
+    "gravel_dry>gravel_wet",
+    "soil_dry>soil_wet",
+    "grass_dry>grass_wet",
+    "asphalt_wet>asphalt_puddle",
+]
 HELDOUT_SEM = ["grass_dry>grass_puddle", "asphalt_wet>soil_wet", "gravel_wet>soil_puddle", "asphalt_dry>grass_dry"]
 HELDOUT_COND = ["gravel_wet>gravel_puddle", "soil_wet>soil_puddle", "grass_wet>grass_puddle"]
 
 # per domain: material base colours (RGB 0..1), lighting and sky
 DOMAINS = {
     "train": {
-        "palette": {"asphalt": (0.30, 0.30, 0.32), "gravel": (0.55, 0.50, 0.44), "soil": (0.45, 0.32, 0.20),
-                    "grass": (0.25, 0.45, 0.18)},
-        "light": (0.9, 1.15), "tint": (1.0, 1.0, 1.0), "sky": ((0.35, 0.55, 0.90), (0.80, 0.88, 0.97)),
+        "palette": {
+            "asphalt": (0.30, 0.30, 0.32),
+            "gravel": (0.55, 0.50, 0.44),
+            "soil": (0.45, 0.32, 0.20),
+            "grass": (0.25, 0.45, 0.18),
+        },
+        "light": (0.9, 1.15),
+        "tint": (1.0, 1.0, 1.0),
+        "sky": ((0.35, 0.55, 0.90), (0.80, 0.88, 0.97)),
     },
     "heldout": {
-        "palette": {"asphalt": (0.36, 0.34, 0.38), "gravel": (0.60, 0.47, 0.40), "soil": (0.52, 0.30, 0.18),
-                    "grass": (0.34, 0.46, 0.16)},
-        "light": (0.65, 0.9), "tint": (1.08, 0.98, 0.88), "sky": ((0.55, 0.45, 0.60), (0.95, 0.70, 0.50)),
+        "palette": {
+            "asphalt": (0.36, 0.34, 0.38),
+            "gravel": (0.60, 0.47, 0.40),
+            "soil": (0.52, 0.30, 0.18),
+            "grass": (0.34, 0.46, 0.16),
+        },
+        "light": (0.65, 0.9),
+        "tint": (1.08, 0.98, 0.88),
+        "sky": ((0.55, 0.45, 0.60), (0.95, 0.70, 0.50)),
     },
 }
 
@@ -101,7 +130,7 @@ def fbm(rng, h, w, base, octaves=3):
     out = np.zeros((h, w), np.float32)
     amp, total = 1.0, 0.0
     for o in range(octaves):
-        out += amp * smooth_noise(rng, h, w, max(1.0, base / 2 ** o))
+        out += amp * smooth_noise(rng, h, w, max(1.0, base / 2**o))
         total += amp
         amp *= 0.5
     return out / total
@@ -171,8 +200,11 @@ def apply_condition(rng, rgb, condition, sky_colour, zoom=1.0):
     if condition == "puddle":
         yy = np.mgrid[0:h, 0:w][0].astype(np.float32)
         ripple = 0.09 * np.sin(2 * np.pi * (yy / (3.0 * zoom) + 0.8 * fbm(rng, h, w, 16 * zoom)))
-        water = 0.65 * np.asarray(sky_colour, np.float32) + ripple[..., None] + 0.06 * smooth_noise(
-            rng, h, w, 30 * zoom)[..., None]
+        water = (
+            0.65 * np.asarray(sky_colour, np.float32)
+            + ripple[..., None]
+            + 0.06 * smooth_noise(rng, h, w, 30 * zoom)[..., None]
+        )
         return 0.7 * water + 0.3 * 0.6 * rgb  # muddy: a trace of the ground below
     raise ValueError(condition)
 
@@ -329,8 +361,14 @@ def make_split(out, split, n_scenes, n_close, size, n_pairs, seed, sem_rel, cond
         Image.fromarray(ng, mode="L").save(os.path.join(d, f"masks/{i:04d}.png"))
         ids, cnt = np.unique(lab, return_counts=True)
         counts.append({int(a): int(b) for a, b in zip(ids, cnt, strict=True)})
-        scenes_rows.append({"image": stem + ".png", "labels": f"labels/{i:04d}.png",
-                            "nonground": f"masks/{i:04d}.png", "classes": [int(a) for a in ids]})
+        scenes_rows.append(
+            {
+                "image": stem + ".png",
+                "labels": f"labels/{i:04d}.png",
+                "nonground": f"masks/{i:04d}.png",
+                "classes": [int(a) for a in ids],
+            }
+        )
         ng_rows.append({"image": stem + ".png", "mask": f"masks/{i:04d}.png"})
     ground_ids = [k for k, v in CLASSES.items() if v["ground"]]
     close_cls, close_rows = [], []
@@ -342,12 +380,18 @@ def make_split(out, split, n_scenes, n_close, size, n_pairs, seed, sem_rel, cond
         close_cls.append(cls)
         close_rows.append({"image": stem + ".png", "class": CLASSES[cls]["name"], "label": cls})
     rng = np.random.default_rng([seed, sid, 2])
-    sem = [{"pos": {"image": scenes_rows[i]["image"], "mask": scenes_rows[i]["labels"], "label": a},
+    sem = [
+        {
+            "pos": {"image": scenes_rows[i]["image"], "mask": scenes_rows[i]["labels"], "label": a},
             "neg": {"image": scenes_rows[j]["image"], "mask": scenes_rows[j]["labels"], "label": b},
-            "relation": rel}
-           for rel, (i, a), (j, b) in sem_pairs(rng, counts, sem_rel, n_pairs, min_px=max(1, h * w // 100))]
-    cond = [{"pos": {"image": close_rows[i]["image"]}, "neg": {"image": close_rows[j]["image"]}, "relation": rel}
-            for rel, i, j in cond_pairs(rng, close_cls, cond_rel, n_pairs)]
+            "relation": rel,
+        }
+        for rel, (i, a), (j, b) in sem_pairs(rng, counts, sem_rel, n_pairs, min_px=max(1, h * w // 100))
+    ]
+    cond = [
+        {"pos": {"image": close_rows[i]["image"]}, "neg": {"image": close_rows[j]["image"]}, "relation": rel}
+        for rel, i, j in cond_pairs(rng, close_cls, cond_rel, n_pairs)
+    ]
     _jsonl(os.path.join(d, "scenes.jsonl"), scenes_rows)
     _jsonl(os.path.join(d, "closeups.jsonl"), close_rows)
     _jsonl(os.path.join(d, "nonground.jsonl"), ng_rows)
@@ -357,18 +401,24 @@ def make_split(out, split, n_scenes, n_close, size, n_pairs, seed, sem_rel, cond
     return {"scenes": n_scenes, "closeups": n_close, "sem_pairs": len(sem), "cond_pairs": len(cond)}
 
 
-def generate(out, scenes=240, closeups=120, heldout_scenes=80, heldout_closeups=48, size=(128, 224), pairs=40,
-             seed=0):
+def generate(out, scenes=240, closeups=120, heldout_scenes=80, heldout_closeups=48, size=(128, 224), pairs=40, seed=0):
     os.makedirs(out, exist_ok=True)
-    meta = {"size": list(size), "seed": seed,
-            "train": make_split(out, "train", scenes, closeups, size, pairs, seed, TRAIN_SEM, TRAIN_COND),
-            "heldout": make_split(out, "heldout", heldout_scenes, heldout_closeups, size, pairs, seed,
-                                  HELDOUT_SEM, HELDOUT_COND)}
+    meta = {
+        "size": list(size),
+        "seed": seed,
+        "train": make_split(out, "train", scenes, closeups, size, pairs, seed, TRAIN_SEM, TRAIN_COND),
+        "heldout": make_split(
+            out, "heldout", heldout_scenes, heldout_closeups, size, pairs, seed, HELDOUT_SEM, HELDOUT_COND
+        ),
+    }
     with open(os.path.join(out, "classes.json"), "w") as f:
         json.dump({str(k): v for k, v in CLASSES.items()}, f, indent=1)
     with open(os.path.join(out, "relations.json"), "w") as f:
-        json.dump({"train": {"sem": TRAIN_SEM, "cond": TRAIN_COND},
-                   "heldout": {"sem": HELDOUT_SEM, "cond": HELDOUT_COND}}, f, indent=1)
+        json.dump(
+            {"train": {"sem": TRAIN_SEM, "cond": TRAIN_COND}, "heldout": {"sem": HELDOUT_SEM, "cond": HELDOUT_COND}},
+            f,
+            indent=1,
+        )
     with open(os.path.join(out, "meta.json"), "w") as f:
         json.dump(meta, f, indent=1)
     return meta
@@ -409,8 +459,9 @@ def main(argv=None):
     ap.add_argument("--pairs", type=int, default=40, help="pairs per relation")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
-    meta = generate(a.out, a.scenes, a.closeups, a.heldout_scenes, a.heldout_closeups, parse_hw(a.size, "--size"),
-                    a.pairs, a.seed)
+    meta = generate(
+        a.out, a.scenes, a.closeups, a.heldout_scenes, a.heldout_closeups, parse_hw(a.size, "--size"), a.pairs, a.seed
+    )
     print(json.dumps(meta))
     return 0
 

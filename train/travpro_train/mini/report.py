@@ -56,8 +56,9 @@ def fit_lookup(pairs: list[tuple[int, int]], n_classes: int, l2: float = LOOKUP_
     a = torch.tensor([p[0] for p in pairs])
     b = torch.tensor([p[1] for p in pairs])
     v = torch.zeros(n_classes, dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([v], lr=1.0, max_iter=500, tolerance_grad=1e-12, tolerance_change=1e-14,
-                            line_search_fn="strong_wolfe")
+    opt = torch.optim.LBFGS(
+        [v], lr=1.0, max_iter=500, tolerance_grad=1e-12, tolerance_change=1e-14, line_search_fn="strong_wolfe"
+    )
 
     def closure():
         opt.zero_grad()
@@ -118,8 +119,12 @@ def accuracy_report(scored: list[tuple[str | None, float, float]]) -> dict:
             e[0] += 1
             e[1] += ok
     n = len(scored)
-    return {"pairs": n, "accuracy": correct / n if n else None, "skipped": 0,
-            "relations": {k: {"pairs": v[0], "accuracy": v[1] / v[0]} for k, v in sorted(rel.items())}}
+    return {
+        "pairs": n,
+        "accuracy": correct / n if n else None,
+        "skipped": 0,
+        "relations": {k: {"pairs": v[0], "accuracy": v[1] / v[0]} for k, v in sorted(rel.items())},
+    }
 
 
 def torch_eval(model, size, split_dir: str) -> dict:
@@ -149,8 +154,9 @@ def torch_eval(model, size, split_dir: str) -> dict:
     for r in _rows(os.path.join(split_dir, "nonground.jsonl")):
         _, pi, _ = maps(r["image"])
         m = read_mask(os.path.join(split_dir, r["mask"]))
-        up = F.interpolate(torch.from_numpy(pi.astype(np.float64))[None, None], size=m.shape, mode="bilinear",
-                           align_corners=False)[0, 0].numpy()
+        up = F.interpolate(
+            torch.from_numpy(pi.astype(np.float64))[None, None], size=m.shape, mode="bilinear", align_corners=False
+        )[0, 0].numpy()
         scores.append(up.ravel())
         labels.append(m.ravel())
     out["nonground_auroc"] = float(roc_auc_score(np.concatenate(labels), np.concatenate(scores))) if scores else None
@@ -176,20 +182,28 @@ def eval_gap(travpro: dict, torch_: dict) -> float:
     return max(gaps)
 
 
-METHODS = [("teacher", "Teacher maps d̂"), ("student", "Student (travpro)"), ("lookup", "SemLk (class lookup)"),
-           ("untrained", "Untrained student")]
+METHODS = [
+    ("teacher", "Teacher maps d̂"),
+    ("student", "Student (travpro)"),
+    ("lookup", "SemLk (class lookup)"),
+    ("untrained", "Untrained student"),
+]
 
 
 def markdown(rep: dict, relations: list[str]) -> str:
     short = [r.replace(">", " > ") for r in relations]
-    lines = ["| Method | " + " | ".join(short) + " | Mean | π AUROC |",
-             "|---" * (len(relations) + 3) + "|"]
+    lines = ["| Method | " + " | ".join(short) + " | Mean | π AUROC |", "|---" * (len(relations) + 3) + "|"]
     for key, name in METHODS:
         m = rep[key]
         cells = [f"{m['relations'][r]['accuracy']:.3f}" if r in m["relations"] else "–" for r in relations]
         au = m.get("nonground_auroc")
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {m['accuracy']:.3f} | "
-                     + (f"{au:.3f}" if au is not None else "–") + " |")
+        lines.append(
+            f"| {name} | "
+            + " | ".join(cells)
+            + f" | {m['accuracy']:.3f} | "
+            + (f"{au:.3f}" if au is not None else "–")
+            + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -221,9 +235,16 @@ def make_backbone(path: str, size=(128, 224), hidden=96, layers=3, heads=3, seed
 
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
-    cfg = DINOv3ViTConfig(hidden_size=hidden, num_hidden_layers=layers, num_attention_heads=heads,
-                          intermediate_size=2 * hidden, patch_size=16, num_register_tokens=4, image_size=list(size),
-                          rope_theta=100.0)
+    cfg = DINOv3ViTConfig(
+        hidden_size=hidden,
+        num_hidden_layers=layers,
+        num_attention_heads=heads,
+        intermediate_size=2 * hidden,
+        patch_size=16,
+        num_register_tokens=4,
+        image_size=list(size),
+        rope_theta=100.0,
+    )
     model = DINOv3ViTModel(cfg).eval()
     gen = torch.Generator().manual_seed(seed)
     with torch.no_grad():
@@ -284,8 +305,12 @@ def main(argv=None) -> int:
             json.dump(r, f, indent=1)
     else:
         rep = assemble(args.out)
-        print(json.dumps({k: rep[k]["accuracy"] for k in ("teacher", "student", "lookup", "untrained")}
-                         | {"eval_gap": rep["eval_gap"]}))
+        print(
+            json.dumps(
+                {k: rep[k]["accuracy"] for k in ("teacher", "student", "lookup", "untrained")}
+                | {"eval_gap": rep["eval_gap"]}
+            )
+        )
     return 0
 
 
