@@ -1,7 +1,6 @@
 """Shared test data: a tiny random DINOv3 backbone and a small manifest (no download)."""
 
 import json
-import math
 import os
 
 import numpy as np
@@ -9,26 +8,10 @@ import pytest
 import torch
 from PIL import Image
 
+from travpro_train.random_init import randomize
+
 SIZE = (64, 96)  # the model's input (H, W): a 4 × 6 patch grid
 GRID = (3, 4)  # divides neither 4 nor 6
-
-
-def randomize(model, gen):
-    """Weights of a realistic scale (HF's init leaves LayerScale at 1 and tokens tiny), as make_fixtures.py."""
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if name.endswith("mask_token"):
-                continue
-            if "layer_scale" in name:
-                p.copy_(0.1 + 0.5 * torch.rand(p.shape, generator=gen))
-            elif "norm" in name and name.endswith("weight"):
-                p.copy_(1.0 + 0.2 * torch.randn(p.shape, generator=gen))
-            elif name.endswith("bias"):
-                p.copy_(0.2 * torch.randn(p.shape, generator=gen))
-            elif p.dim() >= 2 and "token" not in name:
-                p.copy_(torch.randn(p.shape, generator=gen) / math.sqrt(int(np.prod(p.shape[1:]))))
-            else:
-                p.copy_(torch.randn(p.shape, generator=gen))
 
 
 def make_backbone(path, seed=3):

@@ -231,9 +231,9 @@ def make_backbone(path: str, size=(128, 224), hidden=96, layers=3, heads=3, seed
     """A tiny DINOv3ViTModel (patch 16, 4 registers) with random weights of a realistic scale (LayerScale
     0.1–0.6, norms ≈ 1, fan-in-scaled matrices: HF's init leaves LayerScale at 1 and tokens tiny), saved with
     save_pretrained. It is frozen during training: only LoRA and the heads learn."""
-    import math
-
     from transformers import DINOv3ViTConfig, DINOv3ViTModel
+
+    from travpro_train.random_init import randomize
 
     cfg = DINOv3ViTConfig(
         hidden_size=hidden,
@@ -246,21 +246,7 @@ def make_backbone(path: str, size=(128, 224), hidden=96, layers=3, heads=3, seed
         rope_theta=100.0,
     )
     model = DINOv3ViTModel(cfg).eval()
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name, p in model.named_parameters():
-            if name.endswith("mask_token"):
-                continue
-            if "layer_scale" in name:
-                p.copy_(0.1 + 0.5 * torch.rand(p.shape, generator=gen))
-            elif "norm" in name and name.endswith("weight"):
-                p.copy_(1.0 + 0.2 * torch.randn(p.shape, generator=gen))
-            elif name.endswith("bias"):
-                p.copy_(0.2 * torch.randn(p.shape, generator=gen))
-            elif p.dim() >= 2 and "token" not in name:
-                p.copy_(torch.randn(p.shape, generator=gen) / math.sqrt(int(np.prod(p.shape[1:]))))
-            else:
-                p.copy_(torch.randn(p.shape, generator=gen))
+    randomize(model, torch.Generator().manual_seed(seed))
     model.save_pretrained(path, safe_serialization=True)
     return path
 
