@@ -4,12 +4,12 @@
 # trained on the procedural mini dataset at 128 × 224, grid 8 × 14), packed by `travpro convert` (f32). It
 # is not the paper's model.
 #
-#   bash tools/make_demo.sh [OUT]     OUT: the mini run's directory (default target/demo-mini); ~12 min of
+#   bash tools/make_demo.sh [OUT]     OUT: the mini run's directory (default target/demo-mini); ~9 min of
 #                                     CPU on 2 cores, creating the pinned venv first if needed
 #
-# The file committed was made this way; the SHA-256 of its content (the travpro config and every tensor's
-# name and bytes, in name order: the file's own bytes are not reproducible, as `travpro convert` writes the
-# safetensors metadata map in hash-map order) is checked below. PyTorch's CPU kernels may round differently
+# The file committed was made this way (re-run on 2026-12-15: the same content, and since `travpro convert`
+# writes sorted safetensors headers, the same bytes: `git status` stays clean); the SHA-256 of its content
+# (the travpro config and every tensor's name and bytes, in name order) is checked below. PyTorch's CPU kernels may round differently
 # on another CPU, so there the weights can differ in their last bits: the script says so, writes the file
 # anyway, and OUT/report.md shows whether the student is as good.
 set -euo pipefail
