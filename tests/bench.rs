@@ -327,8 +327,9 @@ fn fake_schedule(
 }
 
 /// The budget (30 s by default): ViT-B on lavapipe (~73 s a forward) stops at one run per
-/// figure, 4 forwards (the first timed run unwarmed); a GPU (2 ms) does every run asked for;
-/// no budget means every run on any device.
+/// figure, 3 forwards (the first pair in flight: batch 0 is the unwarmed timed run, the pair the
+/// stream; then one profiled run); a GPU (2 ms) does every run asked for; no budget means every
+/// run on any device.
 #[test]
 fn budget_stops_adding_runs_once_every_figure_has_one() {
     let (s, r) = fake_schedule(73.0, Some(30.0));
@@ -342,7 +343,7 @@ fn budget_stops_adding_runs_once_every_figure_has_one() {
         (0, 1, 2, 1)
     );
     assert!(!s.warmed);
-    assert_eq!(r.forwards, 4, "one timed, two in flight, one profiled");
+    assert_eq!(r.forwards, 3, "the first pair in flight, one profiled");
     assert_eq!(s.latencies, vec![73.0]);
     assert_eq!(s.pipelined_s, 146.0);
 
@@ -362,8 +363,8 @@ fn budget_stops_adding_runs_once_every_figure_has_one() {
     );
     assert_eq!(
         r.forwards,
-        2 + 10 + 1 + 10 + 3,
-        "the untimed slot-1 run included"
+        2 + 10 + 10 + 3,
+        "the warm-up pair built both slots"
     );
 
     // 0.5 s a forward (a small model on a CPU driver): warm, then cut by the deadlines
@@ -376,8 +377,9 @@ fn budget_stops_adding_runs_once_every_figure_has_one() {
     assert_eq!(s.profile_runs, 3);
     assert!(r.clock - 100.0 <= 30.0 + 0.5);
 
-    let (s, _) = fake_schedule(8.0, Some(30.0));
-    // 8 s: the first run is timed; timed until 12 s (2 runs), in flight until 21 s
+    // 8 s: the pair is kept (16 s); no further timed run (past 12 s); a fresh stream would
+    // end past 21 s, so the pair stands as the stream; profiled runs until 30 s (two)
+    let (s, r) = fake_schedule(8.0, Some(30.0));
     assert_eq!(
         (
             s.warmup_runs,
@@ -385,13 +387,64 @@ fn budget_stops_adding_runs_once_every_figure_has_one() {
             s.pipelined_batches,
             s.profile_runs
         ),
-        (0, 2, 2, 1)
+        (0, 1, 2, 2)
     );
+    assert_eq!(r.forwards, 4);
+
+    // 1.5 s: the pair is kept (3 s); timed runs until 12 s; a fresh stream until 21 s
+    let (s, r) = fake_schedule(1.5, Some(30.0));
+    assert_eq!(
+        (s.latencies.len(), s.pipelined_batches, s.profile_runs),
+        (7, 7, 3)
+    );
+    assert!(r.clock - 100.0 <= 30.0 + 1.5);
 
     let (s, r) = fake_schedule(73.0, None);
     assert_eq!(
         (s.latencies.len(), s.pipelined_batches, s.profile_runs),
         (10, 10, 3)
     );
-    assert_eq!(r.forwards, 10 + 10 + 3);
+    assert_eq!(r.forwards, 2 + 9 + 10 + 3);
+}
+
+/// Two batches in flight: reading batch 0 back waits for batch 0's submit only, not for batch 1
+/// queued behind it (it once waited for every submission, so a stream's first latency was two
+/// forwards). A forward of ~0.1–0.5 s here; the best of three ratios (noise only slows).
+#[test]
+fn reading_back_a_batch_does_not_wait_for_the_next_in_flight() {
+    use std::time::Instant;
+    let mut cfg = travpro::model::synthetic::vitb16_512_config(16);
+    cfg.backbone.hidden_size = 384;
+    cfg.backbone.num_attention_heads = 6;
+    cfg.backbone.intermediate_size = 1536;
+    cfg.backbone.num_hidden_layers = 1;
+    (cfg.heads.image_h, cfg.heads.image_w) = (256, 256);
+    (cfg.heads.grid_h, cfg.heads.grid_w) = (8, 8);
+    let w = travpro::model::synthetic::seeded_weights(&cfg, None).unwrap();
+    let mut s = Student::new(gpu(), &w).unwrap();
+    let pixels = travpro::model::synthetic::seeded_image(256, 256);
+    let f = [Frame::rgb(&pixels, 256, 256)];
+    let p = s.submit_frames(1, &f, false).unwrap();
+    s.finish(p).unwrap();
+    s.run_frames(&f, false).unwrap();
+    let mut best = f64::MAX;
+    for _ in 0..3 {
+        let t = Instant::now();
+        s.run_frames(&f, false).unwrap();
+        let one = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let p0 = s.submit_frames(0, &f, false).unwrap();
+        let p1 = s.submit_frames(1, &f, false).unwrap();
+        let m0 = s.finish(p0).unwrap();
+        let first = t.elapsed().as_secs_f64();
+        let m1 = s.finish(p1).unwrap();
+        let both = t.elapsed().as_secs_f64();
+        assert_eq!(m0[0].preference, m1[0].preference, "same frame, same maps");
+        eprintln!("one {one:.3} s, batch 0 of the pair {first:.3} s, both {both:.3} s");
+        best = best.min(first / one);
+    }
+    assert!(
+        best < 1.5,
+        "batch 0 took {best:.2}× a lone forward: it waited for batch 1"
+    );
 }

@@ -609,7 +609,19 @@ impl Gpu {
     }
 
     /// Maps `buf` (a readback buffer whose copy has been submitted), reads `len` floats, unmaps.
+    /// Waits for every submission so far.
     pub fn read_mapped(&self, buf: &wgpu::Buffer, len: usize) -> Result<Vec<f32>> {
+        self.read_mapped_after(buf, len, None)
+    }
+
+    /// [`Gpu::read_mapped`], waiting only for `submission` (the one that copied into `buf`) when
+    /// given: a batch read back while the next one is in flight does not wait for that one.
+    pub fn read_mapped_after(
+        &self,
+        buf: &wgpu::Buffer,
+        len: usize,
+        submission: Option<wgpu::SubmissionIndex>,
+    ) -> Result<Vec<f32>> {
         let bytes = (len * 4) as u64;
         let slice = buf.slice(..bytes.max(4));
         let (tx, rx) = std::sync::mpsc::channel();
@@ -617,7 +629,10 @@ impl Gpu {
             let _ = tx.send(r);
         });
         self.device
-            .poll(wgpu::PollType::wait_indefinitely())
+            .poll(wgpu::PollType::Wait {
+                submission_index: submission,
+                timeout: None,
+            })
             .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
         rx.recv()
             .map_err(|_| anyhow!("GPU readback never completed"))?

@@ -32,16 +32,17 @@ pub struct BenchOptions {
 /// two-in-flight batches until 70 %, profiled runs until 100 %; past its deadline a phase adds
 /// runs only while its figure has fewer than its minimum (1 timed run, 2 batches in flight, 1
 /// profiled run). So a fast device does every run asked for, and a slow one (ViT-B on lavapipe,
-/// about a minute a forward) does 4 forwards per batch size. A first run that takes
-/// [`SLOW_RUN_S`] or longer is kept as the first timed run instead of being thrown away as a
-/// warm-up: at that length, what a warm-up removes (lazy allocation, first-use caches:
-/// milliseconds) is noise.
+/// about a minute a forward) does 3 forwards per batch size: the first two batches go in flight
+/// together, and when the first takes [`SLOW_RUN_S`] or longer its latency is kept as the first
+/// timed run and the pair as the two-in-flight figure instead of being thrown away as warm-ups
+/// (at that length, what a warm-up removes — lazy allocation, first-use caches: milliseconds —
+/// is noise); then one profiled run.
 #[derive(Clone, Copy, Debug)]
 pub struct Budget {
     pub seconds: Option<f64>,
 }
 
-/// A first run at least this long counts as a timed run (see [`Budget`]).
+/// A first batch at least this long counts as a timed run (see [`Budget`]).
 pub const SLOW_RUN_S: f64 = 1.0;
 
 /// The phases of one batch size, with their share of the budget and the runs their figure needs.
@@ -112,8 +113,8 @@ pub struct Schedule {
     pub per_launch: Vec<(Family, f64, Cost)>,
 }
 
-/// Runs one batch size under `budget`: warm-up, timed runs, a two-in-flight stream, profiled
-/// runs (`profile`: the adapter has timestamp queries).
+/// Runs one batch size under `budget`: a first pair of batches in flight, warm-ups, timed runs,
+/// a two-in-flight stream, profiled runs (`profile`: the adapter has timestamp queries).
 pub fn schedule(
     r: &mut dyn Runs,
     opts: &BenchOptions,
@@ -123,14 +124,17 @@ pub fn schedule(
     let mut s = Schedule::default();
     let t0 = r.now();
     let since = |r: &dyn Runs| r.now() - t0;
-    // the first run: a warm-up, or on a slow device the first timed run
-    let t = r.now();
-    r.run()?;
-    let first = r.now() - t;
-    if first >= SLOW_RUN_S || opts.warmup == 0 {
+    // The first two batches go in flight together (both stream slots built): on a fast device
+    // they are warm-ups; on a slow one batch 0's latency (submit → read back; batch 1 waits
+    // behind it, its recording overlapped) is the first timed run and the pair is the stream.
+    let (first, pair) = first_pair(r)?;
+    let kept = first >= SLOW_RUN_S || opts.warmup == 0;
+    if kept {
         s.latencies.push(first);
+        s.pipelined_batches = 2;
+        s.pipelined_s = pair;
     } else {
-        s.warmup_runs = 1;
+        s.warmup_runs = 2;
         s.warmed = true;
         while budget.another(Phase::Warmup, s.warmup_runs, opts.warmup, since(r)) {
             r.run()?;
@@ -143,23 +147,28 @@ pub fn schedule(
         s.latencies.push(r.now() - t);
     }
     s.latencies.sort_by(f64::total_cmp);
-    // two slots: batch i + 1 is submitted before batch i is read back (after warm-ups, slot 1
-    // is built and run once first, untimed)
-    if s.warmed {
-        r.submit(1)?;
-        r.finish()?;
-    }
-    let t = r.now();
-    r.submit(0)?;
-    s.pipelined_batches = 1;
+    // a kept pair is the stream's figure unless a fresh stream would hold more batches before
+    // the deadline
     let asked = opts.iters.max(2);
-    while budget.another(Phase::Pipelined, s.pipelined_batches, asked, since(r)) {
-        r.submit(s.pipelined_batches % 2)?;
-        s.pipelined_batches += 1;
+    let fresh = !kept
+        || budget.another(
+            Phase::Pipelined,
+            s.pipelined_batches,
+            asked,
+            since(r) + pair,
+        );
+    if fresh {
+        let t = r.now();
+        r.submit(0)?;
+        s.pipelined_batches = 1;
+        while budget.another(Phase::Pipelined, s.pipelined_batches, asked, since(r)) {
+            r.submit(s.pipelined_batches % 2)?;
+            s.pipelined_batches += 1;
+            r.finish()?;
+        }
         r.finish()?;
+        s.pipelined_s = r.now() - t;
     }
-    r.finish()?;
-    s.pipelined_s = r.now() - t;
     if profile {
         while budget.another(Phase::Profiled, s.profile_runs, opts.profile_reps, since(r)) {
             let p = r.profile()?;
@@ -174,6 +183,18 @@ pub fn schedule(
         }
     }
     Ok(s)
+}
+
+/// Batches 0 and 1 submitted together into the two slots: (seconds until batch 0 is read back,
+/// seconds until both are).
+fn first_pair(r: &mut dyn Runs) -> Result<(f64, f64)> {
+    let t = r.now();
+    r.submit(0)?;
+    r.submit(1)?;
+    r.finish()?;
+    let first = r.now() - t;
+    r.finish()?;
+    Ok((first, r.now() - t))
 }
 
 /// [`Runs`] on the student with `batch` copies of one frame.
@@ -457,7 +478,8 @@ pub fn format(r: &BenchReport) -> String {
             if b.warmed {
                 format!("after {} warm-up", b.warmup_runs)
             } else {
-                "the first one unwarmed: a slow device".to_string()
+                "the first one unwarmed, the next batch in flight behind it: a slow device"
+                    .to_string()
             },
             b.pipelined_batches,
             b.profile_runs

@@ -291,7 +291,7 @@ fn reduced(
 }
 
 /// `--quick`'s timing budget: past it no further run is added once each figure has one
-/// ([`bench::Budget`]), so a slow driver costs four forwards at batch 1.
+/// ([`bench::Budget`]), so a slow driver costs three forwards at batch 1.
 pub const QUICK_BUDGET_S: f64 = 5.0;
 
 /// Runs every check on `gpu`, then times `model` (`model_name` for the report): at batch 1 and

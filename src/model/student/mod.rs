@@ -78,6 +78,8 @@ pub struct StudentOptions {
 pub struct Pending {
     key: (usize, usize),
     want_features: bool,
+    /// the submit that copies this batch's maps out: reading them back waits for it alone
+    submission: wgpu::SubmissionIndex,
 }
 
 impl Pending {
@@ -619,7 +621,7 @@ impl Student {
                 Some((total * cp) as u64 * fb),
             );
         }
-        g.queue.submit([enc.finish()]);
+        let submission = g.queue.submit([enc.finish()]);
         if let Some(e) = pollster::block_on(invalid.pop()) {
             bail!("GPU validation error while scoring a batch of {batch}: {e}");
         }
@@ -630,7 +632,11 @@ impl Student {
             );
         }
         plan.busy = true;
-        Ok(Pending { key, want_features })
+        Ok(Pending {
+            key,
+            want_features,
+            submission,
+        })
     }
 
     /// Waits for a submitted batch and reads its maps back.
@@ -653,7 +659,9 @@ impl Student {
             .get_mut(&pending.key)
             .ok_or_else(|| anyhow!("unknown batch"))?;
         plan.busy = false;
-        let data = self.gpu.read_mapped(&plan.readback, len)?;
+        let data = self
+            .gpu
+            .read_mapped_after(&plan.readback, len, Some(pending.submission))?;
         if self.gpu.unified_memory {
             // the batch is done with the frame buffer: map it for the slot's next frames now,
             // so that submit_frames finds it mapped and does not wait
