@@ -194,6 +194,14 @@ fn claims() -> Vec<Claim> {
         c(b, format!("K 1 ..= {MAX_BANK_K}, C 1 ..= {MAX_TOKEN_C} |")),
         c(b, format!("C 1 ..= {MAX_TOKEN_C}, ≤ {MAX_NPY_DIMS} header dimensions")),
         c(
+            b,
+            format!(
+                "(top level or a relation's) | 1 ..= {}; the pairs of every class pair of a spec together ≤ {} |",
+                travpro::pipeline::annotations::spec::MAX_PER_CLASS_PAIR,
+                travpro::pipeline::annotations::MAX_PAIRS
+            ),
+        ),
+        c(
             "reliability.md",
             format!(
                 "refuses images over {MAX_SIDE} pixels a\nside or {} GiB of pixels",

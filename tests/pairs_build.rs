@@ -931,6 +931,33 @@ fn spec_errors_exit_2_before_any_work() {
             String::new(),
             vec!["no [[semantic]] or [[image_labels]] source"],
         ),
+        (
+            format!("per_class_pair = 1000001\n{}", sem("")),
+            vec!["per_class_pair = 1000001 is outside travpro's bound 1..=1000000"],
+        ),
+        (
+            format!("per_class_pair = 0\n{}", sem("")),
+            vec!["per_class_pair = 0 is outside"],
+        ),
+        (
+            sem(r#"relations = [{ rule = "grass > mud", per_class_pair = 18446744073709551615 }]"#),
+            vec![
+                "\"grass > mud\"",
+                "per_class_pair = 18446744073709551615 is outside",
+            ],
+        ),
+        (
+            {
+                let six = sem(
+                    r#"relations = ["concrete, grass > mud, puddle", "concrete > grass", "mud > puddle"]"#,
+                );
+                format!(
+                    "per_class_pair = 1000000\n{six}{}",
+                    six.replace("name = \"s\"", "name = \"t\"")
+                )
+            },
+            vec!["ask for 12000000 pairs, over travpro's bound 10000000"],
+        ),
     ];
     for (k, (body, want)) in cases.iter().enumerate() {
         let spec = root.join(format!("bad{k}.toml"));

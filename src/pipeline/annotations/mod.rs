@@ -26,6 +26,10 @@ use spec::{Kind, Source, Spec, Values};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
+/// The most pairs one spec may ask for, over every class pair of every source (about 2 GB of
+/// JSONL; the paper's teacher is fit on 22,800).
+pub const MAX_PAIRS: u64 = 10_000_000;
+
 /// A source with its images and class pairs.
 pub struct Planned {
     pub listed: Vec<Listed>,
@@ -56,7 +60,7 @@ pub struct Built {
     pub warnings: Vec<String>,
 }
 
-fn expand(src: &Source, labels: &[String], per_class_pair: u64) -> Result<Vec<ClassPair>> {
+pub fn expand(src: &Source, labels: &[String], per_class_pair: u64) -> Result<Vec<ClassPair>> {
     let ctx = || format!("{} {:?}", src.kind_name(), src.name);
     match &src.kind {
         Kind::Semantic(sem) => {
@@ -116,6 +120,18 @@ pub fn plan(spec_path: &Path, name: &str) -> Result<Plan> {
         name: name.to_string(),
         sources,
     };
+    let total: u64 = plan
+        .sources
+        .iter()
+        .flat_map(|p| &p.pairs)
+        .map(|c| c.count)
+        .sum();
+    if total > MAX_PAIRS {
+        bail!(
+            "{}: the relations ask for {total} pairs, over travpro's bound {MAX_PAIRS}",
+            spec_path.display()
+        );
+    }
     plan.check_paths()?;
     files::check_outputs(&plan.spec.root, name, &plan.masks())?;
     Ok(plan)

@@ -183,6 +183,18 @@ pub struct Spec {
     pub hash: u64,
 }
 
+/// The most pairs one class pair may ask for (the paper samples 150 and 2,000), so that no spec
+/// asks for an allocation it cannot get.
+pub const MAX_PER_CLASS_PAIR: u64 = 1_000_000;
+
+/// Whether `n` pairs per class pair are within 1 ..= [`MAX_PER_CLASS_PAIR`].
+fn check_count(n: u64, what: &str) -> Result<()> {
+    if !(1..=MAX_PER_CLASS_PAIR).contains(&n) {
+        bail!("{what}per_class_pair = {n} is outside travpro's bound 1..={MAX_PER_CLASS_PAIR}");
+    }
+    Ok(())
+}
+
 // ------------------------------------------------------------------ the TOML form
 
 fn default_per_class_pair() -> u64 {
@@ -484,8 +496,8 @@ fn rules(raw: Vec<RawRelation>, source: &str) -> Result<Vec<Rule>> {
                     bail!("{source}: two relations are named {n:?}");
                 }
             }
-            if r.per_class_pair == Some(0) {
-                bail!("{source}: relation {:?}: per_class_pair = 0", r.rule);
+            if let Some(n) = r.per_class_pair {
+                check_count(n, &format!("{source}: relation {:?}: ", r.rule))?;
             }
             Ok(Rule {
                 text: r.rule,
@@ -554,9 +566,7 @@ pub fn parse(text: &str, path: &Path) -> Result<Spec> {
             raw.min_region
         );
     }
-    if raw.per_class_pair == 0 {
-        bail!("{}: per_class_pair = 0", ctx());
-    }
+    check_count(raw.per_class_pair, &format!("{}: ", ctx()))?;
     // `pairs.toml` alone: its folder is the current one
     let folder = path
         .parent()
