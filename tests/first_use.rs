@@ -843,3 +843,24 @@ fn ground_masks_mirror_the_site_names_too() {
     assert_eq!(by[0]["counted_tokens"].as_f64().unwrap(), n[1] as f64);
     assert_eq!(by[1]["counted_tokens"].as_f64().unwrap(), n[2] as f64);
 }
+
+/// No adapter: the hint names what the backend asked for needs (a fresh Debian with lavapipe has no
+/// EGL, so WGPU_BACKEND=gl finds nothing there: checked in a debootstrap chroot, 2026-12-21).
+#[test]
+fn no_adapter_hint_names_the_packages_of_the_backend_asked_for() {
+    use travpro::gpu::no_adapter_hint;
+    for gl in ["gl", "GL", "opengl", "gles", "gl,gles"] {
+        let h = no_adapter_hint(Some(gl));
+        assert!(
+            h.contains("libegl-mesa0") && h.contains("libgl1-mesa-dri"),
+            "{gl}: {h}"
+        );
+    }
+    for vk in [None, Some("vulkan"), Some("vulkan,gl"), Some("vk")] {
+        let h = no_adapter_hint(vk);
+        assert!(
+            h.contains("mesa-vulkan-drivers") && !h.contains("egl"),
+            "{vk:?}: {h}"
+        );
+    }
+}

@@ -169,10 +169,19 @@ pub fn selected_gpu() -> Option<usize> {
     }
 }
 
-fn no_adapter_hint() -> String {
-    "on Linux install a Vulkan driver (e.g. `apt-get install mesa-vulkan-drivers` for the CPU \
-     driver lavapipe)"
-        .to_string()
+/// What to install when no adapter is found under `WGPU_BACKEND` (`backend`, as given).
+pub fn no_adapter_hint(backend: Option<&str>) -> String {
+    let gl = backend.is_some_and(|b| wgpu::Backends::from_comma_list(b) == wgpu::Backends::GL);
+    if gl {
+        // the GL backend needs EGL and a Mesa GL driver, none of which a Vulkan driver brings
+        "on Linux install EGL and Mesa's GL drivers (e.g. `apt-get install libegl1 libegl-mesa0 \
+         libgl1-mesa-dri` for llvmpipe), or unset WGPU_BACKEND for Vulkan"
+            .to_string()
+    } else {
+        "on Linux install a Vulkan driver (e.g. `apt-get install mesa-vulkan-drivers` for the CPU \
+         driver lavapipe)"
+            .to_string()
+    }
 }
 
 /// Which of `adapters` a command uses: `index` (`--gpu N`), else the first whose name contains
@@ -209,7 +218,7 @@ pub fn choose_adapter(adapters: &[wgpu::Adapter], index: Option<usize>) -> Resul
     if adapters.is_empty() {
         bail!(
             "no GPU adapter found under WGPU_BACKEND={backend}; {}",
-            no_adapter_hint()
+            no_adapter_hint(std::env::var("WGPU_BACKEND").ok().as_deref())
         );
     }
     if let Ok(name) = std::env::var("WGPU_ADAPTER_NAME") {
