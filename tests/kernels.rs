@@ -47,19 +47,7 @@ fn catalog_matches_the_checked_in_list() {
 fn every_kernel_validates_and_writes_spirv() {
     for k in ops::catalog() {
         let key = k.key();
-        let src = k.full_wgsl().unwrap();
-        let (module, info) = parse(&key, &src);
-        let mut constants = naga::back::PipelineConstants::default();
-        for (name, value) in k.constants() {
-            constants.insert(name.to_string(), *value);
-        }
-        let (module, info) = naga::back::pipeline_constants::process_overrides(
-            &module,
-            &info,
-            Some((naga::ShaderStage::Compute, k.entry_point())),
-            &constants,
-        )
-        .unwrap_or_else(|e| panic!("{key}: override constants: {e}"));
+        let (module, info) = common::naga_module(&k);
         naga::back::spv::write_vec(&module, &info, &naga::back::spv::Options::default(), None)
             .unwrap_or_else(|e| panic!("{key}: SPIR-V: {e}"));
         assert!(

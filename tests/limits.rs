@@ -19,25 +19,7 @@ struct Needs {
 
 fn needs(k: &KernelSource) -> Needs {
     let key = k.key();
-    let src = k.full_wgsl().unwrap();
-    let module = naga::front::wgsl::parse_str(&src).unwrap_or_else(|e| panic!("{key}: {e}"));
-    let info = naga::valid::Validator::new(
-        naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::all(),
-    )
-    .validate(&module)
-    .unwrap_or_else(|e| panic!("{key}: {e}"));
-    let mut constants = naga::back::PipelineConstants::default();
-    for (name, value) in k.constants() {
-        constants.insert(name.to_string(), *value);
-    }
-    let (module, info) = naga::back::pipeline_constants::process_overrides(
-        &module,
-        &info,
-        Some((naga::ShaderStage::Compute, k.entry_point())),
-        &constants,
-    )
-    .unwrap_or_else(|e| panic!("{key}: {e}"));
+    let (module, info) = common::naga_module(k);
     let (index, entry) = module
         .entry_points
         .iter()

@@ -138,6 +138,24 @@ pub fn collect_masks(inputs: &[PathBuf], out: &Path) -> Result<(Vec<Job>, Vec<St
     collect_filtered(inputs, out, &["png"], true)
 }
 
+/// Every entry below `top` (links followed), sorted by file name, never entering the folder whose
+/// canonical path is `skip` (an output folder inside the inputs).
+pub fn walk_sorted(
+    top: &Path,
+    skip: Option<PathBuf>,
+) -> impl Iterator<Item = walkdir::Result<walkdir::DirEntry>> {
+    walkdir::WalkDir::new(top)
+        .follow_links(true)
+        .sort_by_file_name()
+        .into_iter()
+        .filter_entry(move |e| {
+            e.depth() == 0
+                || !e.file_type().is_dir()
+                || skip.is_none()
+                || e.path().canonicalize().ok() != skip
+        })
+}
+
 fn collect_filtered(
     inputs: &[PathBuf],
     out: &Path,
@@ -178,18 +196,8 @@ fn collect_filtered(
     for (arg, input) in inputs.iter().enumerate() {
         if input.is_dir() {
             let mut found: Vec<PathBuf> = Vec::new();
-            let walk = walkdir::WalkDir::new(input)
-                .follow_links(true)
-                .sort_by_file_name()
-                .into_iter()
-                .filter_entry(|e| {
-                    // the output directory (e.g. `-o IN/out IN`) is never walked
-                    e.depth() == 0
-                        || !e.file_type().is_dir()
-                        || out_c.is_none()
-                        || e.path().canonicalize().ok() != out_c
-                });
-            for entry in walk {
+            // the output directory (e.g. `-o IN/out IN`) is never walked
+            for entry in walk_sorted(input, out_c.clone()) {
                 match entry {
                     Ok(e)
                         if e.file_type().is_file()

@@ -76,3 +76,30 @@ pub fn packed_a(dir: &Path) -> (PathBuf, travpro::model::StudentWeights) {
     w.write_packed(&p, safetensors::Dtype::F32).unwrap();
     (p, w)
 }
+
+/// `k`'s WGSL parsed and validated by naga (errors shown against the source), then its override
+/// constants applied for its entry point: the module a driver is given.
+pub fn naga_module(k: &travpro::ops::KernelSource) -> (naga::Module, naga::valid::ModuleInfo) {
+    let key = k.key();
+    let src = k.full_wgsl().unwrap();
+    let module = naga::front::wgsl::parse_str(&src)
+        .unwrap_or_else(|e| panic!("{key} does not parse:\n{}", e.emit_to_string(&src)));
+    let info = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::all(),
+    )
+    .validate(&module)
+    .unwrap_or_else(|e| panic!("{key} does not validate:\n{}", e.emit_to_string(&src)));
+    let mut constants = naga::back::PipelineConstants::default();
+    for (name, value) in k.constants() {
+        constants.insert(name.to_string(), *value);
+    }
+    let (module, info) = naga::back::pipeline_constants::process_overrides(
+        &module,
+        &info,
+        Some((naga::ShaderStage::Compute, k.entry_point())),
+        &constants,
+    )
+    .unwrap_or_else(|e| panic!("{key}: override constants: {e}"));
+    (module.into_owned(), info.into_owned())
+}

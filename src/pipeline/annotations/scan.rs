@@ -31,19 +31,8 @@ fn walk(root: &Path, images: &str, exts: &[String], skip: &Path) -> Result<Vec<S
     if !top.is_dir() {
         bail!("{}: no such folder (`images` = {images:?})", top.display());
     }
-    let skip_c = skip.canonicalize().ok();
     let mut found: Vec<PathBuf> = Vec::new();
-    let walker = walkdir::WalkDir::new(&top)
-        .follow_links(true)
-        .sort_by_file_name()
-        .into_iter()
-        .filter_entry(|e| {
-            e.depth() == 0
-                || !e.file_type().is_dir()
-                || skip_c.is_none()
-                || e.path().canonicalize().ok() != skip_c
-        });
-    for entry in walker {
+    for entry in crate::pipeline::inputs::walk_sorted(&top, skip.canonicalize().ok()) {
         let e = entry.map_err(|e| anyhow!("walking {}: {e}", top.display()))?;
         let ext_ok = e
             .path()
