@@ -7,11 +7,16 @@
 #   bash tools/make_demo.sh [OUT]     OUT: the mini run's directory (default target/demo-mini); ~9 min of
 #                                     CPU on 2 cores, creating the pinned venv first if needed
 #
-# The file committed was made this way (re-run on 2026-12-15: the same content, and since `travpro convert`
-# writes sorted safetensors headers, the same bytes: `git status` stays clean); the SHA-256 of its content
-# (the travpro config and every tensor's name and bytes, in name order) is checked below. PyTorch's CPU kernels may round differently
-# on another CPU, so there the weights can differ in their last bits: the script says so, writes the file
-# anyway, and OUT/report.md shows whether the student is as good.
+# The file committed was made this way at a244e3a (2026-12-15, re-run then: the same content, and since
+# `travpro convert` writes sorted safetensors headers, the same bytes), when the mini generator still sampled
+# its own pairs. Since the mini dataset goes through `travpro pairs` (and, 2026-12-21, the training relations
+# gained gravel_dry > grass_dry) this script makes another student: its content hash differs from the one
+# below, and on the same held-out pairs it ranks 0.771 where the committed file ranks 0.879
+# (benches/results/2026-12-21-mini-run-builder-pairs.md), so the committed file is kept on purpose; `git
+# checkout weights/demo.safetensors` restores it after a run. The SHA-256 below is the committed file's
+# content (the travpro config and every tensor's name and bytes, in name order). PyTorch's CPU kernels may
+# round differently on another CPU type, so even at a244e3a the hash held on one host type only: the script
+# says when it differs, writes the file anyway, and OUT/report.md shows how good the student is.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-target/demo-mini}
@@ -32,7 +37,7 @@ PY
 }
 # the run.sh defaults, whatever the caller's environment holds
 env -u STEPS -u K -u HIDDEN -u LAYERS -u HEADS -u LR_LORA -u LR_HEADS -u SCENES -u CLOSEUPS -u AUGMENT \
-  -u AUG_STRENGTH -u AUG_HUE SEED=0 bash examples/mini/run.sh "$OUT"
+  -u AUG_STRENGTH -u AUG_HUE -u WD -u WR SEED=0 bash examples/mini/run.sh "$OUT"
 cp "$OUT/run.safetensors" weights/demo.safetensors
 got=$(content_sha256 weights/demo.safetensors)
 bytes=$(stat -c %s weights/demo.safetensors)

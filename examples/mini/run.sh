@@ -14,7 +14,8 @@
 # Knobs (environment): STEPS (student steps, default 4000), SEED (the student's --seed, 0; the dataset is
 # fixed), K (prototypes, 48), HIDDEN/LAYERS/HEADS (the tiny DINOv3: 96/3/3), LR_LORA/LR_HEADS (1e-3/3e-3),
 # SCENES/CLOSEUPS (training split: 120/60), AUGMENT (1: the student trains with --augment, 0: without),
-# AUG_STRENGTH/AUG_HUE (its --augment-strength/--augment-hue: 1/60), TRAVPRO_BIN (the travpro binary,
+# AUG_STRENGTH/AUG_HUE (its --augment-strength/--augment-hue: 1/60), WD/WR (its --wd/--wr, the weights of
+# L_dist and L_rank: 3/3), TRAVPRO_BIN (the travpro binary,
 # default target/release/travpro).
 set -euo pipefail
 OUT=${1:?usage: bash examples/mini/run.sh OUT}
@@ -94,7 +95,7 @@ rm -rf "$OUT/backbone" "$OUT/run" "$OUT/run_untrained"
 $PY -m travpro_train.mini.report backbone "$OUT/backbone" --hidden ${HIDDEN:-96} --layers ${LAYERS:-3} --heads ${HEADS:-3}
 $TT student -q --data "$OUT/manifest.jsonl" --backbone "$OUT/backbone" -o "$OUT/run" --steps $STEPS --batch 8 \
     --lr-lora ${LR_LORA:-1e-3} --lr-heads ${LR_HEADS:-3e-3} --cdim 64 --grid $GRID --size $SIZE \
-    --seed $SEED --save-every $STEPS --log-every 50 \
+    --seed $SEED --save-every $STEPS --log-every 50 --wd ${WD:-3} --wr ${WR:-3} \
     $( [ "${AUGMENT:-1}" = 1 ] && echo --augment --augment-strength ${AUG_STRENGTH:-1} --augment-hue ${AUG_HUE:-60} )
 stage student
 

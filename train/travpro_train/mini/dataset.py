@@ -71,6 +71,9 @@ TRAIN_SEM = [
     "gravel_dry>soil_dry",
     "asphalt_dry>soil_dry",
     "grass_dry>soil_dry",
+    # without it no training relation orders grass against asphalt or gravel, so the held-out
+    # asphalt_dry > grass_dry followed from nothing and was a coin flip per seed (teacher 0.525)
+    "gravel_dry>grass_dry",
     "soil_dry>soil_puddle",
     "gravel_dry>gravel_puddle",
     "asphalt_dry>asphalt_puddle",
