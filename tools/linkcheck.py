@@ -73,6 +73,17 @@ def check_book(book):
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 
 
+def local_links(path):
+    """(link, its path) of every link in the Markdown file `path` outside code blocks that has no
+    scheme and a path (anchors alone and URLs are left out)."""
+    with open(path, encoding="utf-8") as fh:
+        text = re.sub(r"```.*?```", "", fh.read(), flags=re.S)
+    for link in LINK.findall(text):
+        u = urllib.parse.urlsplit(link)
+        if not u.scheme and u.path:
+            yield link, u.path
+
+
 def check_sources(src):
     broken = []
     root = os.path.abspath(src)
@@ -81,13 +92,8 @@ def check_sources(src):
             if not f.endswith(".md"):
                 continue
             full = os.path.join(dirpath, f)
-            with open(full, encoding="utf-8") as fh:
-                text = re.sub(r"```.*?```", "", fh.read(), flags=re.S)
-            for link in LINK.findall(text):
-                u = urllib.parse.urlsplit(link)
-                if u.scheme or not u.path:
-                    continue
-                target = os.path.abspath(os.path.join(dirpath, u.path))
+            for link, path in local_links(full):
+                target = os.path.abspath(os.path.join(dirpath, path))
                 if not target.startswith(root + os.sep):
                     broken.append(f"{os.path.relpath(full, src)}: {link}: outside the book")
     return broken
@@ -96,13 +102,8 @@ def check_sources(src):
 def check_pages(pages):
     broken = []
     for page in pages:
-        with open(page, encoding="utf-8") as fh:
-            text = re.sub(r"```.*?```", "", fh.read(), flags=re.S)
-        for link in LINK.findall(text):
-            u = urllib.parse.urlsplit(link)
-            if u.scheme or not u.path:
-                continue
-            if not os.path.exists(os.path.join(os.path.dirname(page), urllib.parse.unquote(u.path))):
+        for link, path in local_links(page):
+            if not os.path.exists(os.path.join(os.path.dirname(page), urllib.parse.unquote(path))):
                 broken.append(f"{page}: {link}: no such file")
     return broken
 
