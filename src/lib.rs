@@ -51,5 +51,5 @@ pub use pipeline::engine::{Engine, EngineOptions, SiteId};
 
 /// The demo model shipped in `weights/`: the mini pipeline's student (`examples/mini/run.sh`, a tiny
 /// DINOv3 trained on the procedural mini dataset at 128 × 224; not the paper's model). It makes the
-/// guide's first commands work on a fresh clone; `tools/make_demo.sh` made it (2026-12-15).
+/// guide's first commands work on a fresh clone; `tools/make_demo.sh` made it (2026-12-22).
 pub const DEMO_MODEL: &[u8] = include_bytes!("../weights/demo.safetensors");

@@ -7,20 +7,17 @@
 #   bash tools/make_demo.sh [OUT]     OUT: the mini run's directory (default target/demo-mini); ~9 min of
 #                                     CPU on 2 cores, creating the pinned venv first if needed
 #
-# The file committed was made this way at a244e3a (2026-12-15, re-run then: the same content, and since
-# `travpro convert` writes sorted safetensors headers, the same bytes), when the mini generator still sampled
-# its own pairs. Since the mini dataset goes through `travpro pairs` (and, 2026-12-21, the training relations
-# gained gravel_dry > grass_dry) this script makes another student: its content hash differs from the one
-# below, and on the same held-out pairs it ranks 0.771 where the committed file ranks 0.879
-# (benches/results/2026-12-21-mini-run-builder-pairs.md), so the committed file is kept on purpose; `git
-# checkout weights/demo.safetensors` restores it after a run. The SHA-256 below is the committed file's
-# content (the travpro config and every tensor's name and bytes, in name order). PyTorch's CPU kernels may
-# round differently on another CPU type, so even at a244e3a the hash held on one host type only: the script
-# says when it differs, writes the file anyway, and OUT/report.md shows how good the student is.
+# The file committed was made this way on 2026-12-22 (the mini dataset's training skies varying, the pairs of
+# `travpro pairs`; seed 0's student: 0.914 on the held-out pairs, π AUROC 0.983,
+# benches/results/2026-12-22-mini-run-sky-variety.md); the same script's run and the seed-0 run of that
+# file gave the same content, and since `travpro convert` writes sorted safetensors headers, the same bytes.
+# The SHA-256 below is that content (the travpro config and every tensor's name and bytes, in name order).
+# PyTorch's CPU kernels may round differently on another CPU type, so the hash holds on one host type only:
+# the script says when it differs, writes the file anyway, and OUT/report.md shows how good the student is.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-target/demo-mini}
-WANT_SHA256=d60a7704cc80c18c9a24a180a96cafd8d746196ddf99005106638d68ac2f8934
+WANT_SHA256=69d47bcdd1ed1030dbde0daf5c5ac479ee77d7c8f67dba1a6aab271eed22256e
 source .ci/venv.sh
 content_sha256() {
   "$VENV/bin/python" - "$1" <<'PY'

@@ -125,6 +125,32 @@ def test_conditions_and_domains_look_different(mini):
     assert sky["train"][2] - sky["heldout"][2] > 40  # a blue sky vs a dusk sky
 
 
+def test_training_skies_vary_and_the_heldout_sky_is_fixed(mini):
+    """Each training image's sky (what its puddles and wet sheen reflect) mixes towards its own random colour;
+    the held-out domain's sky is the domain's, drawing nothing from the image's generator (so the held-out
+    images are what they were before the training skies varied)."""
+    rng = np.random.default_rng(5)
+    before = rng.bit_generator.state
+    top, bottom = ds.sky_colours(rng, ds.DOMAINS["heldout"])
+    assert rng.bit_generator.state == before
+    assert np.array_equal(bottom, np.float32(ds.DOMAINS["heldout"]["sky"][1]))
+    base = np.float32(ds.DOMAINS["train"]["sky"][1])
+    bottoms = np.stack([ds.sky_colours(np.random.default_rng(i), ds.DOMAINS["train"])[1] for i in range(400)])
+    mix = np.abs(bottoms - base).max(1)
+    assert mix.max() <= ds.DOMAINS["train"]["sky_vary"] * (base.max() - 0.35) + 1e-6  # the mix's bound
+    assert (mix > 0.1).mean() > 0.5 and bottoms.std(0).min() > 0.05
+    out, _ = mini
+    spread = {}
+    for split in ("train", "heldout"):  # the sky's chromaticity per scene (the light gain divides out)
+        chroma = []
+        for r in rows(os.path.join(out, split, "scenes.jsonl")):
+            px = png(os.path.join(out, split, r["image"]))[png(os.path.join(out, split, r["labels"])) == 0]
+            c = px.astype(float).mean(0)
+            chroma.append(c / c.sum())
+        spread[split] = np.stack(chroma).std(0).max()
+    assert spread["train"] > 2 * spread["heldout"], spread
+
+
 def test_generation_is_deterministic(mini, tmp_path):
     out, _ = mini
     ds.generate(

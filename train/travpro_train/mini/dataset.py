@@ -5,9 +5,11 @@
 
 Scenes (H × W, default 128 × 224) have a sky above a tilted horizon, ground made of one to three material
 strips (asphalt, gravel, soil, grass: each a procedural texture with structure and noise) in a condition
-(dry or wet, and puddle blobs inside a strip), and zero to two obstacles. Close-ups are whole images of one
-material in one condition (dry, wet, puddle = water-covered), a zoomed-in texture. Every scene has a pixel
-label map.
+(dry or wet, and puddle blobs inside a strip), and zero to two obstacles. In the training domain each image's
+sky (what wet sheen and puddles reflect) mixes towards a random colour of its own (`sky_vary`): students trained
+under one blue sky learned puddles by the reflection's colour, and on the held-out dusk domain put grass puddles
+above dry grass. Close-ups are whole images of one material in one condition (dry, wet,
+puddle = water-covered), a zoomed-in texture. Every scene has a pixel label map.
 
 Class ids (the label maps' values): 0 sky, 1 obstacle (non-ground); 2 + 3·m + c for material m (asphalt,
 gravel, soil, grass) and condition c (dry, wet, puddle). A fixed latent preference u = M[material] +
@@ -100,6 +102,9 @@ DOMAINS = {
         "light": (0.9, 1.15),
         "tint": (1.0, 1.0, 1.0),
         "sky": ((0.35, 0.55, 0.90), (0.80, 0.88, 0.97)),
+        # per image, the sky (and so what wet ground and puddles reflect) mixes towards a random colour by
+        # U(0, sky_vary): clear, overcast and tinted skies, as real training data has them
+        "sky_vary": 0.7,
     },
     "heldout": {
         "palette": {
@@ -215,6 +220,18 @@ def apply_condition(rng, rgb, condition, sky_colour, zoom=1.0):
     raise ValueError(condition)
 
 
+def sky_colours(rng, dom) -> tuple[np.ndarray, np.ndarray]:
+    """The image's sky (top, bottom), RGB f32: the domain's, mixed towards a random colour in the domains that
+    vary it (no draw from rng otherwise)."""
+    top, bottom = (np.asarray(c, np.float32) for c in dom["sky"])
+    vary = dom.get("sky_vary", 0.0)
+    if vary > 0:
+        a = np.float32(rng.uniform(0, vary))
+        target = rng.uniform(0.35, 1.0, size=3).astype(np.float32)
+        top, bottom = (1 - a) * top + a * 0.8 * target, (1 - a) * bottom + a * target
+    return top, bottom
+
+
 def finish(rgb, rng, dom):
     lo, hi = dom["light"]
     light = rng.uniform(lo, hi) * np.asarray(dom["tint"], np.float32) * rng.uniform(0.96, 1.04, size=3)
@@ -230,7 +247,7 @@ def scene(rng, h, w, dom, force=None):
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     horizon = rng.uniform(0.25, 0.45) * h + rng.uniform(-0.08, 0.08) * (xx - w / 2)
     labels = np.full((h, w), SKY, np.uint8)
-    top, bottom = (np.asarray(c, np.float32) for c in dom["sky"])
+    top, bottom = sky_colours(rng, dom)
     t = np.clip(yy / max(1.0, horizon.mean()), 0, 1)[..., None]
     rgb = (1 - t) * top + t * bottom
     clouds = np.clip(fbm(rng, h, w, 30) - 0.2, 0, None)[..., None]
@@ -305,7 +322,7 @@ def closeup(rng, h, w, dom, cls):
     m, c = CLASSES[cls]["material"], CLASSES[cls]["condition"]
     zoom = 2.5
     tex = material_texture(rng, m, h, w, dom["palette"][m], zoom)
-    rgb = apply_condition(rng, tex, c, np.asarray(dom["sky"][1], np.float32), zoom)
+    rgb = apply_condition(rng, tex, c, sky_colours(rng, dom)[1], zoom)
     return finish(rgb, rng, dom)
 
 
