@@ -9,8 +9,8 @@
 #
 # The file committed was made this way on 2026-12-22 (the mini dataset's training skies varying, the pairs of
 # `travpro pairs`; seed 0's student: 0.914 on the held-out pairs, π AUROC 0.983,
-# benches/results/2026-12-22-mini-run-sky-variety.md); the same script's run and the seed-0 run of that
-# file gave the same content, and since `travpro convert` writes sorted safetensors headers, the same bytes.
+# benches/results/2026-12-22-mini-run-sky-variety.md); this script's run and that file's seed-0 run gave
+# the same content, and since `travpro convert` writes sorted safetensors headers, the same bytes.
 # The SHA-256 below is that content (the travpro config and every tensor's name and bytes, in name order).
 # PyTorch's CPU kernels may round differently on another CPU type, so the hash holds on one host type only:
 # the script says when it differs, writes the file anyway, and OUT/report.md shows how good the student is.

@@ -107,6 +107,14 @@ def test_heldout_relations_are_not_used_in_training():
         assert ds.CLASSES[a]["material"] == ds.CLASSES[b]["material"]
 
 
+def sky_pixels(out, split):
+    """Per scene of the split, its sky pixels (label 0): [n, 3] uint8 each."""
+    return [
+        png(os.path.join(out, split, r["image"]))[png(os.path.join(out, split, r["labels"])) == ds.SKY]
+        for r in rows(os.path.join(out, split, "scenes.jsonl"))
+    ]
+
+
 def test_conditions_and_domains_look_different(mini):
     out, _ = mini
     lum = {}
@@ -116,12 +124,7 @@ def test_conditions_and_domains_look_different(mini):
     for m in ds.MATERIALS:  # wet is darker than dry, in both domains
         for split in ("train", "heldout"):
             assert lum[(split, f"{m}_wet")] < lum[(split, f"{m}_dry")], (split, m)
-    sky = {}
-    for split in ("train", "heldout"):
-        px = []
-        for r in rows(os.path.join(out, split, "scenes.jsonl")):
-            px.append(png(os.path.join(out, split, r["image"]))[png(os.path.join(out, split, r["labels"])) == 0])
-        sky[split] = np.concatenate(px).astype(float).mean(0)
+    sky = {split: np.concatenate(sky_pixels(out, split)).astype(float).mean(0) for split in ("train", "heldout")}
     assert sky["train"][2] - sky["heldout"][2] > 40  # a blue sky vs a dusk sky
 
 
@@ -142,12 +145,8 @@ def test_training_skies_vary_and_the_heldout_sky_is_fixed(mini):
     out, _ = mini
     spread = {}
     for split in ("train", "heldout"):  # the sky's chromaticity per scene (the light gain divides out)
-        chroma = []
-        for r in rows(os.path.join(out, split, "scenes.jsonl")):
-            px = png(os.path.join(out, split, r["image"]))[png(os.path.join(out, split, r["labels"])) == 0]
-            c = px.astype(float).mean(0)
-            chroma.append(c / c.sum())
-        spread[split] = np.stack(chroma).std(0).max()
+        means = np.stack([px.astype(float).mean(0) for px in sky_pixels(out, split)])
+        spread[split] = (means / means.sum(1, keepdims=True)).std(0).max()
     assert spread["train"] > 2 * spread["heldout"], spread
 
 

@@ -8,8 +8,8 @@ strips (asphalt, gravel, soil, grass: each a procedural texture with structure a
 (dry or wet, and puddle blobs inside a strip), and zero to two obstacles. In the training domain each image's
 sky (what wet sheen and puddles reflect) mixes towards a random colour of its own (`sky_vary`): students trained
 under one blue sky learned puddles by the reflection's colour, and on the held-out dusk domain put grass puddles
-above dry grass. Close-ups are whole images of one material in one condition (dry, wet,
-puddle = water-covered), a zoomed-in texture. Every scene has a pixel label map.
+above dry grass. Close-ups are whole images of one material in one condition (dry, wet, puddle =
+water-covered), a zoomed-in texture. Every scene has a pixel label map.
 
 Class ids (the label maps' values): 0 sky, 1 obstacle (non-ground); 2 + 3·m + c for material m (asphalt,
 gravel, soil, grass) and condition c (dry, wet, puddle). A fixed latent preference u = M[material] +
@@ -221,8 +221,8 @@ def apply_condition(rng, rgb, condition, sky_colour, zoom=1.0):
 
 
 def sky_colours(rng, dom) -> tuple[np.ndarray, np.ndarray]:
-    """The image's sky (top, bottom), RGB f32: the domain's, mixed towards a random colour in the domains that
-    vary it (no draw from rng otherwise)."""
+    """The image's sky (top, bottom), RGB f32: the domain's, mixed towards a random colour (the top towards a
+    darker one) in the domains that vary it; no draw from rng otherwise."""
     top, bottom = (np.asarray(c, np.float32) for c in dom["sky"])
     vary = dom.get("sky_vary", 0.0)
     if vary > 0:
