@@ -57,9 +57,54 @@
 #define TRAVPRO_FORMAT_RGBA8 2
 
 /**
+ * A camera's projection onto its ground grid, for one frame size. Opaque.
+ */
+typedef struct TravproBev TravproBev;
+
+/**
  * An engine: the model on the GPU and its loaded sites. Opaque.
  */
 typedef struct TravproEngine TravproEngine;
+
+/**
+ * Intrinsics in place of the camera file's, as `sensor_msgs/msg/CameraInfo` carries them.
+ */
+typedef struct TravproCameraInfo {
+  uint32_t width;
+  uint32_t height;
+  /**
+   * "none", "plumb_bob", "rational_polynomial" or "equidistant" (NUL-terminated)
+   */
+  const char *distortion_model;
+  /**
+   * `d_len` coefficients
+   */
+  const double *d;
+  size_t d_len;
+  /**
+   * row-major 3×3
+   */
+  double k[9];
+  /**
+   * row-major 3×4 (used when the file says `rectified = true`)
+   */
+  double p[12];
+} TravproCameraInfo;
+
+/**
+ * The ground grid's OccupancyGrid `info`: `rows` (height, along y) × `cols` (width, along x)
+ * cells of `resolution` metres, cell (0, 0)'s corner at `origin` (x, y, z) in the base frame.
+ */
+typedef struct TravproBevInfo {
+  uint32_t rows;
+  uint32_t cols;
+  double resolution;
+  double origin[3];
+  /**
+   * how many cells the camera sees (0: every cell is unknown)
+   */
+  uint32_t seen_cells;
+} TravproBevInfo;
 
 #ifdef __cplusplus
 extern "C" {
@@ -176,6 +221,67 @@ const char *travpro_last_error(void);
  * The same as [`travpro_last_error`], under the `travpro_engine_` prefix of the other calls.
  */
 const char *travpro_engine_last_error(void);
+
+/**
+ * Reads the camera file `camera_toml` (the grid, the camera's pose in the base frame, the cost
+ * rule; intrinsics unless `camera_info` is non-null) and projects the grid for frames of
+ * `frame_width` × `frame_height` pixels. Writes the handle to `out`.
+ *
+ * # Safety
+ * `camera_toml` is a NUL-terminated string; `camera_info` is null or points to a valid struct
+ * (its `distortion_model` a NUL-terminated string, `d` holding `d_len` doubles); `out` points to
+ * writable storage.
+ */
+int travpro_bev_new(const char *camera_toml,
+                    const struct TravproCameraInfo *camera_info,
+                    uint32_t frame_width,
+                    uint32_t frame_height,
+                    struct TravproBev **out);
+
+/**
+ * The grid's size, cell size and origin (OccupancyGrid's `info`).
+ *
+ * # Safety
+ * `handle` comes from `travpro_bev_new`; `info` points to writable storage.
+ */
+int travpro_bev_info(const struct TravproBev *handle, struct TravproBevInfo *info);
+
+/**
+ * The grid's frame (`base_frame` of the camera file), NUL-terminated, valid while the handle is.
+ *
+ * # Safety
+ * `handle` is null or comes from `travpro_bev_new`.
+ */
+const char *travpro_bev_base_frame(const struct TravproBev *handle);
+
+/**
+ * Puts one frame's maps (`pi`, `d`: row-major `grid_h · grid_w` floats, as
+ * `travpro_engine_infer` writes them) on the ground: π and d to `out_pi`, `out_d` (NaN unknown)
+ * and the OccupancyGrid data to `out_cost` (−1 unknown, 100 lethal, 1..=99), each `rows · cols`
+ * values in OccupancyGrid's order (row r is y, column c is x); `capacity` values available in
+ * each (`TRAVPRO_ERR_CAPACITY` if fewer). `out_pi` and `out_d` may be null (cost only).
+ *
+ * # Safety
+ * `handle` comes from `travpro_bev_new`; `pi`, `d` hold `grid_h · grid_w` floats; `out_pi`,
+ * `out_d` are null or hold `capacity` writable floats, `out_cost` `capacity` writable bytes.
+ */
+int travpro_bev_apply(const struct TravproBev *handle,
+                      const float *pi,
+                      const float *d,
+                      uint32_t grid_h,
+                      uint32_t grid_w,
+                      float *out_pi,
+                      float *out_d,
+                      int8_t *out_cost,
+                      size_t capacity);
+
+/**
+ * Frees a projection.
+ *
+ * # Safety
+ * `handle` is null or comes from `travpro_bev_new` and is not used afterwards.
+ */
+void travpro_bev_free(struct TravproBev *handle);
 
 #ifdef __cplusplus
 }  // extern "C"

@@ -107,7 +107,8 @@ struct BagArgs {
     #[arg(long, value_name = "SECONDS")]
     end: Option<f64>,
     /// also write the maps (32FC1 Image) and overlays (png CompressedImage) of every bag message
-    /// into this MCAP file, with the camera message's header
+    /// into this MCAP file, with the camera message's header (with --camera, the costmap too:
+    /// nav_msgs/OccupancyGrid on <topic>/travpro/costmap)
     #[arg(long, value_name = "FILE")]
     mcap_out: Option<PathBuf>,
 }
@@ -222,9 +223,14 @@ struct ScoreArgs {
     /// output directory (mirrors the inputs' relative paths)
     #[arg(short, long)]
     output: PathBuf,
-    /// comma-separated outputs: preference, nonground, png, features
+    /// comma-separated outputs: preference, nonground, png, features; with --camera also bev
+    /// (π and d on the ground grid) and costmap (OccupancyGrid int8 .npy and a top-down .png)
     #[arg(long, default_value = "preference,nonground,png")]
     save: SaveSet,
+    /// the camera file (intrinsics, its pose in the base frame, the ground grid and the cost
+    /// rule): needed for --save bev,costmap; with bags, also a costmap topic in --mcap-out
+    #[arg(long, value_name = "camera.toml")]
+    camera: Option<PathBuf>,
     /// overlay colour scale: per-image (each image's min..max of d) or fixed:LO,HI (one
     /// scale for every image, so overlays compare)
     #[arg(
@@ -476,6 +482,7 @@ impl ScoreArgs {
             adapter: self.adapter,
             output: self.output,
             save: self.save,
+            camera: self.camera,
             overlay: output::OverlayOptions {
                 scale: self.scale,
                 legend: !self.no_legend,

@@ -6,6 +6,9 @@
 //! All functions return `TRAVPRO_OK` (0) or a negative error code; `travpro_last_error()` then
 //! describes it. A handle may be used from one thread at a time.
 
+mod bev;
+pub use bev::*;
+
 use std::cell::RefCell;
 use std::ffi::{c_char, c_int, CStr, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};

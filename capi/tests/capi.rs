@@ -273,3 +273,102 @@ fn c_program_matches_the_rust_api() {
     assert!(!o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("TRAVPRO_PRECISION"), "{}", text(&o));
 }
+
+/// The data of a little-endian `.npy` file (everything after its header).
+fn npy_data(path: &Path) -> Vec<u8> {
+    let b = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert_eq!(&b[..6], b"\x93NUMPY", "{}", path.display());
+    let header = u16::from_le_bytes([b[8], b[9]]) as usize;
+    b[10 + header..].to_vec()
+}
+
+/// The C API's ground projection equals `travpro score --camera`'s files bit for bit.
+#[test]
+fn c_program_projects_as_the_cli_does() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cam = tmp.path().join("camera.toml");
+    std::fs::copy(root().join("examples/camera/camera.toml"), &cam).unwrap();
+    let image = root().join("examples/images/rocket.jpg");
+    // the CLI of this profile (built as libtravpro.so is, beside it)
+    let dir = lib_dir();
+    let bin = dir.join("travpro");
+    let o = Command::new(env!("CARGO"))
+        .current_dir(root())
+        .args(["build", "-p", "travpro", "--bin", "travpro", "--target-dir"])
+        .arg(dir.parent().unwrap())
+        .args(match dir.file_name().and_then(|n| n.to_str()) {
+            Some("debug") => vec![],
+            Some(p) => vec!["--profile".to_string(), p.to_string()],
+            None => panic!("no profile"),
+        })
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "cargo build --bin travpro: {}",
+        text(&o)
+    );
+    let out = tmp.path().join("out");
+    let o = Command::new(&bin)
+        .args([
+            "score",
+            "--save",
+            "preference,nonground,bev,costmap",
+            "--camera",
+        ])
+        .arg(&cam)
+        .arg("-o")
+        .arg(&out)
+        .arg(&image)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "travpro score --camera: {}", text(&o));
+    let mut maps = npy_data(&out.join("rocket.nonground.npy"));
+    maps.extend(npy_data(&out.join("rocket.preference.npy")));
+    std::fs::write(tmp.path().join("maps.f32"), &maps).unwrap();
+    let header =
+        String::from_utf8_lossy(&std::fs::read(out.join("rocket.preference.npy")).unwrap()[..128])
+            .to_string();
+    let shape = header
+        .split("'shape': (")
+        .nth(1)
+        .unwrap()
+        .split(')')
+        .next()
+        .unwrap()
+        .to_string();
+    let dims: Vec<usize> = shape
+        .split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|s| s.trim().parse().unwrap())
+        .collect();
+    let (gh, gw) = (dims[0], dims[1]);
+    assert_eq!(maps.len(), 2 * gh * gw * 4);
+    let exe = build_c(tmp.path(), "test_bev");
+    let result = tmp.path().join("bev.bin");
+    let o = Command::new(&exe)
+        .env("LD_LIBRARY_PATH", &dir)
+        .arg(&cam)
+        .arg(tmp.path().join("maps.f32"))
+        .args([gh, gw, 640, 427].map(|v| v.to_string()))
+        .arg(&result)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "the C test failed: {}", text(&o));
+    assert!(text(&o).contains("ok"), "{}", text(&o));
+    let got = std::fs::read(&result).unwrap();
+    let cost = npy_data(&out.join("rocket.costmap.npy"));
+    let cells = cost.len();
+    assert_eq!(got.len(), cells * 9);
+    assert_eq!(&got[..cells], &cost[..], "cost");
+    assert_eq!(
+        &got[cells..5 * cells],
+        &npy_data(&out.join("rocket.bev.nonground.npy"))[..],
+        "π on the ground"
+    );
+    assert_eq!(
+        &got[5 * cells..],
+        &npy_data(&out.join("rocket.bev.preference.npy"))[..],
+        "d on the ground"
+    );
+}

@@ -21,6 +21,8 @@ use travpro::model::{Bank, Maps, PrecisionChoice};
 use travpro::ops::frame::{Frame, PixelFormat, MAX_SIDE};
 use travpro::{Engine as RsEngine, EngineOptions};
 
+mod bev;
+
 pyo3::create_exception!(
     travpro,
     TravproError,
@@ -800,7 +802,7 @@ fn write_outputs(
     };
     // the overlay as `score` draws it by default (per-image scale, legend)
     let overlay = OverlayOptions::default();
-    py.detach(|| write_all(&stem, save, &original, &maps, channels, &overlay))
+    py.detach(|| write_all(&stem, save, &original, &maps, channels, &overlay, None))
         .map_err(engine_err)
 }
 
@@ -808,6 +810,7 @@ fn write_outputs(
 fn _travpro(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Engine>()?;
     m.add_class::<Teacher>()?;
+    m.add_class::<bev::Projection>()?;
     m.add("TravproError", m.py().get_type::<TravproError>())?;
     m.add_function(wrap_pyfunction!(auroc, m)?)?;
     m.add_function(wrap_pyfunction!(coverage, m)?)?;

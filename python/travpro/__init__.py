@@ -12,6 +12,15 @@ maps are float32 [grid_h, grid_w]. Wrong dtypes or shapes raise ValueError; erro
 """
 
 from . import metrics
-from ._travpro import Engine, Teacher, TravproError, jobs, read_image, write_outputs
+from ._travpro import Engine, Projection, Teacher, TravproError, jobs, read_image, write_outputs
 
-__all__ = ["Engine", "Teacher", "TravproError", "jobs", "metrics", "read_image", "write_outputs"]
+__all__ = [
+    "Engine",
+    "Projection",
+    "Teacher",
+    "TravproError",
+    "jobs",
+    "metrics",
+    "read_image",
+    "write_outputs",
+]

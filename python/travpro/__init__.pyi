@@ -3,6 +3,9 @@ from ._travpro import (
     Engine as Engine,
 )
 from ._travpro import (
+    Projection as Projection,
+)
+from ._travpro import (
     Teacher as Teacher,
 )
 from ._travpro import (
@@ -18,4 +21,13 @@ from ._travpro import (
     write_outputs as write_outputs,
 )
 
-__all__ = ["Engine", "Teacher", "TravproError", "jobs", "metrics", "read_image", "write_outputs"]
+__all__ = [
+    "Engine",
+    "Projection",
+    "Teacher",
+    "TravproError",
+    "jobs",
+    "metrics",
+    "read_image",
+    "write_outputs",
+]

@@ -71,6 +71,38 @@ class Teacher:
     @overload
     def run(self, tokens: npt.NDArray[np.float32], alpha: Literal[True]) -> tuple[_Map, _Map]: ...
 
+class Projection:
+    """The maps of one camera on the ground grid of its camera file (`score --camera`'s)."""
+
+    def __init__(
+        self,
+        camera_toml_path: _Path,
+        frame_size: tuple[int, int],
+        camera_info: object | None = None,
+    ) -> None:
+        """frame_size is (width, height); camera_info a CameraInfo message or a dict with width,
+        height, distortion_model, d, k, p, whose intrinsics replace the file's."""
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(rows, cols): rows along y, columns along x."""
+    @property
+    def resolution(self) -> float: ...
+    @property
+    def origin(self) -> tuple[float, float, float]:
+        """Cell (0, 0)'s corner (x_min, y_min, ground_z) in base_frame."""
+    @property
+    def base_frame(self) -> str: ...
+    @property
+    def frame_size(self) -> tuple[int, int]: ...
+    @property
+    def seen_cells(self) -> int: ...
+    @property
+    def warning(self) -> str | None: ...
+    def apply(self, pi: _Map, d: _Map) -> tuple[_Map, _Map, npt.NDArray[np.int8]]:
+        """(bev_pi, bev_d, cost): NaN and -1 where unknown, 100 lethal, 1..99 from d."""
+    def pixels(self) -> npt.NDArray[np.float32]:
+        """Each cell's (u', v') in the frame, [rows, cols, 2], NaN where unseen."""
+
 def auroc(scores: npt.NDArray[np.float32], labels: npt.NDArray[np.bool_]) -> float:
     """Exact AUROC (ties counted half); ValueError when a class is empty."""
 

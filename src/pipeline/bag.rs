@@ -9,10 +9,11 @@
 //! its own messages only; without one (a truncated recording), the file is read linearly up to
 //! the damage and every message before it is kept.
 
+use super::bev::{Bev, Camera, CameraInfo, Grounds, Pose, Projection};
 use super::cdr;
 use super::inputs::Job;
 use super::preprocess;
-use super::score::{Decode, Sink};
+use super::score::{Decode, Ground, Sink};
 use crate::model::student::Maps;
 use anyhow::{anyhow, bail, Context, Result};
 use image::RgbImage;
@@ -23,6 +24,9 @@ use std::path::{Path, PathBuf};
 
 pub const IMAGE: &str = "sensor_msgs/msg/Image";
 pub const COMPRESSED_IMAGE: &str = "sensor_msgs/msg/CompressedImage";
+pub const CAMERA_INFO: &str = "sensor_msgs/msg/CameraInfo";
+pub const TF_MESSAGE: &str = "tf2_msgs/msg/TFMessage";
+pub const OCCUPANCY_GRID: &str = "nav_msgs/msg/OccupancyGrid";
 /// Raw encodings read (8 bits a channel).
 pub const ENCODINGS: &[&str] = &["rgb8", "bgr8", "rgba8", "bgra8", "mono8"];
 
@@ -36,6 +40,9 @@ pub struct BagOptions {
     /// Seconds from the bag's first message: keep log times in [start, end).
     pub start: Option<f64>,
     pub end: Option<f64>,
+    /// `--camera`: each frame's intrinsics from its camera's CameraInfo and its pose from
+    /// `/tf_static` where the bag has them, else the file's
+    pub camera: Option<Camera>,
 }
 
 pub fn is_bag(p: &Path) -> bool {
@@ -67,6 +74,8 @@ pub struct BagFrame {
     pub topic: String,
     pub header: cdr::Header,
     pub log_time: u64,
+    /// its camera when the bag overrides the file's (an index into [`Bags::views`])
+    pub view: Option<usize>,
 }
 
 struct Bag {
@@ -80,6 +89,10 @@ struct Bag {
 pub struct Bags {
     bags: Vec<Bag>,
     frames: HashMap<PathBuf, BagFrame>,
+    /// the cameras of frames whose CameraInfo or `/tf_static` override the camera file
+    pub views: Vec<Camera>,
+    /// per bag and image topic, where its frames' intrinsics and extrinsic came from
+    pub sources: BTreeMap<(PathBuf, String), std::collections::BTreeSet<String>>,
 }
 
 fn open(path: &Path) -> Result<Bag> {
@@ -208,10 +221,20 @@ pub fn topic_dir(topic: &str) -> String {
 /// a stamp already taken on that topic). Problems (damage, unknown topics, messages whose header
 /// cannot be read, bags without image topics) are returned, not fatal: every good message is
 /// still scored.
-pub fn collect(paths: &[PathBuf], out: &Path, opts: &BagOptions) -> (Vec<Job>, Bags, Vec<String>) {
+///
+/// With `opts.camera`, a frame's camera comes from the bag where it can ([`CameraViews`]); a
+/// malformed CameraInfo or `/tf_static` message is an error (named by topic and log time), before
+/// anything is scored.
+pub fn collect(
+    paths: &[PathBuf],
+    out: &Path,
+    opts: &BagOptions,
+) -> Result<(Vec<Job>, Bags, Vec<String>)> {
     let mut bags = Bags {
         bags: vec![],
         frames: HashMap::new(),
+        views: vec![],
+        sources: BTreeMap::new(),
     };
     let mut jobs = vec![];
     let mut problems = vec![];
@@ -228,10 +251,14 @@ pub fn collect(paths: &[PathBuf], out: &Path, opts: &BagOptions) -> (Vec<Job>, B
         let mut image_topics: BTreeMap<String, ()> = BTreeMap::new();
         let mut first_log = u64::MAX;
         let mut bad_headers = vec![];
+        let mut geometry = Geometry::default();
         scan(
             &bag,
             |loc, m| {
                 first_log = first_log.min(m.log_time);
+                if opts.camera.is_some() {
+                    geometry.keep(m);
+                }
                 let Some(kind) = kind_of(m) else { return };
                 image_topics.insert(m.channel.topic.clone(), ());
                 if !opts.topics.is_empty() && !opts.topics.contains(&m.channel.topic) {
@@ -245,6 +272,7 @@ pub fn collect(paths: &[PathBuf], out: &Path, opts: &BagOptions) -> (Vec<Job>, B
                         topic: m.channel.topic.clone(),
                         header,
                         log_time: m.log_time,
+                        view: None,
                     }),
                     Err(e) => bad_headers.push(format!(
                         "{}: {} message at log time {} ns: {e:#}",
@@ -272,6 +300,9 @@ pub fn collect(paths: &[PathBuf], out: &Path, opts: &BagOptions) -> (Vec<Job>, B
                 ));
             }
         }
+        if let Some(camera) = &opts.camera {
+            geometry.assign(path, camera, &mut found, &mut bags)?;
+        }
         jobs.extend(name_jobs(
             path,
             out,
@@ -283,7 +314,189 @@ pub fn collect(paths: &[PathBuf], out: &Path, opts: &BagOptions) -> (Vec<Job>, B
         ));
         bags.bags.push(bag);
     }
-    (jobs, bags, problems)
+    Ok((jobs, bags, problems))
+}
+
+/// The camera_info topic of an image topic, as image_transport names it: `/cam/image_raw` and
+/// `/cam/image_raw/compressed` → `/cam/camera_info`.
+pub fn camera_info_topic(image_topic: &str) -> String {
+    let t = image_topic
+        .strip_suffix("/compressed")
+        .unwrap_or(image_topic);
+    match t.rfind('/') {
+        Some(i) => format!("{}/camera_info", &t[..i]),
+        None => "camera_info".into(),
+    }
+}
+
+/// What makes a frame's camera: its CameraInfo (topic, message index) and its `/tf_static` frame.
+type ViewKey = (Option<(String, usize)>, Option<String>);
+
+/// A bag's CameraInfo messages (by topic, in log order) and its `/tf_static` transforms.
+#[derive(Default)]
+struct Geometry {
+    infos: HashMap<String, Vec<(u64, Vec<u8>)>>,
+    tf_static: Vec<(u64, Vec<u8>)>,
+}
+
+impl Geometry {
+    fn keep(&mut self, m: &mcap::Message) {
+        let Some(schema) = m.channel.schema.as_ref() else {
+            return;
+        };
+        if m.channel.message_encoding != "cdr" {
+            return;
+        }
+        if schema.name == CAMERA_INFO {
+            self.infos
+                .entry(m.channel.topic.clone())
+                .or_default()
+                .push((m.log_time, m.data.to_vec()));
+        } else if schema.name == TF_MESSAGE && m.channel.topic == "/tf_static" {
+            self.tf_static.push((m.log_time, m.data.to_vec()));
+        }
+    }
+
+    /// Every transform of `/tf_static` (a later message's transform of a child replaces an
+    /// earlier one, as tf2's static buffer does).
+    fn transforms(&self, bag: &Path) -> Result<HashMap<String, cdr::Transform>> {
+        let mut by_child = HashMap::new();
+        let mut msgs: Vec<_> = self.tf_static.iter().collect();
+        msgs.sort_by_key(|(t, _)| *t);
+        for (t, data) in msgs {
+            let ts = cdr::tf_message(data).with_context(|| {
+                format!("{}: /tf_static message at log time {t} ns", bag.display())
+            })?;
+            for tr in ts {
+                let child = tr.child.trim_start_matches('/').to_string();
+                by_child.insert(child, tr);
+            }
+        }
+        Ok(by_child)
+    }
+
+    /// Gives each frame the camera the bag says it has, where that differs from the file's.
+    fn assign(
+        &self,
+        bag: &Path,
+        camera: &Camera,
+        frames: &mut [BagFrame],
+        bags: &mut Bags,
+    ) -> Result<()> {
+        let tf = self.transforms(bag)?;
+        // (CameraInfo topic and message, tf frame) → view
+        let mut views: HashMap<ViewKey, Option<usize>> = HashMap::new();
+        let mut infos: HashMap<(String, usize), CameraInfo> = HashMap::new();
+        for f in frames.iter_mut() {
+            let info_topic = camera_info_topic(&f.topic);
+            // the latest CameraInfo logged at or before the frame
+            let info = self.infos.get(&info_topic).and_then(|v| {
+                let i = v.partition_point(|(t, _)| *t <= f.log_time);
+                (i > 0).then(|| (info_topic.clone(), i - 1))
+            });
+            if let Some(key) = &info {
+                if !infos.contains_key(key) {
+                    let (t, data) = &self.infos[&key.0][key.1];
+                    let what =
+                        || format!("{}: {} CameraInfo at log time {t} ns", bag.display(), key.0);
+                    let m = cdr::camera_info(data).with_context(what)?;
+                    let info = CameraInfo {
+                        width: m.width,
+                        height: m.height,
+                        distortion_model: m.distortion_model,
+                        d: m.d,
+                        k: m.k,
+                        p: m.p,
+                    };
+                    camera.with_info(&info).with_context(what)?;
+                    infos.insert(key.clone(), info);
+                }
+            }
+            let frame_id = f.header.frame_id.trim_start_matches('/').to_string();
+            let pose = chain(&tf, &camera.base_frame, &frame_id)
+                .transpose()
+                .with_context(|| format!("{}: /tf_static", bag.display()))?;
+            let key = (info.clone(), pose.is_some().then(|| frame_id.clone()));
+            let intrinsics = match &info {
+                Some((topic, _)) => format!("intrinsics from {topic} (CameraInfo)"),
+                None => "intrinsics from the camera file".to_string(),
+            };
+            let extrinsic = match &pose {
+                Some(_) => format!(
+                    "extrinsic from /tf_static ({} → {frame_id})",
+                    camera.base_frame
+                ),
+                None => "extrinsic from the camera file".to_string(),
+            };
+            bags.sources
+                .entry((bag.to_path_buf(), f.topic.clone()))
+                .or_default()
+                .insert(format!("{intrinsics}, {extrinsic}"));
+            if key == (None, None) {
+                continue;
+            }
+            let view = match views.get(&key) {
+                Some(v) => *v,
+                None => {
+                    let mut c = camera.clone();
+                    if let Some(k) = &info {
+                        c = c.with_info(&infos[k])?;
+                    }
+                    if let Some(p) = pose {
+                        c = c.with_pose(p);
+                    }
+                    bags.views.push(c);
+                    let v = Some(bags.views.len() - 1);
+                    views.insert(key, v);
+                    v
+                }
+            };
+            f.view = view;
+        }
+        Ok(())
+    }
+}
+
+/// The pose of `frame` in `base` from static transforms keyed by child frame; `None` when the
+/// two are not connected.
+fn chain(tf: &HashMap<String, cdr::Transform>, base: &str, frame: &str) -> Option<Result<Pose>> {
+    // each frame's pose in the root of its tree, walking up the parents
+    let to_root = |start: &str| -> Result<(String, Pose)> {
+        let (mut at, mut pose) = (start.to_string(), Pose::IDENTITY);
+        for _ in 0..=tf.len() {
+            let Some(t) = tf.get(&at) else {
+                return Ok((at, pose));
+            };
+            let step = Pose::new(t.translation, t.rotation)
+                .with_context(|| format!("{} → {}", t.parent, t.child))?;
+            pose = step.then(&pose);
+            at = t.parent.trim_start_matches('/').to_string();
+        }
+        bail!("a cycle in the transforms through {start}")
+    };
+    let run = || -> Result<Option<Pose>> {
+        let (root_b, base_in_root) = to_root(base)?;
+        let (root_f, frame_in_root) = to_root(frame)?;
+        Ok(
+            (root_b == root_f && (tf.contains_key(frame) || tf.contains_key(base)))
+                .then(|| base_in_root.inverse().then(&frame_in_root)),
+        )
+    };
+    run().transpose()
+}
+
+/// The ground projection of a scoring job: its bag frame's camera, or the camera file's.
+pub struct BagGround<'a> {
+    pub bags: &'a Bags,
+    pub grounds: &'a Grounds,
+}
+
+impl Ground for BagGround<'_> {
+    fn projection(&self, job: &Job, width: u32, height: u32) -> Result<std::sync::Arc<Projection>> {
+        let view = self.bags.frame(job).and_then(|f| f.view);
+        self.grounds
+            .projection(view.map(|v| (v, &self.bags.views[v])), width, height)
+    }
 }
 
 /// Applies --start/--end/--every and names the jobs (file order kept).
@@ -526,7 +739,7 @@ pub struct BagWriter<'a> {
     path: PathBuf,
     tmp: PathBuf,
     writer: Option<mcap::Writer<std::io::BufWriter<std::fs::File>>>,
-    schemas: (u16, u16),
+    schemas: (u16, u16, u16),
     channels: HashMap<String, u16>,
     sequence: u32,
     overlay: super::output::OverlayOptions,
@@ -562,12 +775,17 @@ impl<'a> BagWriter<'a> {
             "ros2msg",
             cdr::COMPRESSED_IMAGE_SCHEMA.as_bytes(),
         )?;
+        let grid = writer.add_schema(
+            OCCUPANCY_GRID,
+            "ros2msg",
+            cdr::OCCUPANCY_GRID_SCHEMA.as_bytes(),
+        )?;
         Ok(BagWriter {
             bags,
             path: path.to_path_buf(),
             tmp,
             writer: Some(writer),
-            schemas: (image, compressed),
+            schemas: (image, compressed, grid),
             channels: HashMap::new(),
             sequence: 0,
             overlay,
@@ -619,6 +837,25 @@ impl Drop for BagWriter<'_> {
     }
 }
 
+/// The costmap as `nav_msgs/msg/OccupancyGrid`: the image's stamp, in the base frame, origin at
+/// cell (0, 0)'s corner on the ground.
+pub fn occupancy_grid(image: &cdr::Header, bev: &Bev, camera: &Camera) -> Vec<u8> {
+    let g = &camera.grid;
+    cdr::write_occupancy_grid(&cdr::OccupancyGrid {
+        header: cdr::Header {
+            frame_id: camera.base_frame.clone(),
+            ..image.clone()
+        },
+        map_load_time: (image.sec, image.nanosec),
+        resolution: g.resolution as f32,
+        width: bev.cols as u32,
+        height: bev.rows as u32,
+        origin_position: [g.x0, g.y0, g.ground_z],
+        origin_orientation: [0.0, 0.0, 0.0, 1.0],
+        data: &bev.cost,
+    })
+}
+
 fn map_image(header: &cdr::Header, map: &[f32], h: usize, w: usize) -> Vec<u8> {
     let data: Vec<u8> = map.iter().flat_map(|v| v.to_le_bytes()).collect();
     cdr::write_image(&cdr::Image {
@@ -633,11 +870,26 @@ fn map_image(header: &cdr::Header, map: &[f32], h: usize, w: usize) -> Vec<u8> {
 }
 
 impl Sink for BagWriter<'_> {
-    fn scored(&mut self, job: &Job, original: &RgbImage, maps: &Maps) -> Result<()> {
+    fn scored(
+        &mut self,
+        job: &Job,
+        original: &RgbImage,
+        maps: &Maps,
+        ground: Option<(&Bev, &Projection)>,
+    ) -> Result<()> {
         let Some(f) = self.bags.frame(job).cloned() else {
             return Ok(());
         };
-        let (image, compressed) = self.schemas;
+        let (image, compressed, grid) = self.schemas;
+        if let Some((bev, p)) = ground {
+            let msg = occupancy_grid(&f.header, bev, p.camera());
+            self.put(
+                format!("{}/travpro/costmap", f.topic),
+                grid,
+                f.log_time,
+                &msg,
+            )?;
+        }
         let (h, w) = (maps.grid_h, maps.grid_w);
         let t = &f.topic;
         self.put(

@@ -1,9 +1,11 @@
-//! A small CDR (OMG XCDR1, ROS 2's default serialization) reader and writer for the two message
-//! types travpro reads and writes: `sensor_msgs/msg/Image` and `sensor_msgs/msg/CompressedImage`.
+//! A small CDR (OMG XCDR1, ROS 2's default serialization) reader and writer for the messages
+//! travpro reads and writes: `sensor_msgs/msg/Image` and `CompressedImage` (read and written),
+//! `CameraInfo` and `tf2_msgs/msg/TFMessage` (read), `nav_msgs/msg/OccupancyGrid` (written).
 //! No ROS install is needed. Layout: a 4-byte encapsulation header (`00 01` little-endian, `00 00`
 //! big-endian, two option bytes), then the fields, each aligned to its own size relative to the
 //! end of that header; a string is a u32 length that counts its NUL, the bytes and the NUL; a
-//! `uint8[]` is a u32 count and the bytes.
+//! `uint8[]` is a u32 count and the bytes; a float64 is aligned to 8; a fixed array `float64[9]`
+//! has no count.
 
 use anyhow::{bail, Result};
 
@@ -110,6 +112,44 @@ impl<'a> Reader<'a> {
         Ok(self.u32(what)? as i32)
     }
 
+    /// A float64, aligned to 8 bytes (XCDR1).
+    pub fn f64(&mut self, what: &str) -> Result<f64> {
+        self.align(8);
+        let b: [u8; 8] = self.take(8, what)?.try_into().expect("8 bytes");
+        Ok(if self.little {
+            f64::from_le_bytes(b)
+        } else {
+            f64::from_be_bytes(b)
+        })
+    }
+
+    /// A fixed-size `float64[N]` (no count on the wire).
+    pub fn f64_array<const N: usize>(&mut self, what: &str) -> Result<[f64; N]> {
+        let mut out = [0.0; N];
+        for v in &mut out {
+            *v = self.f64(what)?;
+        }
+        Ok(out)
+    }
+
+    /// A `float64[]` sequence: a u32 count, then the values (the count bounded by the bytes left).
+    pub fn f64_seq(&mut self, what: &str) -> Result<Vec<f64>> {
+        let n = self.u32(what)? as usize;
+        if n > (self.buf.len() - self.pos.min(self.buf.len())) / 8 {
+            bail!("CDR {what}: a count of {n} float64 values, more than the message holds");
+        }
+        (0..n).map(|_| self.f64(what)).collect()
+    }
+
+    /// A sequence count (u32) bounded by the bytes left at `min_size` bytes an element.
+    pub fn count(&mut self, what: &str, min_size: usize) -> Result<usize> {
+        let n = self.u32(what)? as usize;
+        if n.saturating_mul(min_size) > self.buf.len() - self.pos.min(self.buf.len()) {
+            bail!("CDR {what}: a count of {n}, more than the message holds");
+        }
+        Ok(n)
+    }
+
     pub fn bytes(&mut self, what: &str) -> Result<&'a [u8]> {
         let n = self.u32(what)? as usize;
         self.take(n, what)
@@ -158,6 +198,76 @@ pub fn compressed_image(msg: &[u8]) -> Result<CompressedImage<'_>> {
     })
 }
 
+/// `sensor_msgs/msg/CameraInfo`, the fields a projection needs (binning and ROI are read past).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraInfoMsg {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub distortion_model: String,
+    pub d: Vec<f64>,
+    pub k: [f64; 9],
+    pub r: [f64; 9],
+    pub p: [f64; 12],
+}
+
+/// Decodes a `sensor_msgs/msg/CameraInfo`.
+pub fn camera_info(msg: &[u8]) -> Result<CameraInfoMsg> {
+    let mut r = Reader::new(msg)?;
+    Ok(CameraInfoMsg {
+        header: r.header()?,
+        height: r.u32("height")?,
+        width: r.u32("width")?,
+        distortion_model: r.string("distortion_model")?,
+        d: r.f64_seq("d")?,
+        k: r.f64_array("k")?,
+        r: r.f64_array("r")?,
+        p: r.f64_array("p")?,
+    })
+}
+
+/// One `geometry_msgs/msg/TransformStamped`: the pose of `child` in `parent`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Transform {
+    pub parent: String,
+    pub child: String,
+    pub translation: [f64; 3],
+    /// x y z w
+    pub rotation: [f64; 4],
+}
+
+/// Decodes a `tf2_msgs/msg/TFMessage` (`/tf_static`).
+pub fn tf_message(msg: &[u8]) -> Result<Vec<Transform>> {
+    let mut r = Reader::new(msg)?;
+    // a TransformStamped is at least 4 + 4 + 4 + 4 + 56 bytes
+    let n = r.count("transforms", 72)?;
+    (0..n)
+        .map(|_| {
+            let header = r.header()?;
+            Ok(Transform {
+                parent: header.frame_id,
+                child: r.string("child_frame_id")?,
+                translation: r.f64_array("transform.translation")?,
+                rotation: r.f64_array("transform.rotation")?,
+            })
+        })
+        .collect()
+}
+
+/// `nav_msgs/msg/OccupancyGrid`: the grid's cell size, size and origin (the pose of cell (0, 0)'s
+/// corner; orientation x y z w) and its row-major int8 data.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OccupancyGrid<'a> {
+    pub header: Header,
+    pub map_load_time: (i32, u32),
+    pub resolution: f32,
+    pub width: u32,
+    pub height: u32,
+    pub origin_position: [f64; 3],
+    pub origin_orientation: [f64; 4],
+    pub data: &'a [i8],
+}
+
 /// Writes little-endian CDR.
 pub struct Writer {
     buf: Vec<u8>,
@@ -196,6 +306,27 @@ impl Writer {
         self.buf.push(0);
         self
     }
+    pub fn f32(&mut self, v: f32) -> &mut Self {
+        self.align(4);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+        self
+    }
+    pub fn f64(&mut self, v: f64) -> &mut Self {
+        self.align(8);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+        self
+    }
+    /// A fixed-size float64 array (no count).
+    pub fn f64_array(&mut self, v: &[f64]) -> &mut Self {
+        for &x in v {
+            self.f64(x);
+        }
+        self
+    }
+    /// A `float64[]` sequence.
+    pub fn f64_seq(&mut self, v: &[f64]) -> &mut Self {
+        self.u32(v.len() as u32).f64_array(v)
+    }
     pub fn header(&mut self, h: &Header) -> &mut Self {
         self.u32(h.sec as u32).u32(h.nanosec).string(&h.frame_id)
     }
@@ -225,6 +356,62 @@ pub fn write_compressed_image(img: &CompressedImage<'_>) -> Vec<u8> {
         .bytes(img.data)
         .finish()
 }
+
+/// A `nav_msgs/msg/OccupancyGrid` message.
+pub fn write_occupancy_grid(g: &OccupancyGrid<'_>) -> Vec<u8> {
+    let data: &[u8] = bytemuck::cast_slice(g.data);
+    Writer::default()
+        .header(&g.header)
+        .u32(g.map_load_time.0 as u32)
+        .u32(g.map_load_time.1)
+        .f32(g.resolution)
+        .u32(g.width)
+        .u32(g.height)
+        .f64_array(&g.origin_position)
+        .f64_array(&g.origin_orientation)
+        .bytes(data)
+        .finish()
+}
+
+/// A `sensor_msgs/msg/CameraInfo` message (binning 0, an empty ROI), for tests and tools.
+pub fn write_camera_info(c: &CameraInfoMsg) -> Vec<u8> {
+    Writer::default()
+        .header(&c.header)
+        .u32(c.height)
+        .u32(c.width)
+        .string(&c.distortion_model)
+        .f64_seq(&c.d)
+        .f64_array(&c.k)
+        .f64_array(&c.r)
+        .f64_array(&c.p)
+        .u32(0)
+        .u32(0)
+        .u32(0)
+        .u32(0)
+        .u32(0)
+        .u32(0)
+        .u8(0)
+        .finish()
+}
+
+/// A `tf2_msgs/msg/TFMessage` message (stamps 0), for tests and tools.
+pub fn write_tf_message(transforms: &[Transform]) -> Vec<u8> {
+    let mut w = Writer::default();
+    w.u32(transforms.len() as u32);
+    for t in transforms {
+        w.header(&Header {
+            sec: 0,
+            nanosec: 0,
+            frame_id: t.parent.clone(),
+        })
+        .string(&t.child)
+        .f64_array(&t.translation)
+        .f64_array(&t.rotation);
+    }
+    w.finish()
+}
+
+pub const OCCUPANCY_GRID_SCHEMA: &str = "std_msgs/Header header\nnav_msgs/MapMetaData info\nint8[] data\n================================================================================\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n================================================================================\nMSG: nav_msgs/MapMetaData\nbuiltin_interfaces/Time map_load_time\nfloat32 resolution\nuint32 width\nuint32 height\ngeometry_msgs/Pose origin\n================================================================================\nMSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n================================================================================\nMSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n================================================================================\nMSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n";
 
 /// The `ros2msg` schema texts (with their dependencies, as rosbag2 writes them).
 pub const IMAGE_SCHEMA: &str = "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n================================================================================\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";

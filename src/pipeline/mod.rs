@@ -11,6 +11,7 @@ pub mod annotations;
 pub mod bag;
 pub mod bank;
 pub mod bench;
+pub mod bev;
 pub mod cdr;
 pub mod command;
 pub mod engine;

@@ -1,6 +1,7 @@
 //! Writing the maps: `.npy` arrays (f32, C order, through `npyz`) and the `.png` overlay a person
 //! reads at a glance. Every file is written atomically (temporary file + rename).
 
+use super::bev::{picture, Bev, Grid};
 use crate::model::Maps;
 use crate::util::write_atomic;
 use anyhow::{bail, Result};
@@ -14,6 +15,10 @@ pub struct SaveSet {
     pub nonground: bool,
     pub png: bool,
     pub features: bool,
+    /// π and d on the ground grid (`--camera`): `.bev.preference.npy`, `.bev.nonground.npy`
+    pub bev: bool,
+    /// the OccupancyGrid cost (`--camera`): `.costmap.npy` (int8) and `.costmap.png`
+    pub costmap: bool,
 }
 
 impl SaveSet {
@@ -25,9 +30,11 @@ impl SaveSet {
                 "nonground" => s.nonground = true,
                 "png" => s.png = true,
                 "features" => s.features = true,
-                other => {
-                    bail!("--save: unknown output {other:?} (preference, nonground, png, features)")
-                }
+                "bev" => s.bev = true,
+                "costmap" => s.costmap = true,
+                other => bail!(
+                    "--save: unknown output {other:?} (preference, nonground, png, features, bev, costmap)"
+                ),
             }
         }
         if s == SaveSet::default() {
@@ -46,6 +53,15 @@ impl std::str::FromStr for SaveSet {
 
 /// An f32 `.npy` file's bytes.
 pub fn npy_bytes(shape: &[usize], data: &[f32]) -> Result<Vec<u8>> {
+    typed_npy_bytes(shape, data)
+}
+
+/// An int8 `.npy` file's bytes (the costmap: OccupancyGrid's data).
+pub fn npy_bytes_i8(shape: &[usize], data: &[i8]) -> Result<Vec<u8>> {
+    typed_npy_bytes(shape, data)
+}
+
+fn typed_npy_bytes<T: npyz::AutoSerialize + Copy>(shape: &[usize], data: &[T]) -> Result<Vec<u8>> {
     use npyz::WriterBuilder;
     let mut buf = Vec::new();
     {
@@ -445,11 +461,23 @@ impl SaveSet {
         if self.png {
             k.push(".png");
         }
+        if self.bev {
+            k.extend([".bev.preference.npy", ".bev.nonground.npy"]);
+        }
+        if self.costmap {
+            k.extend([".costmap.npy", ".costmap.png"]);
+        }
         k
+    }
+
+    /// Whether a ground projection (`--camera`) is needed.
+    pub fn needs_camera(&self) -> bool {
+        self.bev || self.costmap
     }
 }
 
-/// Writes the requested outputs for one image next to `stem` (`stem.preference.npy`, …).
+/// Writes the requested outputs for one image next to `stem` (`stem.preference.npy`, …);
+/// `ground` is the frame's maps on the ground grid, when `save` asks for them.
 pub fn write_all(
     stem: &Path,
     save: SaveSet,
@@ -457,7 +485,11 @@ pub fn write_all(
     maps: &Maps,
     channels: usize,
     overlay: &OverlayOptions,
+    ground: Option<(&Bev, &Grid)>,
 ) -> Result<()> {
+    if save.needs_camera() && ground.is_none() {
+        bail!("--save bev/costmap needs the ground projection (--camera camera.toml)");
+    }
     if let Some(parent) = stem.parent() {
         std::fs::create_dir_all(parent)
             .map_err(|e| anyhow::anyhow!("{}: cannot create directory: {e}", parent.display()))?;
@@ -484,6 +516,17 @@ pub fn write_all(
     }
     if save.png {
         write_png(&name(".png"), &overlay_with(original, maps, overlay))?;
+    }
+    if let Some((bev, grid)) = ground {
+        let cells = [bev.rows, bev.cols];
+        if save.bev {
+            write_npy(&name(".bev.preference.npy"), &cells, &bev.preference)?;
+            write_npy(&name(".bev.nonground.npy"), &cells, &bev.nonground)?;
+        }
+        if save.costmap {
+            write_atomic(&name(".costmap.npy"), &npy_bytes_i8(&cells, &bev.cost)?)?;
+            write_png(&name(".costmap.png"), &picture::draw(bev, grid))?;
+        }
     }
     Ok(())
 }

@@ -1,6 +1,7 @@
 //! The batch driver behind `travpro score`: decode the next batch on CPU threads while the GPU
 //! scores the current one, write every requested output, report failures by path and go on.
 
+use super::bev::{Bev, Projection};
 use super::inputs::Job;
 use super::output::{write_all, OverlayOptions, SaveSet};
 use super::preprocess;
@@ -12,6 +13,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rayon::prelude::*;
 use std::io::IsTerminal;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(Clone, Debug)]
@@ -73,10 +75,22 @@ impl Decode for Files {
     }
 }
 
-/// Receives every scored image after its files were written (`--mcap-out`); an error fails that
-/// image.
+/// Receives every scored image after its files were written (`--mcap-out`), with its maps on
+/// the ground when the run has a camera; an error fails that image.
 pub trait Sink {
-    fn scored(&mut self, job: &Job, original: &RgbImage, maps: &Maps) -> Result<()>;
+    fn scored(
+        &mut self,
+        job: &Job,
+        original: &RgbImage,
+        maps: &Maps,
+        ground: Option<(&Bev, &Projection)>,
+    ) -> Result<()>;
+}
+
+/// The ground projection of a job's frame (`--camera`): the camera file's, or a bag frame's
+/// with its CameraInfo and `/tf_static`; an error fails that image.
+pub trait Ground: Sync {
+    fn projection(&self, job: &Job, width: u32, height: u32) -> Result<Arc<Projection>>;
 }
 
 fn decode_batch(decoder: &mut dyn Decode, jobs: &[Job]) -> Decoded {
@@ -105,9 +119,9 @@ fn deliver(
     summary: &mut Summary,
     report: &dyn Fn(&ProgressBar, &PathBuf, &str),
     pb: &ProgressBar,
-    w: &mut Writers<'_, '_>,
+    w: &mut Writers<'_, '_, '_>,
 ) {
-    let (opts, channels) = (w.opts, w.channels);
+    let (opts, channels, ground) = (w.opts, w.channels, w.ground);
     match maps {
         Ok(maps) => {
             let mut written: Vec<_> = d
@@ -116,22 +130,36 @@ fn deliver(
                 .zip(&d.originals)
                 .zip(&maps)
                 .map(|((j, orig), m)| {
-                    (
-                        j,
-                        write_all(&j.output_stem, opts.save, orig, m, channels, &opts.overlay),
-                    )
+                    let on_ground = ground.map(|g| on_the_ground(g, j, orig, m)).transpose();
+                    let r = on_ground.and_then(|b| {
+                        let g = b.as_ref().map(|(bev, p)| (bev, &p.camera().grid));
+                        write_all(
+                            &j.output_stem,
+                            opts.save,
+                            orig,
+                            m,
+                            channels,
+                            &opts.overlay,
+                            g,
+                        )?;
+                        Ok(b)
+                    });
+                    (j, r)
                 })
                 .collect();
             if let Some(sink) = w.sink.as_mut() {
                 for (i, (j, r)) in written.iter_mut().enumerate() {
-                    if r.is_ok() {
-                        *r = sink.scored(j, &d.originals[i], &maps[i]);
+                    if let Ok(b) = r {
+                        let g = b.as_ref().map(|(bev, p)| (bev, p.as_ref()));
+                        if let Err(e) = sink.scored(j, &d.originals[i], &maps[i], g) {
+                            *r = Err(e);
+                        }
                     }
                 }
             }
             for (j, r) in written {
                 match r {
-                    Ok(()) => summary.scored += 1,
+                    Ok(_) => summary.scored += 1,
                     Err(e) => {
                         let msg = format!("writing outputs: {e:#}");
                         report(pb, &j.input, &msg);
@@ -157,6 +185,18 @@ fn deliver(
     pb.inc(d.jobs.len() as u64);
 }
 
+/// A frame's maps on the ground, with the projection that put them there.
+fn on_the_ground(
+    ground: &dyn Ground,
+    job: &Job,
+    original: &RgbImage,
+    maps: &Maps,
+) -> Result<(Bev, Arc<Projection>)> {
+    let p = ground.projection(job, original.width(), original.height())?;
+    let bev = p.apply(&maps.nonground, &maps.preference, maps.grid_h, maps.grid_w)?;
+    Ok((bev, p))
+}
+
 /// Reads back a submitted batch and delivers it.
 fn land(
     student: &mut Student,
@@ -164,26 +204,28 @@ fn land(
     summary: &mut Summary,
     report: &dyn Fn(&ProgressBar, &PathBuf, &str),
     pb: &ProgressBar,
-    w: &mut Writers<'_, '_>,
+    w: &mut Writers<'_, '_, '_>,
 ) {
     let maps = submitted.and_then(|p| student.finish(p));
     deliver(&d, maps, summary, report, pb, w);
 }
 
 /// Where a scored batch goes: its files (`opts.save`) and the sink, if any.
-struct Writers<'a, 's> {
+struct Writers<'a, 's, 'g> {
     opts: &'a ScoreOptions,
     channels: usize,
     sink: Option<&'s mut dyn Sink>,
+    ground: Option<&'g dyn Ground>,
 }
 
 /// Scores image files: [`score_with`] decoding with [`Files`] and no sink.
 pub fn score(student: &mut Student, jobs: &[Job], opts: &ScoreOptions) -> Summary {
-    score_with(student, jobs, opts, &mut Files, None)
+    score_with(student, jobs, opts, &mut Files, None, None)
 }
 
 /// Scores `jobs` in batches of `opts.batch`, the pixels from `decoder`, each scored image also
-/// handed to `sink`. Never stops at a bad image: failures (decode, write) are collected with
+/// handed to `sink` (with its maps on the ground through `ground`, when given). Never stops at a
+/// bad image: failures (decode, write) are collected with
 /// their path and the rest are scored. A GPU error fails its batch's images (by path) and the
 /// run goes on; a lost device stops it (`Summary::device_lost`, the rest `not_scored`).
 pub fn score_with(
@@ -192,6 +234,7 @@ pub fn score_with(
     opts: &ScoreOptions,
     decoder: &mut dyn Decode,
     sink: Option<&mut dyn Sink>,
+    ground: Option<&dyn Ground>,
 ) -> Summary {
     let start = Instant::now();
     let channels = student.config.heads.channels;
@@ -215,6 +258,7 @@ pub fn score_with(
         opts,
         channels,
         sink,
+        ground,
     };
     std::thread::scope(|scope| {
         // one decoded batch in flight ahead of the GPU

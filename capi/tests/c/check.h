@@ -17,7 +17,7 @@
         }                                                                       \
     } while (0)
 
-static unsigned char *read_rgb(const char *path, uint32_t w, uint32_t h) {
+static inline unsigned char *read_rgb(const char *path, uint32_t w, uint32_t h) {
     size_t n = (size_t)w * h * 3;
     unsigned char *rgb = malloc(n);
     FILE *f = fopen(path, "rb");

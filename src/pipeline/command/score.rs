@@ -3,6 +3,7 @@
 
 use super::{load_site, JobChoice, ModelSource, Outcome};
 use crate::gpu::Gpu;
+use crate::pipeline::bev::{Camera, Grounds};
 use crate::pipeline::output::{self, SaveSet};
 use crate::pipeline::{bag, inputs, score};
 use anyhow::{Context, Result};
@@ -24,7 +25,7 @@ pub struct BagFlags {
 
 impl BagFlags {
     /// The checked bag options.
-    pub fn options(&self) -> Result<bag::BagOptions> {
+    pub fn options(&self, camera: Option<&Camera>) -> Result<bag::BagOptions> {
         if self.every == 0 {
             anyhow::bail!("--every must be at least 1");
         }
@@ -43,6 +44,7 @@ impl BagFlags {
             every: self.every,
             start: self.start,
             end: self.end,
+            camera: camera.cloned(),
         })
     }
 }
@@ -56,6 +58,9 @@ pub struct ScoreRun {
     /// output directory (mirrors the inputs' relative paths)
     pub output: PathBuf,
     pub save: SaveSet,
+    /// the camera file: the ground grid and the cost rule (`--save bev,costmap`, the bag's
+    /// costmap topic)
+    pub camera: Option<PathBuf>,
     pub overlay: output::OverlayOptions,
     /// images per GPU batch
     pub batch: usize,
@@ -78,8 +83,20 @@ pub fn run(o: &ScoreRun) -> Result<Outcome> {
     if o.bags.mcap_out.is_some() && bag_paths.is_empty() {
         anyhow::bail!("--mcap-out needs a .mcap input");
     }
+    if o.save.needs_camera() && o.camera.is_none() {
+        anyhow::bail!(
+            "--save bev/costmap needs --camera camera.toml (the grid, the camera's pose and the cost rule)"
+        );
+    }
+    let camera = o.camera.as_deref().map(Camera::read).transpose()?;
     let (mut jobs, mut walk_problems) = inputs::collect(&inputs, output)?;
-    let (bag_jobs, bags, bag_problems) = bag::collect(&bag_paths, output, &o.bags.options()?);
+    let (bag_jobs, bags, bag_problems) =
+        bag::collect(&bag_paths, output, &o.bags.options(camera.as_ref())?)?;
+    for ((path, topic), used) in &bags.sources {
+        for u in used {
+            println!("{}: {topic}: {u}", path.display());
+        }
+    }
     jobs.extend(bag_jobs);
     walk_problems.extend(bag_problems);
     let kinds = o.save.kinds();
@@ -122,12 +139,18 @@ pub fn run(o: &ScoreRun) -> Result<Outcome> {
         .as_deref()
         .map(|p| bag::BagWriter::create(p, &bags, opts.overlay))
         .transpose()?;
+    let grounds = camera.map(Grounds::new);
+    let ground = grounds.as_ref().map(|grounds| bag::BagGround {
+        bags: &bags,
+        grounds,
+    });
     let summary = score::score_with(
         &mut student,
         &jobs,
         &opts,
         &mut bag::BagDecoder::new(&bags),
         writer.as_mut().map(|w| w as &mut dyn score::Sink),
+        ground.as_ref().map(|g| g as &dyn score::Ground),
     );
     if let Some(w) = writer {
         w.finish()?;
