@@ -26,15 +26,33 @@ fn camera_with(dir: &Path, from: &str, to: &str) -> PathBuf {
 fn score_camera(camera: &Path, out: &Path, save: &str) -> std::process::Output {
     let (c, o) = (camera.to_str().unwrap(), out.to_str().unwrap());
     let img = image();
-    travpro(&["score", "-q", "--camera", c, "--save", save, "-o", o, img.to_str().unwrap()])
+    travpro(&[
+        "score",
+        "-q",
+        "--camera",
+        c,
+        "--save",
+        save,
+        "-o",
+        o,
+        img.to_str().unwrap(),
+    ])
 }
 
 #[test]
 fn bad_camera_files_are_clear_errors_and_nothing_is_written() {
     let tmp = tempfile::tempdir().unwrap();
     let cases: &[(&str, &str, &str)] = &[
-        ("rectified = false", "rectified = false\nfocal = 3", "unknown field `focal`"),
-        ("max_range = 15.0", "max_range = 15.0\nheight = 1", "unknown field `height`"),
+        (
+            "rectified = false",
+            "rectified = false\nfocal = 3",
+            "unknown field `focal`",
+        ),
+        (
+            "max_range = 15.0",
+            "max_range = 15.0\nheight = 1",
+            "unknown field `height`",
+        ),
         (
             "k = [900.0, 0.0, 640.0, 0.0, 900.0, 360.0",
             "k = [900.0, 0.0, 640.0, 0.0, 0.0, 360.0",
@@ -45,8 +63,16 @@ fn bad_camera_files_are_clear_errors_and_nothing_is_written() {
             "k = [-900.0, 0.0, 640.0, 0.0, 900.0, 360.0",
             "must be positive",
         ),
-        ("k = [900.0, 0.0, 640.0", "k = [900.0, 3.0, 640.0", "no skew"),
-        ("d = [-0.1, 0.01, 0.0, 0.0, 0.0]", "d = [-0.1, 0.01]", "needs 5 coefficients"),
+        (
+            "k = [900.0, 0.0, 640.0",
+            "k = [900.0, 3.0, 640.0",
+            "no skew",
+        ),
+        (
+            "d = [-0.1, 0.01, 0.0, 0.0, 0.0]",
+            "d = [-0.1, 0.01]",
+            "needs 5 coefficients",
+        ),
         (
             "distortion_model = \"plumb_bob\"",
             "distortion_model = \"equidistant\"",
@@ -58,21 +84,45 @@ fn bad_camera_files_are_clear_errors_and_nothing_is_written() {
             "rotation = [-0.5, 0.5, -0.4, 0.4]",
             "not a unit quaternion",
         ),
-        ("resolution = 0.1", "resolution = 0.001", "more than 16777216"),
-        ("resolution = 0.1", "resolution = 0.0", "positive number of metres"),
+        (
+            "resolution = 0.1",
+            "resolution = 0.001",
+            "more than 16777216",
+        ),
+        (
+            "resolution = 0.1",
+            "resolution = 0.0",
+            "positive number of metres",
+        ),
         ("x = [0.0, 12.0]", "x = [12.0, 0.0]", "LO < HI"),
         ("nonground = 0.5", "nonground = 1.5", "within 0..=1"),
         ("scale = [-2.0, 2.0]", "scale = [2.0, -2.0]", "LO < HI"),
-        ("scale = [-2.0, 2.0]", "scale = \"per-frame\"", "expected per-image or fixed"),
-        ("width = 1280", "camera_info = \"cam.yaml\"\nwidth = 1280", "remove width"),
+        (
+            "scale = [-2.0, 2.0]",
+            "scale = \"per-frame\"",
+            "expected per-image or fixed",
+        ),
+        (
+            "width = 1280",
+            "camera_info = \"cam.yaml\"\nwidth = 1280",
+            "remove width",
+        ),
     ];
     for (i, (from, to, want)) in cases.iter().enumerate() {
         let cam = camera_with(tmp.path(), from, to);
         let out = tmp.path().join(format!("out{i}"));
         let o = score_camera(&cam, &out, "costmap");
         assert_eq!(o.status.code(), Some(2), "{to}: {}", text(&o));
-        assert!(text(&o).contains(want), "{to}: want {want:?} in {}", text(&o));
-        assert!(text(&o).contains("camera.toml"), "{to}: names the file: {}", text(&o));
+        assert!(
+            text(&o).contains(want),
+            "{to}: want {want:?} in {}",
+            text(&o)
+        );
+        assert!(
+            text(&o).contains("camera.toml"),
+            "{to}: names the file: {}",
+            text(&o)
+        );
         assert!(!out.exists(), "{to}: {} was created", out.display());
     }
 }
@@ -144,7 +194,11 @@ fn a_camera_info_yaml_equals_the_same_numbers_as_keys_and_skip_existing_knows_th
         "grass.bev.preference.npy",
         "grass.bev.nonground.npy",
     ] {
-        assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f}");
+        assert_eq!(
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+            "{f}"
+        );
     }
     // every output exists: --skip-existing scores nothing; one missing: it scores the image
     let rerun = |out: &Path| {
@@ -168,7 +222,11 @@ fn a_camera_info_yaml_equals_the_same_numbers_as_keys_and_skip_existing_knows_th
     let r = rerun(&a);
     assert!(text(&r).contains("scored 1 image"), "{}", text(&r));
     // a broken YAML is named
-    std::fs::write(tmp.path().join("calib/cam.yaml"), yaml.replace("cols: 5", "cols: 4")).unwrap();
+    std::fs::write(
+        tmp.path().join("calib/cam.yaml"),
+        yaml.replace("cols: 5", "cols: 4"),
+    )
+    .unwrap();
     let r = score_camera(&cam, &tmp.path().join("c"), "costmap");
     assert_eq!(r.status.code(), Some(2), "{}", text(&r));
     assert!(text(&r).contains("cam.yaml"), "{}", text(&r));

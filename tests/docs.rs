@@ -202,6 +202,13 @@ fn claims() -> Vec<Claim> {
             ),
         ),
         c(
+            b,
+            format!(
+                "| camera file grid (`--camera`) | rows × cols ≤ {} cells;",
+                travpro::pipeline::bev::camera::MAX_CELLS
+            ),
+        ),
+        c(
             "reliability.md",
             format!(
                 "refuses images over {MAX_SIDE} pixels a\nside or {} GiB of pixels",
