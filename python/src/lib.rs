@@ -802,7 +802,7 @@ fn write_outputs(
     };
     // the overlay as `score` draws it by default (per-image scale, legend)
     let overlay = OverlayOptions::default();
-    py.detach(|| write_all(&stem, save, &original, &maps, channels, &overlay, None))
+    py.detach(|| write_all(&stem, save, &original, &maps, channels, &overlay))
         .map_err(engine_err)
 }
 

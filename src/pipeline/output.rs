@@ -1,7 +1,6 @@
 //! Writing the maps: `.npy` arrays (f32, C order, through `npyz`) and the `.png` overlay a person
 //! reads at a glance. Every file is written atomically (temporary file + rename).
 
-use super::bev::{picture, Bev, Grid};
 use crate::model::Maps;
 use crate::util::write_atomic;
 use anyhow::{bail, Result};
@@ -476,8 +475,15 @@ impl SaveSet {
     }
 }
 
-/// Writes the requested outputs for one image next to `stem` (`stem.preference.npy`, …);
-/// `ground` is the frame's maps on the ground grid, when `save` asks for them.
+/// `stem` + `kind`: `maps/a` + `.png` → `maps/a.png`.
+pub fn with_kind(stem: &Path, kind: &str) -> std::path::PathBuf {
+    let mut s = stem.as_os_str().to_owned();
+    s.push(kind);
+    std::path::PathBuf::from(s)
+}
+
+/// Writes the requested outputs of the image's own grid next to `stem` (`stem.preference.npy`,
+/// …); the ground grid's (`bev`, `costmap`) are `pipeline::bev::write_files`'.
 pub fn write_all(
     stem: &Path,
     save: SaveSet,
@@ -485,20 +491,12 @@ pub fn write_all(
     maps: &Maps,
     channels: usize,
     overlay: &OverlayOptions,
-    ground: Option<(&Bev, &Grid)>,
 ) -> Result<()> {
-    if save.needs_camera() && ground.is_none() {
-        bail!("--save bev/costmap needs the ground projection (--camera camera.toml)");
-    }
     if let Some(parent) = stem.parent() {
         std::fs::create_dir_all(parent)
             .map_err(|e| anyhow::anyhow!("{}: cannot create directory: {e}", parent.display()))?;
     }
-    let name = |kind: &str| {
-        let mut s = stem.as_os_str().to_owned();
-        s.push(kind);
-        std::path::PathBuf::from(s)
-    };
+    let name = |kind: &str| with_kind(stem, kind);
     let grid = [maps.grid_h, maps.grid_w];
     if save.preference {
         write_npy(&name(".preference.npy"), &grid, &maps.preference)?;
@@ -516,17 +514,6 @@ pub fn write_all(
     }
     if save.png {
         write_png(&name(".png"), &overlay_with(original, maps, overlay))?;
-    }
-    if let Some((bev, grid)) = ground {
-        let cells = [bev.rows, bev.cols];
-        if save.bev {
-            write_npy(&name(".bev.preference.npy"), &cells, &bev.preference)?;
-            write_npy(&name(".bev.nonground.npy"), &cells, &bev.nonground)?;
-        }
-        if save.costmap {
-            write_atomic(&name(".costmap.npy"), &npy_bytes_i8(&cells, &bev.cost)?)?;
-            write_png(&name(".costmap.png"), &picture::draw(bev, grid))?;
-        }
     }
     Ok(())
 }

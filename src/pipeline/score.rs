@@ -1,7 +1,7 @@
 //! The batch driver behind `travpro score`: decode the next batch on CPU threads while the GPU
 //! scores the current one, write every requested output, report failures by path and go on.
 
-use super::bev::{Bev, Projection};
+use super::bev::{self, Bev, Projection};
 use super::inputs::Job;
 use super::output::{write_all, OverlayOptions, SaveSet};
 use super::preprocess;
@@ -132,16 +132,12 @@ fn deliver(
                 .map(|((j, orig), m)| {
                     let on_ground = ground.map(|g| on_the_ground(g, j, orig, m)).transpose();
                     let r = on_ground.and_then(|b| {
-                        let g = b.as_ref().map(|(bev, p)| (bev, &p.camera().grid));
-                        write_all(
-                            &j.output_stem,
-                            opts.save,
-                            orig,
-                            m,
-                            channels,
-                            &opts.overlay,
-                            g,
-                        )?;
+                        write_all(&j.output_stem, opts.save, orig, m, channels, &opts.overlay)?;
+                        if let Some((bev, p)) = &b {
+                            bev::write_files(&j.output_stem, opts.save, bev, &p.camera().grid)?;
+                        } else if opts.save.needs_camera() {
+                            anyhow::bail!("--save bev/costmap needs --camera camera.toml");
+                        }
                         Ok(b)
                     });
                     (j, r)

@@ -11,9 +11,10 @@ pub mod picture;
 
 pub use camera::{Camera, CameraInfo, CostRule, Distortion, Grid, Intrinsics, Pose};
 
-use crate::pipeline::output::Scale;
+use crate::pipeline::output::{self, SaveSet, Scale};
 use anyhow::{bail, Result};
 use std::collections::hash_map::{Entry, HashMap};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 
 /// OccupancyGrid's unknown.
@@ -232,6 +233,23 @@ impl Projection {
         bev.cost = costs(&bev.nonground, &bev.preference, &self.camera.cost);
         Ok(bev)
     }
+}
+
+/// Writes the ground grid's outputs `save` asks for next to `stem`: `.bev.preference.npy`,
+/// `.bev.nonground.npy` (f32, NaN unknown), `.costmap.npy` (int8) and `.costmap.png`.
+pub fn write_files(stem: &Path, save: SaveSet, bev: &Bev, grid: &Grid) -> Result<()> {
+    let name = |kind: &str| output::with_kind(stem, kind);
+    let cells = [bev.rows, bev.cols];
+    if save.bev {
+        output::write_npy(&name(".bev.preference.npy"), &cells, &bev.preference)?;
+        output::write_npy(&name(".bev.nonground.npy"), &cells, &bev.nonground)?;
+    }
+    if save.costmap {
+        let npy = output::npy_bytes_i8(&cells, &bev.cost)?;
+        crate::util::write_atomic(&name(".costmap.npy"), &npy)?;
+        output::write_png(&name(".costmap.png"), &picture::draw(bev, grid))?;
+    }
+    Ok(())
 }
 
 /// The cost of every cell: unknown (NaN) −1, π ≥ nonground 100, else

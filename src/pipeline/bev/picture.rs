@@ -65,8 +65,8 @@ pub fn draw(bev: &Bev, grid: &Grid) -> RgbImage {
             }
         }
     }
-    mark_origin(&mut img, grid, s);
     ticks(&mut img, grid, s);
+    mark_origin(&mut img, grid, s); // over a tick where the origin lies on an edge
     img
 }
 
@@ -122,5 +122,64 @@ fn ticks(img: &mut RgbImage, grid: &Grid, s: u32) {
                 img.put_pixel(px as u32, py, Rgb(OUTLINE_RGB));
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 40 × 30 grid (rows along y from −2 m, cols along x from 0) of 10 cm cells.
+    fn grid() -> Grid {
+        Grid {
+            resolution: 0.1,
+            x0: 0.0,
+            y0: -2.0,
+            rows: 40,
+            cols: 30,
+            ground_z: 0.0,
+            max_range: 10.0,
+        }
+    }
+
+    #[test]
+    fn drawn_forward_up_with_y_to_the_left() {
+        let g = grid();
+        let mut cost = vec![50i8; g.rows * g.cols];
+        // lethal: the cell farthest ahead (last column) and leftmost (last row)
+        cost[(g.rows - 1) * g.cols + g.cols - 1] = LETHAL;
+        // unknown: the nearest, rightmost cell (row 0, column 0)
+        cost[0] = UNKNOWN;
+        let bev = Bev {
+            rows: g.rows,
+            cols: g.cols,
+            nonground: vec![0.0; cost.len()],
+            preference: vec![0.0; cost.len()],
+            cost,
+        };
+        let img = draw(&bev, &g);
+        let s = cell_pixels(g.rows, g.cols);
+        assert_eq!(
+            img.dimensions(),
+            (40 * s, 30 * s),
+            "width: y cells, height: x cells"
+        );
+        // far-left is the top-left corner, near-right the bottom-right corner
+        assert_eq!(img.get_pixel(s / 2, s / 2).0, LETHAL_RGB);
+        let (w, h) = img.dimensions();
+        assert_eq!(img.get_pixel(w - 1 - s / 2, h - 1 - s / 2).0, UNKNOWN_RGB);
+        // the base origin (x = 0, y = 0) is on the bottom edge, halfway across: the mark
+        assert_eq!(img.get_pixel(20 * s, h - 1).0, MARK_RGB);
+        // a graded cell in the middle has cost 50's colour
+        assert_eq!(img.get_pixel(10 * s + 1, 10 * s + 1).0, cost_colour(50));
+    }
+
+    #[test]
+    fn colours_run_from_green_to_red() {
+        let (good, bad) = (cost_colour(1), cost_colour(99));
+        assert!(good[1] > good[0], "cost 1 is green: {good:?}");
+        assert!(bad[0] > bad[1], "cost 99 is red: {bad:?}");
+        assert_ne!(cost_colour(LETHAL), cost_colour(99));
+        assert_eq!(cost_colour(UNKNOWN), UNKNOWN_RGB);
     }
 }
