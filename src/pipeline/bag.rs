@@ -222,7 +222,7 @@ pub fn topic_dir(topic: &str) -> String {
 /// cannot be read, bags without image topics) are returned, not fatal: every good message is
 /// still scored.
 ///
-/// With `opts.camera`, a frame's camera comes from the bag where it can ([`CameraViews`]); a
+/// With `opts.camera`, a frame's camera comes from the bag where it can (its CameraInfo, `/tf_static`); a
 /// malformed CameraInfo or `/tf_static` message is an error (named by topic and log time), before
 /// anything is scored.
 pub fn collect(
