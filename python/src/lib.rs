@@ -8,12 +8,12 @@
 
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{
-    dtype, IntoPyArray, PyArray3, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray,
+    dtype, IntoPyArray, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyUntypedArray,
     PyUntypedArrayMethods,
 };
 use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyList;
+use pyo3::types::{PyByteArray, PyBytes, PyList};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -28,8 +28,23 @@ pyo3::create_exception!(
     "An error from the travpro engine (model or site file, GPU); the message is the engine's."
 );
 
+pyo3::create_exception!(
+    travpro,
+    DeviceLostError,
+    TravproError,
+    "The GPU device is lost (driver reset, GPU removed): this Engine fails from now on and must be \
+     rebuilt, or the process restarted; told apart from a bad frame or file."
+);
+
+/// `DeviceLostError` when `e` wraps [`travpro::gpu::DeviceLost`] (as the C API's
+/// `TRAVPRO_ERR_DEVICE_LOST`), else `TravproError`; the message is the engine's.
 fn engine_err(e: anyhow::Error) -> PyErr {
-    TravproError::new_err(format!("{e:#}"))
+    let msg = format!("{e:#}");
+    if travpro::gpu::is_device_lost(&e) {
+        DeviceLostError::new_err(msg)
+    } else {
+        TravproError::new_err(msg)
+    }
 }
 
 fn poisoned<T>(_: T) -> PyErr {
@@ -71,7 +86,7 @@ fn shape_str(shape: &[usize]) -> String {
 /// else a packed copy.
 struct FrameData<'py> {
     /// keeps the array borrowed (read-only) while `ptr` is in use
-    _guard: numpy::PyReadonlyArray3<'py, u8>,
+    _guard: numpy::PyReadonlyArrayDyn<'py, u8>,
     copy: Option<Vec<u8>>,
     ptr: *const u8,
     len: usize,
@@ -104,24 +119,80 @@ impl FrameData<'_> {
     }
 }
 
-fn parse_order(order: &str) -> PyResult<PixelFormat> {
-    match order.to_ascii_lowercase().as_str() {
-        "rgb" => Ok(PixelFormat::Rgb8),
-        "bgr" => Ok(PixelFormat::Bgr8),
-        "rgba" => Ok(PixelFormat::Rgba8),
-        _ => Err(PyValueError::new_err(format!(
-            "order must be \"rgb\", \"bgr\" or \"rgba\", not {order:?}"
-        ))),
+/// A frame's channel order, as the `order` argument names it. The Engine unpacks RGB8, BGR8 and
+/// RGBA8 on the GPU; BGRA8 and mono8 (ROS `sensor_msgs/Image` encodings) have no GPU format and
+/// are expanded here on the CPU, to BGR8 (alpha dropped) and to RGB8 (gray repeated, as
+/// `travpro score` reads a mono8 bag image), so their maps equal the CLI's for the same pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Order {
+    Rgb,
+    Bgr,
+    Rgba,
+    Bgra,
+    Mono,
+}
+
+impl Order {
+    const NAMES: &'static str = "\"rgb\", \"bgr\", \"rgba\", \"bgra\" or \"mono\"";
+
+    fn parse(order: &str) -> PyResult<Order> {
+        match order.to_ascii_lowercase().as_str() {
+            "rgb" => Ok(Order::Rgb),
+            "bgr" => Ok(Order::Bgr),
+            "rgba" => Ok(Order::Rgba),
+            "bgra" => Ok(Order::Bgra),
+            "mono" => Ok(Order::Mono),
+            _ => Err(PyValueError::new_err(format!(
+                "order must be {}, not {order:?}",
+                Order::NAMES
+            ))),
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Order::Rgb => "rgb",
+            Order::Bgr => "bgr",
+            Order::Rgba => "rgba",
+            Order::Bgra => "bgra",
+            Order::Mono => "mono",
+        }
+    }
+
+    /// Channels per pixel in the array.
+    fn channels(self) -> usize {
+        match self {
+            Order::Rgb | Order::Bgr => 3,
+            Order::Rgba | Order::Bgra => 4,
+            Order::Mono => 1,
+        }
+    }
+
+    /// The GPU's format of the pixels handed to the Engine.
+    fn format(self) -> PixelFormat {
+        match self {
+            Order::Rgb | Order::Mono => PixelFormat::Rgb8,
+            Order::Bgr | Order::Bgra => PixelFormat::Bgr8,
+            Order::Rgba => PixelFormat::Rgba8,
+        }
+    }
+
+    /// The 3 bytes [`Order::format`] takes for one pixel of the array, for the CPU expansion.
+    fn expand(self, p: &[u8]) -> [u8; 3] {
+        match self {
+            Order::Mono => [p[0]; 3],
+            _ => [p[0], p[1], p[2]],
+        }
+    }
+
+    fn on_gpu(self) -> bool {
+        !matches!(self, Order::Bgra | Order::Mono)
     }
 }
 
-/// Checks a frame array ([H, W, 3|4] uint8, channels matching `order`) and makes its pixels
-/// available without the GIL.
-fn frame_data<'py>(
-    obj: &Bound<'py, PyAny>,
-    format: PixelFormat,
-    what: &str,
-) -> PyResult<FrameData<'py>> {
+/// Checks a frame array ([H, W, 3|4] uint8, channels matching `order`; [H, W] or [H, W, 1] for
+/// mono) and makes its pixels available without the GIL.
+fn frame_data<'py>(obj: &Bound<'py, PyAny>, order: Order, what: &str) -> PyResult<FrameData<'py>> {
     let py = obj.py();
     let a = untyped(obj, what)?;
     if !a.dtype().is_equiv_to(&dtype::<u8>(py)) {
@@ -131,15 +202,20 @@ fn frame_data<'py>(
         )));
     }
     let shape = a.shape().to_vec();
-    let bpp = format.bytes_per_pixel();
-    if shape.len() != 3 || shape[2] != bpp {
+    let ch = order.channels();
+    let shape_ok = match (order, shape.len()) {
+        (Order::Mono, 2) => true,
+        (_, 3) => shape[2] == ch,
+        _ => false,
+    };
+    if !shape_ok {
+        let want = match order {
+            Order::Mono => "[H, W] or [H, W, 1]".to_string(),
+            _ => format!("[H, W, {ch}]"),
+        };
         return Err(PyValueError::new_err(format!(
-            "{what} must have shape [H, W, {bpp}] for order {:?}, not {}",
-            match format {
-                PixelFormat::Rgb8 => "rgb",
-                PixelFormat::Bgr8 => "bgr",
-                PixelFormat::Rgba8 => "rgba",
-            },
+            "{what} must have shape {want} for order {:?}, not {}",
+            order.name(),
             shape_str(&shape)
         )));
     }
@@ -149,21 +225,35 @@ fn frame_data<'py>(
             "{what} is {w}×{h} pixels: 1 to {MAX_SIDE} a side"
         )));
     }
-    let arr = obj.cast::<PyArray3<u8>>()?.clone();
+    let arr = obj.cast::<PyArrayDyn<u8>>()?.clone();
     let ro = arr.readonly();
     let strides = a.strides().to_vec();
-    let row = w * bpp;
-    let packed_rows = strides[2] == 1 && strides[1] == bpp as isize;
+    let row = w * ch;
+    let pixel_stride = if shape.len() == 3 { strides[2] } else { 1 };
+    let packed_rows = pixel_stride == 1 && strides[1] == ch as isize;
     let row_stride = if h == 1 { row as isize } else { strides[0] };
-    let direct = packed_rows && row_stride >= row as isize && row_stride <= u32::MAX as isize;
+    let direct = order.on_gpu()
+        && packed_rows
+        && row_stride >= row as isize
+        && row_stride <= u32::MAX as isize;
+    let format = order.format();
     let (copy, ptr, len, stride) = if direct {
         let len = (h - 1) * row_stride as usize + row;
         (None, ro.data() as *const u8, len, row_stride as u32)
     } else {
-        // any other layout (column steps, reversed axes, Fortran order): a packed copy
-        let v: Vec<u8> = ro.as_array().iter().copied().collect();
+        // any other layout (column steps, reversed axes, Fortran order) or a CPU-expanded
+        // order: a packed copy in the GPU's format
+        let view = ro.as_array();
+        let c_order = view.as_standard_layout();
+        let src = c_order.as_slice().expect("standard layout is contiguous");
+        let v: Vec<u8> = if order.on_gpu() {
+            src.to_vec()
+        } else {
+            src.chunks_exact(ch).flat_map(|p| order.expand(p)).collect()
+        };
+        let out_row = w * format.bytes_per_pixel();
         let p = v.as_ptr();
-        (Some(v), p, h * row, row as u32)
+        (Some(v), p, h * out_row, out_row as u32)
     };
     Ok(FrameData {
         _guard: ro,
@@ -210,8 +300,9 @@ struct Inner {
 /// gpu: the adapter index `travpro info` prints, or None for the environment's choice
 /// (WGPU_BACKEND, WGPU_ADAPTER_NAME).
 ///
-/// Frames are numpy uint8 arrays [H, W, 3] ("rgb", "bgr") or [H, W, 4] ("rgba", alpha ignored),
-/// of any size (resized on the GPU) and any strides. Maps are float32 [grid_h, grid_w]. The GIL
+/// Frames are numpy uint8 arrays [H, W, 3] ("rgb", "bgr"), [H, W, 4] ("rgba", "bgra"; alpha
+/// ignored) or [H, W] / [H, W, 1] ("mono"), of any size (resized on the GPU) and any strides
+/// (a ROS image's `step`); "bgra" and "mono" are expanded on the CPU first (see `Order`). Maps are float32 [grid_h, grid_w]. The GIL
 /// is released while the GPU works; one Engine serves one call at a time.
 #[pyclass(frozen, module = "travpro")]
 struct Engine {
@@ -322,7 +413,7 @@ impl Engine {
         frame: &Bound<'py, PyAny>,
         order: &str,
     ) -> PyResult<MapPair<'py>> {
-        let f = frame_data(frame, parse_order(order)?, "frame")?;
+        let f = frame_data(frame, Order::parse(order)?, "frame")?;
         let mut maps = self.run(py, std::slice::from_ref(&f), false)?;
         let m = maps
             .pop()
@@ -341,7 +432,7 @@ impl Engine {
         frames: &Bound<'py, PyAny>,
         order: &str,
     ) -> PyResult<Vec<MapPair<'py>>> {
-        let format = parse_order(order)?;
+        let order = Order::parse(order)?;
         let items: Vec<Bound<'py, PyAny>> = if let Ok(a) = frames.cast::<PyUntypedArray>() {
             if a.ndim() != 4 {
                 return Err(PyValueError::new_err(format!(
@@ -360,7 +451,7 @@ impl Engine {
         let data = items
             .iter()
             .enumerate()
-            .map(|(i, f)| frame_data(f, format, &format!("frames[{i}]")))
+            .map(|(i, f)| frame_data(f, order, &format!("frames[{i}]")))
             .collect::<PyResult<Vec<_>>>()?;
         let maps = self.run(py, &data, false)?;
         maps.into_iter().map(|m| maps_out(py, m)).collect()
@@ -377,7 +468,7 @@ impl Engine {
         frame: &Bound<'py, PyAny>,
         order: &str,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let f = frame_data(frame, parse_order(order)?, "frame")?;
+        let f = frame_data(frame, Order::parse(order)?, "frame")?;
         let mut maps = self.run(py, std::slice::from_ref(&f), true)?;
         let m = maps
             .pop()
@@ -401,7 +492,7 @@ impl Engine {
         frame: &Bound<'py, PyAny>,
         order: &str,
     ) -> PyResult<Option<MapPair<'py>>> {
-        let f = frame_data(frame, parse_order(order)?, "frame")?;
+        let f = frame_data(frame, Order::parse(order)?, "frame")?;
         let maps = py.detach(|| {
             let mut inner = self.inner.lock().map_err(poisoned)?;
             inner.engine.push(&f.frame()).map_err(engine_err)
@@ -735,6 +826,110 @@ fn read_image<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyAny>
     Ok(a.into_pyarray(py).into_any())
 }
 
+/// A frame's pixels as packed 8-bit RGB (the picture the overlay is drawn on).
+fn rgb_image(f: &FrameData) -> PyResult<image::RgbImage> {
+    let fr = f.frame();
+    let bpp = fr.format.bytes_per_pixel();
+    let mut rgb = Vec::with_capacity(fr.width as usize * fr.height as usize * 3);
+    for y in 0..fr.height as usize {
+        let row = &fr.pixels[y * fr.stride as usize..][..fr.width as usize * bpp];
+        match fr.format {
+            PixelFormat::Rgb8 => rgb.extend_from_slice(row),
+            PixelFormat::Rgba8 => row
+                .chunks_exact(4)
+                .for_each(|p| rgb.extend_from_slice(&p[..3])),
+            PixelFormat::Bgr8 => row
+                .chunks_exact(3)
+                .for_each(|p| rgb.extend_from_slice(&[p[2], p[1], p[0]])),
+        }
+    }
+    image::RgbImage::from_raw(fr.width, fr.height, rgb)
+        .ok_or_else(|| TravproError::new_err("image buffer of the wrong size"))
+}
+
+/// π and d as float32 [grid_h, grid_w] of one shape: (shape, π, d).
+fn map_pair(
+    pi: &Bound<'_, PyAny>,
+    d: &Bound<'_, PyAny>,
+) -> PyResult<(Vec<usize>, Vec<f32>, Vec<f32>)> {
+    let (ps, pv) = f32_values(pi, "pi")?;
+    let (ds, dv) = f32_values(d, "d")?;
+    if ps.len() != 2 || ps != ds {
+        return Err(PyValueError::new_err(format!(
+            "pi {} and d {} must be one [grid_h, grid_w] shape",
+            shape_str(&ps),
+            shape_str(&ds)
+        )));
+    }
+    Ok((ps, pv, dv))
+}
+
+/// decode_image(data) -> uint8 [H, W, 3]
+///
+/// Decodes PNG or JPEG bytes in memory (bytes, bytearray or a 1-D uint8 array, e.g. a ROS
+/// `CompressedImage`'s data) to RGB with the decoder and limits of `travpro score` and bags, so
+/// the maps equal the CLI's for the same file. Bad data raises TravproError with the reason.
+#[pyfunction]
+fn decode_image<'py>(py: Python<'py>, data: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
+    let img = if let Ok(b) = data.cast::<PyBytes>() {
+        let bytes = b.as_bytes();
+        py.detach(|| travpro::pipeline::preprocess::decode_bytes(bytes))
+    } else if let Ok(b) = data.cast::<PyByteArray>() {
+        let bytes = b.to_vec();
+        py.detach(|| travpro::pipeline::preprocess::decode_bytes(&bytes))
+    } else if let Ok(a) = data.cast::<PyUntypedArray>() {
+        if !a.dtype().is_equiv_to(&dtype::<u8>(py)) || a.ndim() != 1 {
+            return Err(PyValueError::new_err(format!(
+                "data as an array must be 1-D uint8, not {} {}",
+                dtype_name(a),
+                shape_str(a.shape())
+            )));
+        }
+        let ro = data.cast::<PyArrayDyn<u8>>()?.readonly();
+        let bytes = ro.as_array().iter().copied().collect::<Vec<u8>>();
+        py.detach(|| travpro::pipeline::preprocess::decode_bytes(&bytes))
+    } else {
+        return Err(PyTypeError::new_err(
+            "data must be bytes, bytearray or a 1-D uint8 numpy array",
+        ));
+    };
+    let img = img.map_err(engine_err)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let a = numpy::ndarray::Array3::from_shape_vec((h, w, 3), img.into_raw())
+        .map_err(|e| TravproError::new_err(e.to_string()))?;
+    Ok(a.into_pyarray(py).into_any())
+}
+
+/// overlay_png(image, pi, d, order="rgb") -> bytes
+///
+/// The overlay PNG `travpro score --save png` writes for this image and these maps, in memory:
+/// the same pixels (per-image scale, legend) and the same PNG writer (with travpro's mark).
+/// image: a frame in any order `Engine.infer` takes.
+#[pyfunction]
+#[pyo3(signature = (image, pi, d, order="rgb"))]
+fn overlay_png<'py>(
+    py: Python<'py>,
+    image: &Bound<'py, PyAny>,
+    pi: &Bound<'py, PyAny>,
+    d: &Bound<'py, PyAny>,
+    order: &str,
+) -> PyResult<Bound<'py, PyBytes>> {
+    use travpro::pipeline::output::{overlay_with, png_bytes, OverlayOptions};
+    let original = rgb_image(&frame_data(image, Order::parse(order)?, "image")?)?;
+    let (ps, pv, dv) = map_pair(pi, d)?;
+    let maps = Maps {
+        grid_h: ps[0],
+        grid_w: ps[1],
+        nonground: pv,
+        preference: dv,
+        features: None,
+    };
+    let png = py
+        .detach(|| png_bytes(&overlay_with(&original, &maps, &OverlayOptions::default())))
+        .map_err(engine_err)?;
+    Ok(PyBytes::new(py, &png))
+}
+
 /// write_outputs(stem, image, pi, d, features=None, save="preference,nonground,png") -> None
 ///
 /// Writes what `travpro score --save SAVE` writes for one image, with the same writer: stem +
@@ -754,24 +949,8 @@ fn write_outputs(
 ) -> PyResult<()> {
     use travpro::pipeline::output::{write_all, OverlayOptions, SaveSet};
     let save = SaveSet::parse(save).map_err(|e| PyValueError::new_err(format!("{e:#}")))?;
-    let f = frame_data(image, PixelFormat::Rgb8, "image")?;
-    let fr = f.frame();
-    let mut rgb = Vec::with_capacity(fr.width as usize * fr.height as usize * 3);
-    for y in 0..fr.height as usize {
-        let row = &fr.pixels[y * fr.stride as usize..][..fr.width as usize * 3];
-        rgb.extend_from_slice(row);
-    }
-    let original = image::RgbImage::from_raw(fr.width, fr.height, rgb)
-        .ok_or_else(|| TravproError::new_err("image buffer of the wrong size"))?;
-    let (ps, pv) = f32_values(pi, "pi")?;
-    let (ds, dv) = f32_values(d, "d")?;
-    if ps.len() != 2 || ps != ds {
-        return Err(PyValueError::new_err(format!(
-            "pi {} and d {} must be one [grid_h, grid_w] shape",
-            shape_str(&ps),
-            shape_str(&ds)
-        )));
-    }
+    let original = rgb_image(&frame_data(image, Order::Rgb, "image")?)?;
+    let (ps, pv, dv) = map_pair(pi, d)?;
     let (feat, channels) = match features {
         Some(x) => {
             let (fs, fv) = f32_values(x, "features")?;
@@ -809,6 +988,7 @@ fn _travpro(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Engine>()?;
     m.add_class::<Teacher>()?;
     m.add("TravproError", m.py().get_type::<TravproError>())?;
+    m.add("DeviceLostError", m.py().get_type::<DeviceLostError>())?;
     m.add_function(wrap_pyfunction!(auroc, m)?)?;
     m.add_function(wrap_pyfunction!(coverage, m)?)?;
     m.add_function(wrap_pyfunction!(region_score, m)?)?;
@@ -816,5 +996,7 @@ fn _travpro(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(jobs, m)?)?;
     m.add_function(wrap_pyfunction!(read_image, m)?)?;
     m.add_function(wrap_pyfunction!(write_outputs, m)?)?;
+    m.add_function(wrap_pyfunction!(decode_image, m)?)?;
+    m.add_function(wrap_pyfunction!(overlay_png, m)?)?;
     Ok(())
 }

@@ -9,12 +9,15 @@ import numpy as np
 import numpy.typing as npt
 
 _Path = Union[str, "os.PathLike[str]"]
-_Order = Literal["rgb", "bgr", "rgba"]
+_Order = Literal["rgb", "bgr", "rgba", "bgra", "mono"]
 _Frame = npt.NDArray[np.uint8]
 _Map = npt.NDArray[np.float32]
 
 class TravproError(RuntimeError):
     """An error from the engine (model or site file, GPU); the message is the engine's."""
+
+class DeviceLostError(TravproError):
+    """The GPU device is lost: this Engine fails from now on (rebuild it or restart the process)."""
 
 class Engine:
     """A model on the GPU: camera frames in, maps out.
@@ -100,3 +103,9 @@ def write_outputs(
     save: str = "preference,nonground,png",
 ) -> None:
     """Writes what `travpro score --save SAVE` writes for one image (the same writer)."""
+
+def decode_image(data: bytes | bytearray | npt.NDArray[np.uint8]) -> _Frame:
+    """PNG/JPEG bytes in memory decoded to RGB uint8 [H, W, 3] with the CLI's decoder."""
+
+def overlay_png(image: _Frame, pi: _Map, d: _Map, order: _Order = "rgb") -> bytes:
+    """The overlay PNG `travpro score --save png` writes, as bytes (same pixels, same writer)."""
