@@ -1,0 +1,1 @@
+"""travpro's ROS 2 node (rclpy over the travpro wheel): `python -m travpro_ros --ros-args ...`."""
