@@ -105,6 +105,9 @@ def test_maps_and_overlay_equal_cli(ros, refs):
     _, values = ros.probe.wait_diag(lambda s, v: int(v["frames scored"]) >= len(RAW))
     assert values["bad frames"] == "0" and float(values["latency p50 (ms)"]) > 0
     assert float(values["stamp age p50 (ms)"]) > 0
+    # the node's share of the latency is what is left after its Engine time
+    assert 0 < float(values["engine p50 (ms)"]) <= float(values["latency p50 (ms)"])
+    assert float(values["node overhead p50 (ms)"]) >= 0
     assert_clean_exit(node)
 
 

@@ -219,7 +219,7 @@ class TravproNode(Node):
             self.pub_overlay.publish(CompressedImage(header=h, format="png", data=png))
         stamp = Time.from_msg(h.stamp)
         age = (self.get_clock().now() - stamp).nanoseconds / 1e9 if stamp.nanoseconds else None
-        self.stats.count_scored(now() - frame.received, age)
+        self.stats.count_scored(now() - frame.received, frame.returned - frame.submitted, age)
 
     def _bad(self, kind, message):
         if self.stats.count_bad(kind):
@@ -264,6 +264,8 @@ class TravproNode(Node):
             "errors": s["errors"],
             "latency p50 (ms)": ms(percentile(s["latency"], 50)),
             "latency p90 (ms)": ms(percentile(s["latency"], 90)),
+            "engine p50 (ms)": ms(percentile(s["engine"], 50)),
+            "node overhead p50 (ms)": ms(percentile(s["overhead"], 50)),
             "stamp age p50 (ms)": ms(percentile(s["age"], 50)),
             "stamp age p90 (ms)": ms(percentile(s["age"], 90)),
         }

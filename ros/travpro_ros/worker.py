@@ -13,6 +13,7 @@ for the next frame to arrive.
 
 import collections
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,6 +32,8 @@ class Frame:
     array: Any = None
     order: str = "rgb"
     compressed: Any = None  # a CompressedImage, decoded on the worker (only frames scored)
+    submitted: float = 0.0  # when its Engine.push (or infer) began
+    returned: float = 0.0  # when the Engine returned its maps
 
 
 class Slot:
@@ -80,6 +83,8 @@ class Stats:
         self.errors = 0
         self.bad = dict.fromkeys(BAD_KINDS, 0)
         self.latency = collections.deque(maxlen=self.WINDOW)  # receipt → publish, s
+        self.engine = collections.deque(maxlen=self.WINDOW)  # Engine push (infer) → maps, s
+        self.overhead = collections.deque(maxlen=self.WINDOW)  # the node's part of latency, s
         self.age = collections.deque(maxlen=self.WINDOW)  # header stamp → publish, s
 
     def count_in(self, replaced):
@@ -98,10 +103,12 @@ class Stats:
             self.errors += 1
             return self.errors
 
-    def count_scored(self, latency, age):
+    def count_scored(self, latency, engine, age):
         with self._lock:
             self.scored += 1
             self.latency.append(latency)
+            self.engine.append(engine)
+            self.overhead.append(latency - engine)
             if age is not None:
                 self.age.append(age)
 
@@ -114,6 +121,8 @@ class Stats:
                 "errors": self.errors,
                 "bad": dict(self.bad),
                 "latency": sorted(self.latency),
+                "engine": sorted(self.engine),
+                "overhead": sorted(self.overhead),
                 "age": sorted(self.age),
             }
 
@@ -172,15 +181,20 @@ class Worker(threading.Thread):
                 self._bad(e.kind, str(e))
                 return
             frame.compressed = None
+        frame.submitted = time.monotonic()
         if not self.stream:
-            pi, d = self.engine.infer(frame.array, frame.order)
-            self._publish(frame, pi, d)
+            maps = self.engine.infer(frame.array, frame.order)
+            self._done(frame, maps)
             return
         maps = self.engine.push(frame.array, frame.order)
         self._in_flight.append(frame)
         if maps is not None:
-            self._publish(self._in_flight.popleft(), *maps)
+            self._done(self._in_flight.popleft(), maps)
         if not self.slot.waiting():
             maps = self.engine.flush()
             if maps is not None:
-                self._publish(self._in_flight.popleft(), *maps)
+                self._done(self._in_flight.popleft(), maps)
+
+    def _done(self, frame, maps):
+        frame.returned = time.monotonic()
+        self._publish(frame, *maps)
