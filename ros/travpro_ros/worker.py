@@ -165,10 +165,18 @@ class Worker(threading.Thread):
             except travpro.DeviceLostError as e:
                 self._lost(str(e))
                 return
-            except (travpro.TravproError, ValueError) as e:
-                # a GPU error on one frame: report it, start the stream afresh, go on
-                self._in_flight.clear()
+            except ValueError as e:
+                # refused before any GPU work (a frame over the Engine's size limit): nothing in
+                # flight changed
+                self._bad("size", str(e))
+            except travpro.TravproError as e:
+                # a GPU error on one frame: report it, drop what was in flight, go on
                 self._error(str(e))
+                try:
+                    self._resync()
+                except travpro.DeviceLostError as lost:
+                    self._lost(str(lost))
+                    return
             except Exception as e:
                 self._crash(e)
                 return
@@ -194,6 +202,20 @@ class Worker(threading.Thread):
             maps = self.engine.flush()
             if maps is not None:
                 self._done(self._in_flight.popleft(), maps)
+
+    def _resync(self):
+        """After a failed GPU call the frames in flight can no longer be matched to the maps the
+        Engine returns (a failed push may have lost either the new frame or the oldest one):
+        the rest of the stream is drained and dropped, so no maps go out under another header."""
+        self._in_flight.clear()
+        for _ in range(3):  # at most 2 in flight
+            try:
+                if self.engine.flush() is None:
+                    return
+            except travpro.DeviceLostError:
+                raise
+            except travpro.TravproError:
+                pass
 
     def _done(self, frame, maps):
         frame.returned = time.monotonic()
