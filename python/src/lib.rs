@@ -285,8 +285,17 @@ fn maps_out<'py>(py: Python<'py>, m: Maps) -> PyResult<MapPair<'py>> {
 
 struct Inner {
     engine: RsEngine,
-    /// site file → id, so switching back and forth does not load a file twice
-    sites: HashMap<PathBuf, usize>,
+    /// site file → (its stamp when read, id), so switching back and forth does not load a file
+    /// twice, while a file rewritten in place (a studio re-fit) is read again
+    sites: HashMap<PathBuf, (FileStamp, usize)>,
+}
+
+/// A file's modification time and size: what tells a rewritten site file from the one cached.
+type FileStamp = (std::time::SystemTime, u64);
+
+fn file_stamp(p: &std::path::Path) -> Option<FileStamp> {
+    let m = std::fs::metadata(p).ok()?;
+    Some((m.modified().ok()?, m.len()))
 }
 
 /// A model on the GPU: camera frames in, maps out.
@@ -302,8 +311,9 @@ struct Inner {
 ///
 /// Frames are numpy uint8 arrays [H, W, 3] ("rgb", "bgr"), [H, W, 4] ("rgba", "bgra"; alpha
 /// ignored) or [H, W] / [H, W, 1] ("mono"), of any size (resized on the GPU) and any strides
-/// (a ROS image's `step`); "bgra" and "mono" are expanded on the CPU first (see `Order`). Maps are float32 [grid_h, grid_w]. The GIL
-/// is released while the GPU works; one Engine serves one call at a time.
+/// (a ROS image's `step`); "bgra" and "mono" are expanded on the CPU first (see `Order`). Maps
+/// are float32 [grid_h, grid_w]. The GIL is released while the GPU works; one Engine serves one
+/// call at a time.
 #[pyclass(frozen, module = "travpro")]
 struct Engine {
     inner: Mutex<Inner>,
@@ -315,14 +325,20 @@ struct Engine {
 fn activate(inner: &mut Inner, path: Option<PathBuf>) -> anyhow::Result<()> {
     let id = match path {
         None => None,
-        Some(p) => Some(match inner.sites.get(&p) {
-            Some(&id) => id,
-            None => {
-                let id = inner.engine.load_site(&p)?;
-                inner.sites.insert(p, id);
-                id
-            }
-        }),
+        Some(p) => {
+            // no stamp (no such file): load_site reports it with the engine's message
+            let stamp = file_stamp(&p);
+            Some(match (inner.sites.get(&p), stamp) {
+                (Some(&(cached, id)), Some(now)) if cached == now => id,
+                _ => {
+                    let id = inner.engine.load_site(&p)?;
+                    if let Some(now) = stamp {
+                        inner.sites.insert(p, (now, id));
+                    }
+                    id
+                }
+            })
+        }
     };
     inner.engine.set_site(id)
 }
@@ -519,8 +535,9 @@ impl Engine {
 
     /// set_site(path) -> None
     ///
-    /// Activates a site adapter file (read once, then cached by path), or none with None, for
-    /// every frame submitted after this call. No model reload.
+    /// Activates a site adapter file (read once, then cached by path until the file's mtime or
+    /// size changes: a file rewritten in place is read again), or none with None, for every frame
+    /// submitted after this call. No model reload.
     #[pyo3(signature = (path))]
     fn set_site(&self, py: Python<'_>, path: Option<PathBuf>) -> PyResult<()> {
         py.detach(|| {

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 import travpro
-from conftest import ROOT, cli, read_npy, write_png
+from conftest import ROOT, cli, read_npy, write_png, write_safetensors
 
 
 def smooth(h, w, seed):
@@ -134,3 +134,38 @@ def test_device_lost_error():
     r = subprocess.run([sys.executable, "-c", LOSE], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "lost: " in r.stdout and "device lost" in r.stdout.lower() and "still lost" in r.stdout, r.stdout
+
+
+def test_set_site_reads_a_rewritten_file_again(engine, cli_maps, tmp_path):
+    """A site file rewritten in place (a studio re-fit) is read again by set_site(same path)."""
+    rgb, _ = cli_maps["rgb"]
+    write_png(tmp_path / "rgb.png", rgb)
+    c = engine.features(rgb).shape[-1]
+    site, want = tmp_path / "site.safetensors", []
+    for k in range(2):
+        w = np.random.default_rng(k).normal(size=(1, c)).astype(np.float32)
+        write_safetensors(tmp_path / f"site{k}.safetensors", {"residual.weight": w, "residual.bias": [0.1 * k]})
+        out = tmp_path / f"out{k}"
+        cli(
+            "score",
+            tmp_path / "rgb.png",
+            "-o",
+            out,
+            "--save",
+            "preference",
+            "--adapter",
+            tmp_path / f"site{k}.safetensors",
+            "--batch",
+            "1",
+            "-q",
+        )
+        want.append(read_npy(out / "rgb.preference.npy"))
+    e = travpro.Engine()
+    site.write_bytes((tmp_path / "site0.safetensors").read_bytes())
+    e.set_site(site)
+    assert e.infer(rgb)[1].tobytes() == want[0].tobytes()
+    site.write_bytes((tmp_path / "site1.safetensors").read_bytes())
+    st = site.stat()
+    os.utime(site, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))  # a later mtime, whatever the clock's grain
+    e.set_site(site)
+    assert e.infer(rgb)[1].tobytes() == want[1].tobytes()

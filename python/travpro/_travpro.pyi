@@ -57,7 +57,7 @@ class Engine:
     def flush(self) -> tuple[_Map, _Map] | None:
         """The last pushed frame's maps, or None when none is in flight."""
     def set_site(self, path: _Path | None) -> None:
-        """Activates a site adapter file (cached by path), or none with None."""
+        """Activates a site adapter file (cached by path until it changes), or none with None."""
 
 class Teacher:
     """The teacher readout through a prototype bank file."""

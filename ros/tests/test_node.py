@@ -3,6 +3,7 @@ files bit for bit, headers carried over, overload without a backlog, bad frames 
 run-time site switches, a lost device and SIGINT."""
 
 import io
+import os
 import subprocess
 import sys
 import threading
@@ -296,6 +297,29 @@ def test_site_set_at_run_time(ros, refs, tmp_path):
     # back to no site
     assert set_site(ros.probe, "") == (True, "")
     same(ros.probe.score(raw_image(3, rgb, "rgb8")), pi, d)
+    # the studio re-fits the site into the same file: set again, the new adapter is used
+    refit = tmp_path / "refit.safetensors"
+    write_safetensors(refit, {"residual.weight": rng.normal(size=(1, c)).astype(np.float32), "residual.bias": [-0.5]})
+    out2 = tmp_path / "refit-out"
+    cli(
+        "score",
+        refs["_dir"] / "in" / "rgb8.png",
+        "-o",
+        out2,
+        "--save",
+        "preference",
+        "--adapter",
+        refit,
+        "--batch",
+        "1",
+        "-q",
+    )
+    site.write_bytes(refit.read_bytes())
+    st = site.stat()
+    os.utime(site, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000))  # a later mtime, whatever the clock's grain
+    assert set_site(ros.probe, site) == (True, "")
+    got = ros.probe.score(raw_image(4, rgb, "rgb8"))
+    assert got[1].tobytes() == read_npy(out2 / "rgb8.preference.npy").tobytes()
     log = assert_clean_exit(node)
     assert "refused" in log and str(bad) in log
 
