@@ -16,6 +16,7 @@ from . import metrics
 from ._travpro import (
     DeviceLostError,
     Engine,
+    Projection,
     Teacher,
     TravproError,
     decode_image,
@@ -28,6 +29,7 @@ from ._travpro import (
 __all__ = [
     "DeviceLostError",
     "Engine",
+    "Projection",
     "Teacher",
     "TravproError",
     "decode_image",

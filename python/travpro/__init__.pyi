@@ -6,6 +6,9 @@ from ._travpro import (
     Engine as Engine,
 )
 from ._travpro import (
+    Projection as Projection,
+)
+from ._travpro import (
     Teacher as Teacher,
 )
 from ._travpro import (
@@ -30,6 +33,7 @@ from ._travpro import (
 __all__ = [
     "DeviceLostError",
     "Engine",
+    "Projection",
     "Teacher",
     "TravproError",
     "decode_image",
