@@ -18,11 +18,12 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import OccupancyGrid
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from sensor_msgs.msg import CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 ROOT = Path(__file__).resolve().parents[2]
 _spec = importlib.util.spec_from_file_location("travpro_test_helpers", ROOT / "python" / "tests" / "conftest.py")
@@ -100,6 +101,7 @@ class Probe:
         self.node = Node("probe", context=context)
         self.pub = self.node.create_publisher(Image, CAMERA, qos_profile_sensor_data)
         self.cpub = self.node.create_publisher(CompressedImage, CAMERA + "/compressed", qos_profile_sensor_data)
+        self.info_pub = self.node.create_publisher(CameraInfo, "/cam/camera_info", qos_profile_sensor_data)
         self.cv = threading.Condition()
         self.got = collections.defaultdict(list)
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -107,6 +109,7 @@ class Probe:
             ("/travpro/preference", Image),
             ("/travpro/nonground", Image),
             ("/travpro/overlay", CompressedImage),
+            ("/travpro/costmap", OccupancyGrid),
             ("/diagnostics", DiagnosticArray),
         ):
             self.node.create_subscription(kind, topic, lambda m, t=topic: self._record(t, m), reliable)
@@ -145,6 +148,15 @@ class Probe:
         if not pref or not ng:
             return None
         return grid(ng[0]), grid(pref[0]), pref[0]
+
+    def costmap_of(self, i, timeout=10):
+        """Frame i's OccupancyGrid (waiting for it), else None."""
+
+        def find():
+            return next((m for _, m in self.got["/travpro/costmap"] if index_of(m.header.stamp) == i), None)
+
+        self.wait(lambda: find() is not None, timeout)
+        return find()
 
     def score(self, msg, timeout=30):
         """Publishes a camera message (again every second: best effort may lose one) until its
@@ -193,8 +205,10 @@ class Probe:
 class NodeProcess:
     """`python -m travpro_ros` with parameters, its log in a file."""
 
-    def __init__(self, env, log, params, topic=CAMERA, extra_env=None):
+    def __init__(self, env, log, params, topic=CAMERA, extra_env=None, remap=None):
         args = [sys.executable, "-m", "travpro_ros", "--ros-args", "-r", f"image:={topic}"]
+        for k, v in (remap or {}).items():
+            args += ["-r", f"{k}:={v}"]
         for k, v in params.items():
             args += ["-p", f"{k}:={v}"]
         self.log_path = log

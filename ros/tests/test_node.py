@@ -238,6 +238,89 @@ def test_overload_drops_old_frames(ros, refs):
         t.join()
 
 
+CAMERA_FILE = """base_frame = "base_link"
+width = 1280
+height = 720
+k = [{f}, 0.0, 640.0, 0.0, {f}, 360.0, 0.0, 0.0, 1.0]
+distortion_model = "{model}"
+d = [{d}]
+translation = [0.3, 0.0, 1.2]
+rotation = [-0.5792, 0.5792, -0.4056, 0.4056]
+rectified = false
+
+[grid]
+resolution = 0.1
+x = [0.0, 12.0]
+y = [-6.0, 6.0]
+ground_z = 0.0
+max_range = 15.0
+
+[cost]
+nonground = 0.5
+scale = [-2.0, 2.0]
+"""
+
+
+def camera_info(f, model, d):
+    from sensor_msgs.msg import CameraInfo
+
+    return CameraInfo(
+        width=1280,
+        height=720,
+        distortion_model=model,
+        d=list(d),
+        k=[f, 0.0, 640.0, 0.0, f, 360.0, 0.0, 0.0, 1.0],
+        p=[f, 0.0, 640.0, 0.0, 0.0, f, 360.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+    )
+
+
+def test_costmap_equals_cli_with_the_file_then_with_camera_info(ros, refs, tmp_path):
+    """Before camera_info arrives the node projects with the camera file's intrinsics (file A: a
+    700 px pinhole); after, with the message's (plumb_bob, 900 px), which `score --camera` reads
+    from file B holding the same numbers."""
+    a, b = tmp_path / "a.toml", tmp_path / "b.toml"
+    a.write_text(CAMERA_FILE.format(f=700.0, model="none", d=""))
+    d_b = [-0.1, 0.01, 0.0, 0.0, 0.0]
+    b.write_text(CAMERA_FILE.format(f=900.0, model="plumb_bob", d=", ".join(map(str, d_b))))
+    png = refs["_dir"] / "in" / "rgb8.png"
+    want = {}
+    for name, cam in (("a", a), ("b", b)):
+        out = tmp_path / f"cli-{name}"
+        cli("score", "--camera", cam, "--save", "costmap", "--batch", "1", "-o", out, "-q", png)
+        want[name] = np.load(out / "rgb8.costmap.npy")
+        assert want[name].dtype == np.int8 and want[name].shape == (120, 120)
+    assert not np.array_equal(want["a"], want["b"])
+    rgb, pi, d, _ = refs["rgb8"]
+    node = ros.start({"camera": a}, remap={"camera_info": "/cam/camera_info"})
+
+    def costmap(i):
+        same(ros.probe.score(raw_image(i, rgb, "rgb8")), pi, d)
+        g = ros.probe.costmap_of(i)
+        assert g is not None, f"no costmap for frame {i}"
+        # its info, from the camera file's numbers
+        assert g.header.frame_id == "base_link" and (g.header.stamp.sec, g.header.stamp.nanosec) == (
+            1_000 + i,
+            1_000 * i + 7,
+        )
+        assert (g.info.width, g.info.height) == (120, 120) and g.info.resolution == np.float32(0.1)
+        o = g.info.origin
+        assert (o.position.x, o.position.y, o.position.z, o.orientation.w) == (0.0, -6.0, 0.0, 1.0)
+        return np.array(g.data, dtype=np.int8).reshape(g.info.height, g.info.width)
+
+    assert np.array_equal(costmap(0), want["a"])
+    info = camera_info(900.0, "plumb_bob", d_b)
+    for i in range(1, 11):  # best effort: camera_info again until the node has it
+        ros.probe.info_pub.publish(info)
+        got = costmap(i)
+        if np.array_equal(got, want["b"]):
+            break
+        assert np.array_equal(got, want["a"])
+    else:
+        raise AssertionError("the node never used camera_info")
+    assert np.array_equal(costmap(20), want["b"])
+    assert_clean_exit(node)
+
+
 def set_site(probe, path):
     """The node's site parameter through its set_parameters service: (successful, reason)."""
     from rcl_interfaces.srv import SetParameters
@@ -334,16 +417,20 @@ def test_site_set_at_run_time(ros, refs, tmp_path):
         (["gpu:=abc"], "parameter gpu: "),
         (["gpu:=99"], "parameter gpu: "),
         (["camera:=/no/camera.toml"], "parameter camera: /no/camera.toml: no such file"),
+        (["camera:=BADCAMERA"], "parameter camera: "),
     ],
 )
 def test_bad_parameter_exits_2_with_its_message(ros, params, message, tmp_path):
     garbage = tmp_path / "garbage.safetensors"
     garbage.write_bytes(b"not a model")
+    badcamera = tmp_path / "camera.toml"
+    badcamera.write_text(CAMERA_FILE.format(f=900.0, model="none", d="") + "colour = 1\n")
     badsite = tmp_path / "site.safetensors"
     write_safetensors(badsite, {"residual.weight": np.zeros((1, 3), np.float32), "residual.bias": [0.0]})
     args = [sys.executable, "-m", "travpro_ros", "--ros-args"]
     for p in params:
-        args += ["-p", p.replace("GARBAGE", str(garbage)).replace("BADSITE", str(badsite))]
+        p = p.replace("GARBAGE", str(garbage)).replace("BADSITE", str(badsite)).replace("BADCAMERA", str(badcamera))
+        args += ["-p", p]
     r = subprocess.run(args, env=ros.env, capture_output=True, text=True, timeout=60, cwd=ROOT)
     out = r.stdout + r.stderr
     assert r.returncode == 2, out

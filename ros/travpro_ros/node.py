@@ -1,5 +1,6 @@
 """The `travpro` ROS 2 node: camera images in; the preference and non-ground maps (32FC1 images at
-the grid size), optionally the overlay (PNG) and /diagnostics out, each with the image's header.
+the grid size), optionally the overlay (PNG) and the costmap (OccupancyGrid), and /diagnostics out,
+each with the image's stamp.
 
     python -m travpro_ros --ros-args -r image:=/cam/image_raw -p model:=travpro.safetensors
 
@@ -17,6 +18,7 @@ from time import monotonic as now
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import OccupancyGrid
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.duration import Duration
@@ -24,6 +26,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (
+    DurabilityPolicy,
     HistoryPolicy,
     QoSProfile,
     ReliabilityPolicy,
@@ -31,11 +34,12 @@ from rclpy.qos import (
 )
 from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
-from sensor_msgs.msg import CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 import travpro
 
+from .costmap import Costmap
 from .frames import BAD_KINDS, BadFrame, image_array, map_image
 from .worker import Frame, Slot, Stats, Worker, percentile
 
@@ -52,7 +56,11 @@ PARAMETERS = {
     "gpu": (-1, "adapter number of `travpro info`; -1: WGPU_BACKEND / WGPU_ADAPTER_NAME decide", False),
     "compressed": (False, "subscribe image as sensor_msgs/CompressedImage (jpeg, png)", False),
     "overlay": (False, "publish ~/overlay (CompressedImage png, as `travpro score --save png`)", False),
-    "camera": ("", "camera file (camera.toml) for ~/costmap; empty: no costmap", False),
+    "camera": (
+        "",
+        "camera file (camera.toml) for ~/costmap (intrinsics from camera_info once heard); empty: none",
+        False,
+    ),
     "stream": (True, "pipeline frames with Engine.push/flush (the next frame uploads while one scores)", False),
 }
 
@@ -65,6 +73,14 @@ CAMERA_QOS = QoSProfile(
 )
 # maps: reliable (RViz's and Foxglove's default subscriptions match it, and so do best-effort ones)
 MAP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=ReliabilityPolicy.RELIABLE)
+# the costmap also transient local (a late subscriber gets the latest grid at once): matched by
+# RViz's Map display and Nav2's static layer with their defaults, and by volatile subscribers
+COSTMAP_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 
 
 class ConfigError(Exception):
@@ -100,8 +116,10 @@ def read_config(node):
         if values[name] and not Path(values[name]).is_file():
             raise ConfigError(f"parameter {name}: {values[name]}: no such file")
     if values["camera"]:
-        # the costmap needs the library's ground projection (travpro.Projection), not yet in the wheel
-        raise ConfigError("parameter camera: this travpro wheel has no ground projection; the costmap is not available")
+        try:
+            Costmap(values["camera"], warn=None).check()
+        except travpro.TravproError as e:
+            raise ConfigError(f"parameter camera: {e}") from None
     return Config(
         model=values["model"] or None,
         site=values["site"] or None,
@@ -139,6 +157,7 @@ class TravproNode(Node):
         self.lost = None  # why the device was lost
         self.stats = Stats()
         self.slot = Slot()
+        self.costmap = Costmap(self.config.camera, self.get_logger().warning) if self.config.camera else None
         self._make_publishers()
         self._make_subscriptions()
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -166,6 +185,7 @@ class TravproNode(Node):
         self.pub_preference = self.create_publisher(Image, "~/preference", MAP_QOS)
         self.pub_nonground = self.create_publisher(Image, "~/nonground", MAP_QOS)
         self.pub_overlay = self.create_publisher(CompressedImage, "~/overlay", MAP_QOS) if self.config.overlay else None
+        self.pub_costmap = self.create_publisher(OccupancyGrid, "~/costmap", COSTMAP_QOS) if self.costmap else None
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _make_subscriptions(self):
@@ -175,6 +195,8 @@ class TravproNode(Node):
             self.create_subscription(CompressedImage, "image", self._on_compressed, CAMERA_QOS, callback_group=group)
         else:
             self.create_subscription(Image, "image", self._on_image, CAMERA_QOS, callback_group=group)
+        if self.costmap is not None:
+            self.create_subscription(CameraInfo, "camera_info", self.costmap.set_info, CAMERA_QOS, callback_group=group)
 
     # -- callbacks (executor threads): never wait for the GPU ------------------------------------
 
@@ -217,6 +239,9 @@ class TravproNode(Node):
         if self.pub_overlay is not None:
             png = travpro.overlay_png(frame.array, pi, d, frame.order)
             self.pub_overlay.publish(CompressedImage(header=h, format="png", data=png))
+        if self.pub_costmap is not None:
+            height, width = frame.array.shape[:2]
+            self.pub_costmap.publish(self.costmap.grid(h, width, height, pi, d))
         stamp = Time.from_msg(h.stamp)
         age = (self.get_clock().now() - stamp).nanoseconds / 1e9 if stamp.nanoseconds else None
         self.stats.count_scored(now() - frame.received, frame.returned - frame.submitted, age)
