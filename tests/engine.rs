@@ -117,6 +117,14 @@ fn engine_equals_travpro_score_bit_for_bit_with_and_without_a_site() {
     assert!(e.set_site(Some(7)).is_err());
     let bad = tmp.path().join("nope.safetensors");
     assert!(e.load_site(&bad).is_err());
+    // a site from its bytes (the browser's way in) is the file's site
+    let bytes = std::fs::read(&site_path).unwrap();
+    let from_bytes = e.load_site_bytes(&bytes, "site bytes").unwrap();
+    assert_eq!(e.site_data(from_bytes), e.site_data(site));
+    let err = e
+        .load_site_bytes(&bytes[..bytes.len() / 2], "half a site")
+        .unwrap_err();
+    assert!(format!("{err:#}").contains("half a site"), "{err:#}");
 }
 
 #[test]

@@ -18,8 +18,15 @@ pub struct Site {
 impl Site {
     /// Reads a site file and checks it against the model's C′.
     pub fn read(path: &Path, channels: usize) -> Result<Site> {
-        let what = path.display().to_string();
-        let f = TensorFile::read(path)?;
+        let bytes = std::fs::read(path)
+            .map_err(|e| anyhow!("{}: cannot read the site file: {e}", path.display()))?;
+        Site::from_bytes(&bytes, &path.display().to_string(), channels)
+    }
+
+    /// A site file's bytes (named `what` in errors), checked against the model's C′: the way in
+    /// where there are no files (a browser, a message).
+    pub fn from_bytes(bytes: &[u8], what: &str, channels: usize) -> Result<Site> {
+        let f = TensorFile::parse(bytes, what)?;
         let w = f
             .tensors
             .get("residual.weight")

@@ -226,6 +226,12 @@ impl Engine {
         Ok(self.add_site(site))
     }
 
+    /// As [`Engine::load_site`] from a site file's bytes (`what` names them in errors).
+    pub fn load_site_bytes(&mut self, bytes: &[u8], what: &str) -> Result<SiteId> {
+        let site = Site::from_bytes(bytes, what, self.student.config.heads.channels)?;
+        Ok(self.add_site(site))
+    }
+
     /// Keeps a site already in memory (read by the caller, or just fit by
     /// [`crate::pipeline::adapt`]); [`Engine::set_site`] activates it.
     pub fn add_site(&mut self, site: Site) -> SiteId {
