@@ -513,7 +513,7 @@ pub fn kmeans(
     let mut seconds = Vec::new();
     let mut tokens = 0;
     for it in 0..opts.iters {
-        let t0 = std::time::Instant::now();
+        let t0 = web_time::Instant::now();
         let mut p = assign_pass(&mut scorer, stream, &centroids, k, chunk, true)?;
         tokens = p.tokens;
         if (p.tokens as usize) < k {

@@ -162,7 +162,7 @@ impl Student {
             gpu.max_binding(),
         )?;
         let bytes_before = gpu.buffer_bytes();
-        let t = std::time::Instant::now();
+        let t = web_time::Instant::now();
         let kernels = Kernels::new(&gpu, &c, options, coop)?;
         let compile_s = t.elapsed().as_secs_f64();
         let uploader = Uploader {
