@@ -29,16 +29,16 @@ if [ ! -f "$ray/.complete" ]; then
   touch "$ray/.complete"
 fi
 # the studio's HTTP server stays out of the wheel (the `studio` feature is the binary's only): the
-# extension (stripped by maturin, so no symbol table) holds no source path of tokio, hyper or axum,
+# extension (stripped by maturin, so no symbol table) holds no source path of tokio, hyper, hyper-util or axum,
 # which every linked crate leaves in its panic locations; wgpu-core's must be there
 ext=$(find "$tmp/site" -name '*.so' | head -1)
 [ -n "$ext" ] || { echo "ci: no extension module in the wheel" >&2; exit 1; }
 grep -aqE '/wgpu-core-[0-9]' "$ext" || { echo "ci: $ext: no crate paths to check" >&2; exit 1; }
-if grep -aqE '/(tokio|hyper|axum)-[0-9]' "$ext"; then
+if grep -aqE '/(tokio|hyper|hyper-util|axum)-[0-9]' "$ext"; then
   echo "ci: $ext links the studio's HTTP crates" >&2
   exit 1
 fi
-echo "ci: $(basename "$ext"): no tokio/hyper/axum code"
+echo "ci: $(basename "$ext"): no tokio/hyper/hyper-util/axum code"
 echo "ci: python stage ready after $((SECONDS - start)) s"
 TRAVPRO_REQUIRE_RAY=1 PYTHONPATH="$tmp/site:$ray" "$VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
 echo "ci: python bindings stage took $((SECONDS - start)) s"

@@ -25,7 +25,7 @@ if [ ! -f "$tools/.complete" ]; then
 fi
 export TRAVPRO_BIN=${TRAVPRO_BIN:-$PWD/target/release/travpro}
 [ -x "$TRAVPRO_BIN" ] || cargo build --release --locked
-# the server's crates stay out of the C library: no symbol of tokio, hyper or axum (the wheel's
+# the server's crates stay out of the C library: no symbol of tokio, hyper, hyper-util or axum (the wheel's
 # extension, which maturin strips, is checked by .ci/python.sh through its crate paths)
 checked=0
 for f in target/release/libtravpro.so; do
@@ -33,11 +33,11 @@ for f in target/release/libtravpro.so; do
   syms=$(nm -C "$f" 2>/dev/null || true)
   # the check sees crates at all: wgpu's symbols are there
   grep -qE 'wgpu(_core)?::' <<<"$syms" || { echo "ci: $f: no symbols to check (stripped?)" >&2; exit 1; }
-  if grep -qE '(tokio|hyper|axum)::' <<<"$syms"; then
+  if grep -qE '(tokio|hyper|hyper_util|axum)::' <<<"$syms"; then
     echo "ci: $f links the studio's HTTP crates" >&2
     exit 1
   fi
-  echo "ci: $f: no tokio/hyper/axum symbols"
+  echo "ci: $f: no tokio/hyper/hyper-util/axum symbols"
   checked=$((checked + 1))
 done
 if [ "$checked" -eq 0 ]; then

@@ -180,7 +180,8 @@ fn claims() -> Vec<Claim> {
     let b = "reference/bounds.md";
     let a = AdaptOptions::default();
     let c = |page, text: String| Claim { page, text };
-    vec![
+    #[allow(unused_mut)]
+    let mut claims = vec![
         c(b, format!("| hidden_size (config.json / packed metadata) | 1 ..= {MAX_HIDDEN} |")),
         c(b, format!("| num_hidden_layers | 1 ..= {MAX_LAYERS}, ")),
         c(b, format!("| num_attention_heads | 1 ..= {MAX_HEADS} ")),
@@ -222,7 +223,45 @@ fn claims() -> Vec<Claim> {
                 travpro::model::teacher::DEFAULT_CHUNK_TOKENS
             ),
         ),
+    ];
+    #[cfg(feature = "studio")]
+    claims.extend(studio_defaults());
+    claims
+}
+
+/// The studio chapter's defaults are those `travpro studio --help` prints (`[default: …]`).
+#[cfg(feature = "studio")]
+fn studio_defaults() -> Vec<Claim> {
+    let help = travpro(&["studio", "--help"]);
+    let default = |flag: &str| {
+        help.lines()
+            .find(|l| l.trim_start().starts_with(&format!("{flag} ")))
+            .and_then(|l| l.split("[default: ").nth(1))
+            .and_then(|r| r.split(']').next())
+            .unwrap_or_else(|| panic!("travpro studio --help: no default for {flag}"))
+            .to_string()
+    };
+    [
+        ("--queue", "a queue of `--queue` jobs (default {})"),
+        (
+            "--header-timeout",
+            "within `--header-timeout` seconds (default {})",
+        ),
+        (
+            "--body-timeout",
+            "within `--body-timeout` seconds (default {})",
+        ),
+        (
+            "--max-connections",
+            "at most `--max-connections` are open (default {})",
+        ),
     ]
+    .into_iter()
+    .map(|(flag, text)| Claim {
+        page: "workflows/studio.md",
+        text: text.replace("{}", &default(flag)),
+    })
+    .collect()
 }
 
 #[test]

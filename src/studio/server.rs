@@ -1,7 +1,8 @@
 //! The HTTP side: axum routes over the shared state. Every request first passes the guard
-//! (token, Host, Origin); bodies are bounded ([`JSON_BODY`], [`MASK_BODY`]: 413 beyond);
-//! every error is a 4xx/5xx with a JSON `{"error": message}`; CPU work (decoding, rendering,
-//! file writes) runs on blocking threads, GPU work in the worker's bounded queue.
+//! (token, Host, Origin); bodies are bounded ([`JSON_BODY`], [`MASK_BODY`]: 413 beyond) and
+//! timed (`--body-timeout`: 408 beyond, see [`Body`]); every error is a 4xx/5xx with a JSON
+//! `{"error": message}`; CPU work (decoding, rendering, file writes) runs on blocking threads,
+//! GPU work in the worker's bounded queue. The connections themselves are `conns`'s.
 
 use super::cache::{lock, Cache, ViewKey};
 use super::error::{json_response, HttpError};
@@ -12,7 +13,7 @@ use super::roots::{self, Root, Roots};
 use super::worker::{Frame, Gpu, Job};
 use anyhow::Context;
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, Query, Request, State as AxState};
+use axum::extract::{DefaultBodyLimit, FromRequest, Query, Request, State as AxState};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -24,6 +25,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
+use std::time::Duration;
 use tokio::sync::oneshot;
 use travpro::pipeline::output::{self, OverlayOptions, Scale, View};
 
@@ -58,13 +60,20 @@ pub struct Inner {
     cache: Cache,
     guard: Guard,
     images: Mutex<Option<Value>>,
+    body_timeout: Duration,
 }
 
 #[derive(Clone)]
 pub struct State(Arc<Inner>);
 
 impl State {
-    pub fn new(roots: Roots, labels: Option<Labels>, gpu: Gpu, token: Option<String>) -> State {
+    pub fn new(
+        roots: Roots,
+        labels: Option<Labels>,
+        gpu: Gpu,
+        token: Option<String>,
+        body_timeout: Duration,
+    ) -> State {
         State(Arc::new(Inner {
             roots,
             labels: labels.map(Mutex::new),
@@ -72,15 +81,19 @@ impl State {
             cache: Cache::new(),
             guard: Guard { token },
             images: Mutex::new(None),
+            body_timeout,
         }))
     }
 }
 
 /// Binds, prints the URL, serves until the process ends.
-pub async fn serve(listen: SocketAddr, state: State) -> anyhow::Result<()> {
-    let listener = tokio::net::TcpListener::bind(listen)
-        .await
-        .with_context(|| format!("--listen {listen}: cannot bind"))?;
+pub async fn serve(
+    listen: SocketAddr,
+    state: State,
+    limits: super::conns::Limits,
+) -> anyhow::Result<()> {
+    let listener =
+        super::conns::bind(listen).with_context(|| format!("--listen {listen}: cannot bind"))?;
     let at = listener.local_addr()?;
     let query = match &state.0.guard.token {
         Some(t) => format!("?token={t}"),
@@ -93,8 +106,7 @@ pub async fn serve(listen: SocketAddr, state: State) -> anyhow::Result<()> {
     );
     use std::io::Write;
     std::io::stdout().flush().ok();
-    axum::serve(listener, router(state)).await?;
-    Ok(())
+    super::conns::run(listener, router(state), limits).await
 }
 
 fn router(state: State) -> Router {
@@ -176,6 +188,39 @@ async fn as_json_error(r: Response) -> Response {
         r.headers_mut().insert(header::RETRY_AFTER, v);
     }
     r
+}
+
+/// A request's whole body, read within `--body-timeout` of the extractor's start (right after the
+/// guard passed the head) and bounded as axum's `Bytes` is (the route's `DefaultBodyLimit`: 413).
+/// hyper's timer covers only the head, and a client that sends the body a byte at a time would
+/// hold its connection and its buffer as long as it likes: past the deadline the answer is 408
+/// with `Connection: close` (hyper drops the rest unread), and the handler, which runs only on a
+/// whole body, writes nothing.
+struct Body(Bytes);
+
+impl FromRequest<State> for Body {
+    type Rejection = Response;
+
+    async fn from_request(req: Request, s: &State) -> Result<Body, Response> {
+        let t = s.0.body_timeout;
+        match tokio::time::timeout(t, Bytes::from_request(req, s)).await {
+            Ok(Ok(b)) => Ok(Body(b)),
+            Ok(Err(rejection)) => Err(rejection.into_response()),
+            Err(_) => {
+                let mut r = HttpError::new(
+                    StatusCode::REQUEST_TIMEOUT,
+                    format!(
+                        "the request body did not arrive within {} s (--body-timeout)",
+                        t.as_secs_f64()
+                    ),
+                )
+                .into_response();
+                r.headers_mut()
+                    .insert(header::CONNECTION, HeaderValue::from_static("close"));
+                Err(r)
+            }
+        }
+    }
 }
 
 /// A blocking closure on the blocking pool; a panic there is a 500.
@@ -463,7 +508,7 @@ async fn pairs_get(AxState(s): AxState<State>) -> Answer {
 
 /// A change to the pair file (add, delete, swap, relation, undo, reload, save_as), saved at
 /// once; the answer is the file's new view (with 409, the unsaved one).
-async fn pairs_post(AxState(s): AxState<State>, body: Bytes) -> Answer {
+async fn pairs_post(AxState(s): AxState<State>, Body(body): Body) -> Answer {
     let op: Op = json_body(&body)?;
     labels(&s)?;
     let s2 = s.clone();
@@ -485,7 +530,7 @@ async fn pairs_post(AxState(s): AxState<State>, body: Bytes) -> Answer {
 
 /// A region mask drawn in the page: a PNG of the image's size whose opaque light pixels are the
 /// region, written as `masks/<image>-<n>.png` (gray 0/255, travpro's mark) beside the pair file.
-async fn mask(AxState(s): AxState<State>, Query(q): Query<FileQuery>, body: Bytes) -> Answer {
+async fn mask(AxState(s): AxState<State>, Query(q): Query<FileQuery>, Body(body): Body) -> Answer {
     labels(&s)?;
     let s2 = s.clone();
     let rel =
@@ -524,7 +569,7 @@ struct ReviewBody {
 }
 
 /// `eval --json` on the pair file as saved, and the pairs the model gets wrong.
-async fn review(AxState(s): AxState<State>, body: Bytes) -> Answer {
+async fn review(AxState(s): AxState<State>, Body(body): Body) -> Answer {
     let b: ReviewBody = if body.is_empty() {
         ReviewBody { site: false }
     } else {
@@ -541,7 +586,7 @@ async fn review(AxState(s): AxState<State>, body: Bytes) -> Answer {
 }
 
 /// Splits, fits a site on TRAIN (VAL picks the step), writes it and makes it the current site.
-async fn adapt(AxState(s): AxState<State>, body: Bytes) -> Answer {
+async fn adapt(AxState(s): AxState<State>, Body(body): Body) -> Answer {
     let params: AdaptParams = json_body(&body)?;
     params.check()?;
     let pairs = lock(labels(&s)?).file().to_path_buf();

@@ -18,8 +18,8 @@ use travpro::gpu::Gpu as Device;
 use travpro::pipeline::command::{load_site, ModelSource};
 use travpro::{Engine, Maps, SiteId};
 
-/// A test hook: the worker sleeps this many milliseconds before each map job, so a test can
-/// fill the queue on a fast device.
+/// A test hook: the worker sleeps this many milliseconds before each job, so a test can fill the
+/// queue, or make a review or an adapt run outlast the header timeout, on a fast device.
 const DELAY_ENV: &str = "TRAVPRO_TEST_STUDIO_DELAY_MS";
 
 pub struct Setup {
@@ -186,20 +186,25 @@ impl Worker {
         }
     }
 
+    fn delay(&self) {
+        if let Some(d) = self.delay {
+            std::thread::sleep(d);
+        }
+    }
+
     fn job(&mut self, job: Job) {
         match job {
             Job::Maps { path, site, reply } => {
                 if reply.is_closed() {
                     return; // the client left while it waited
                 }
-                if let Some(d) = self.delay {
-                    std::thread::sleep(d);
-                }
+                self.delay();
                 let name = path.display().to_string();
                 self.status.set(json!({"task": "overlay", "image": name}));
                 let _ = reply.send(self.maps(path, site));
             }
             Job::Review { pairs, site, reply } => {
+                self.delay();
                 let r = self
                     .select(site)
                     .and_then(|_| jobs::review(&mut self.engine, &pairs, self.batch, &self.status));
@@ -210,6 +215,7 @@ impl Worker {
                 params,
                 reply,
             } => {
+                self.delay();
                 let r = self.adapt(&pairs, &params);
                 let _ = reply.send(r);
             }

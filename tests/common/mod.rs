@@ -30,6 +30,7 @@ pub fn read_tensors(path: &Path) -> std::collections::BTreeMap<String, Tensor> {
 
 pub mod cases;
 pub mod op;
+pub mod studio;
 #[allow(unused_imports)]
 pub use op::{check, rel_err, Tol, F32_SUM};
 
