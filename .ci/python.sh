@@ -7,18 +7,8 @@ cd "$(dirname "$0")/.."
 start=$SECONDS
 # shellcheck source=venv.sh
 source .ci/venv.sh
-"$VENV/bin/ruff" check python/
-"$VENV/bin/ruff" format --check python/
-export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
-export TRAVPRO_BIN=${TRAVPRO_BIN:-$PWD/target/release/travpro}
-[ -x "$TRAVPRO_BIN" ] || cargo build --release --locked
-tmp=$(mktemp -d)
-trap 'rm -rf "$tmp"' EXIT
-# the same profile and (through hack/) the same dependency features as `cargo build`: only pyo3,
-# numpy and the extension itself compile here
-"$VENV/bin/maturin" build --release --locked --quiet -m python/Cargo.toml -i "$VENV/bin/python" --out "$tmp/wheel"
-echo "ci: python wheel built after $((SECONDS - start)) s: $(basename "$tmp"/wheel/*.whl)"
-"$VENV/bin/pip" install --quiet --disable-pip-version-check --no-deps --no-index --target "$tmp/site" "$tmp"/wheel/*.whl
+# shellcheck source=wheel.sh
+source .ci/wheel.sh python/
 # Ray Data for python/tests/test_scale.py, cached beside the CI venv (numpy pinned to the venv's,
 # so the copy pulled in by pandas is the same one); its test fails, not skips, without it
 ray="${TRAVPRO_CI_CACHE:-/var/cache/travpro-ci}/ray-2.60.0"
@@ -31,7 +21,7 @@ fi
 # the studio's HTTP server stays out of the wheel (the `studio` feature is the binary's only): the
 # extension (stripped by maturin, so no symbol table) holds no source path of tokio, hyper, hyper-util or axum,
 # which every linked crate leaves in its panic locations; wgpu-core's must be there
-ext=$(find "$tmp/site" -name '*.so' | head -1)
+ext=$(find "$WHEEL_SITE" -name '*.so' | head -1)
 [ -n "$ext" ] || { echo "ci: no extension module in the wheel" >&2; exit 1; }
 grep -aqE '/wgpu-core-[0-9]' "$ext" || { echo "ci: $ext: no crate paths to check" >&2; exit 1; }
 if grep -aqE '/(tokio|hyper|hyper-util|axum)-[0-9]' "$ext"; then
@@ -40,5 +30,5 @@ if grep -aqE '/(tokio|hyper|hyper-util|axum)-[0-9]' "$ext"; then
 fi
 echo "ci: $(basename "$ext"): no tokio/hyper/hyper-util/axum code"
 echo "ci: python stage ready after $((SECONDS - start)) s"
-TRAVPRO_REQUIRE_RAY=1 PYTHONPATH="$tmp/site:$ray" "$VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
+TRAVPRO_REQUIRE_RAY=1 PYTHONPATH="$WHEEL_SITE:$ray" "$VENV/bin/python" -m pytest -q -p no:cacheprovider python/tests
 echo "ci: python bindings stage took $((SECONDS - start)) s"

@@ -8,15 +8,8 @@ cd "$(dirname "$0")/.."
 start=$SECONDS
 # shellcheck source=venv.sh
 source .ci/venv.sh
-"$VENV/bin/ruff" check ros/
-"$VENV/bin/ruff" format --check ros/
-export WGPU_BACKEND=${WGPU_BACKEND:-vulkan}
-export TRAVPRO_BIN=${TRAVPRO_BIN:-$PWD/target/release/travpro}
-[ -x "$TRAVPRO_BIN" ] || cargo build --release --locked
-tmp=$(mktemp -d)
-trap 'rm -rf "$tmp"' EXIT
-"$VENV/bin/maturin" build --release --locked --quiet -m python/Cargo.toml -i "$VENV/bin/python" --out "$tmp/wheel"
-"$VENV/bin/pip" install --quiet --disable-pip-version-check --no-deps --no-index --target "$tmp/site" "$tmp"/wheel/*.whl
+# shellcheck source=wheel.sh
+source .ci/wheel.sh ros/
 # The ROS wheels, cached by the hash of their pins. --prefix, not --target: they install libraries
 # beside site-packages (PREFIX/lib/lib*.so, typesupport) that --target leaves out (sensor_msgs.msg
 # is then missing); their .pth bootstrapper (which re-execs Python with LD_LIBRARY_PATH) runs only
@@ -35,7 +28,7 @@ libs=$(find "$site" -maxdepth 1 -type d -name 'ros_*.libs' | sort | paste -sd:)
 export LD_LIBRARY_PATH="$ros/lib${libs:+:$libs}${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 export _ROS_WHEELS_BOOTSTRAP_COMPLETE=1
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
-export PYTHONPATH="$tmp/site:$site:$PWD/ros"
+export PYTHONPATH="$WHEEL_SITE:$site:$PWD/ros"
 if ! "$VENV/bin/python" -c 'import rclpy, sensor_msgs.msg, nav_msgs.msg, diagnostic_msgs.msg, travpro_ros.node'; then
   echo "ci: rclpy (or the node) cannot be imported from $site ($pyver): the ROS stage fails, it does not skip" >&2
   exit 1
