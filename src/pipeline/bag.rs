@@ -385,8 +385,11 @@ impl Geometry {
     ) -> Result<()> {
         let tf = self.transforms(bag)?;
         // (CameraInfo topic and message, tf frame) → view
-        let mut views: HashMap<ViewKey, Option<usize>> = HashMap::new();
-        let mut infos: HashMap<(String, usize), CameraInfo> = HashMap::new();
+        let mut views: HashMap<ViewKey, usize> = HashMap::new();
+        // each CameraInfo message used, decoded and checked once: the file's camera with its intrinsics
+        let mut with_info: HashMap<(String, usize), Camera> = HashMap::new();
+        // each frame id's pose in the base frame (None: not connected by /tf_static)
+        let mut poses: HashMap<String, Option<Pose>> = HashMap::new();
         for f in frames.iter_mut() {
             let info_topic = camera_info_topic(&f.topic);
             // the latest CameraInfo logged at or before the frame
@@ -395,7 +398,7 @@ impl Geometry {
                 (i > 0).then(|| (info_topic.clone(), i - 1))
             });
             if let Some(key) = &info {
-                if !infos.contains_key(key) {
+                if !with_info.contains_key(key) {
                     let (t, data) = &self.infos[&key.0][key.1];
                     let what =
                         || format!("{}: {} CameraInfo at log time {t} ns", bag.display(), key.0);
@@ -408,15 +411,20 @@ impl Geometry {
                         k: m.k,
                         p: m.p,
                     };
-                    camera.with_info(&info).with_context(what)?;
-                    infos.insert(key.clone(), info);
+                    with_info.insert(key.clone(), camera.with_info(&info).with_context(what)?);
                 }
             }
             let frame_id = f.header.frame_id.trim_start_matches('/').to_string();
-            let pose = chain(&tf, &camera.base_frame, &frame_id)
-                .transpose()
-                .with_context(|| format!("{}: /tf_static", bag.display()))?;
-            let key = (info.clone(), pose.is_some().then(|| frame_id.clone()));
+            let pose = match poses.get(&frame_id) {
+                Some(p) => *p,
+                None => {
+                    let p = chain(&tf, &camera.base_frame, &frame_id)
+                        .transpose()
+                        .with_context(|| format!("{}: /tf_static", bag.display()))?;
+                    poses.insert(frame_id.clone(), p);
+                    p
+                }
+            };
             let intrinsics = match &info {
                 Some((topic, _)) => format!("intrinsics from {topic} (CameraInfo)"),
                 None => "intrinsics from the camera file".to_string(),
@@ -432,26 +440,19 @@ impl Geometry {
                 .entry((bag.to_path_buf(), f.topic.clone()))
                 .or_default()
                 .insert(format!("{intrinsics}, {extrinsic}"));
+            let key = (info, pose.is_some().then_some(frame_id));
             if key == (None, None) {
                 continue;
             }
-            let view = match views.get(&key) {
-                Some(v) => *v,
-                None => {
-                    let mut c = camera.clone();
-                    if let Some(k) = &info {
-                        c = c.with_info(&infos[k])?;
-                    }
-                    if let Some(p) = pose {
-                        c = c.with_pose(p);
-                    }
-                    bags.views.push(c);
-                    let v = Some(bags.views.len() - 1);
-                    views.insert(key, v);
-                    v
-                }
-            };
-            f.view = view;
+            let view = *views.entry(key).or_insert_with_key(|(info, _)| {
+                let c = info.as_ref().map_or(camera, |k| &with_info[k]);
+                bags.views.push(match pose {
+                    Some(p) => c.with_pose(p),
+                    None => c.clone(),
+                });
+                bags.views.len() - 1
+            });
+            f.view = Some(view);
         }
         Ok(())
     }

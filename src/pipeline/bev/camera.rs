@@ -291,16 +291,13 @@ impl Camera {
         let raw: RawCamera = toml::from_str(text).map_err(|e| anyhow!("{e}"))?;
         let intrinsics = match &raw.camera_info {
             Some(yaml) => {
-                let given: Vec<&str> = [
+                let given = keys_where([
                     ("width", raw.width.is_some()),
                     ("height", raw.height.is_some()),
                     ("k", raw.k.is_some()),
                     ("distortion_model", raw.distortion_model.is_some()),
                     ("d", raw.d.is_some()),
-                ]
-                .into_iter()
-                .filter_map(|(k, g)| g.then_some(k))
-                .collect();
+                ]);
                 if !given.is_empty() {
                     bail!(
                         "camera_info = {yaml:?} gives the intrinsics: remove {} (or camera_info)",
@@ -326,6 +323,13 @@ impl Camera {
     }
 }
 
+/// The keys whose condition holds, in order.
+fn keys_where<const N: usize>(keys: [(&'static str, bool); N]) -> Vec<&'static str> {
+    keys.into_iter()
+        .filter_map(|(k, c)| c.then_some(k))
+        .collect()
+}
+
 fn frame_name(s: &str) -> Result<String> {
     let s = s.trim().trim_start_matches('/');
     if s.is_empty() {
@@ -335,14 +339,11 @@ fn frame_name(s: &str) -> Result<String> {
 }
 
 fn file_intrinsics(raw: &RawCamera) -> Result<Intrinsics> {
-    let missing: Vec<&str> = [
+    let missing = keys_where([
         ("width", raw.width.is_none()),
         ("height", raw.height.is_none()),
         ("k", raw.k.is_none()),
-    ]
-    .into_iter()
-    .filter_map(|(k, m)| m.then_some(k))
-    .collect();
+    ]);
     if !missing.is_empty() {
         bail!(
             "missing {} (or camera_info = \"cam.yaml\")",
