@@ -353,6 +353,18 @@ def _jsonl(path, rows):
             f.write(json.dumps(r) + "\n")
 
 
+def split_scene(split, i, size=(128, 224), seed=0, sem_rel=None):
+    """Scene i of a split, as `make_split` draws it: (uint8 RGB [h, w, 3], uint8 labels [h, w]), the same
+    pixels as OUT/<split>/scenes/NNNN.png and labels/NNNN.png of `generate(..., size, seed)`. sem_rel: the
+    split's semantic relations (default the split's own: TRAIN_SEM or HELDOUT_SEM), whose classes the scenes
+    take turns to force."""
+    if sem_rel is None:
+        sem_rel = {"train": TRAIN_SEM, "heldout": HELDOUT_SEM}[split]
+    need = sorted({c for rel in sem_rel for c in relation_classes(rel)})
+    rng = np.random.default_rng([seed, list(DOMAINS).index(split), 0, i])
+    return scene(rng, *size, DOMAINS[split], force=need[i % len(need)])
+
+
 def make_split(out, split, n_scenes, n_close, size, n_pairs, seed, sem_rel, cond_rel):
     dom = DOMAINS[split]
     sid = list(DOMAINS).index(split)
@@ -361,9 +373,8 @@ def make_split(out, split, n_scenes, n_close, size, n_pairs, seed, sem_rel, cond
     os.makedirs(os.path.join(d, "scenes"), exist_ok=True)
     os.makedirs(os.path.join(d, "labels"), exist_ok=True)
     scenes_rows = []
-    need = sorted({c for rel in sem_rel for c in relation_classes(rel)})
     for i in range(n_scenes):
-        rgb, lab = scene(np.random.default_rng([seed, sid, 0, i]), h, w, dom, force=need[i % len(need)])
+        rgb, lab = split_scene(split, i, size, seed, sem_rel)
         stem = f"scenes/{i:04d}"
         Image.fromarray(rgb).save(os.path.join(d, stem + ".png"))
         Image.fromarray(lab, mode="L").save(os.path.join(d, f"labels/{i:04d}.png"))
