@@ -268,10 +268,14 @@ fn the_embedded_demo_model_scores_the_examples() {
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(
-        t.contains("the mini pipeline's student") && t.contains("scored 3 images"),
+        t.contains("the mini pipeline's student") && t.contains("scored 6 images"),
         "{t}"
     );
-    for stem in ["grass", "gravel", "rocket"] {
+    // the three photos and the three procedural scenes; their label maps (labels/*.png, marked by
+    // tools/make_scenes.py like travpro's own PNGs) are skipped
+    assert!(!out.join("labels").exists(), "{t}");
+    let scenes = ["mini-heldout-0004", "mini-heldout-0016", "mini-heldout-0035"];
+    for stem in ["grass", "gravel", "rocket"].into_iter().chain(scenes) {
         let (shape, d) = npy(&out.join(format!("{stem}.preference.npy")));
         assert_eq!(shape, vec![8, 14]); // the demo: 128 × 224 pixels, patch 16
         assert!(d.iter().all(|v| v.is_finite()));
@@ -282,6 +286,10 @@ fn the_embedded_demo_model_scores_the_examples() {
     // at 512 to 767 pixels wide)
     let png = image::open(out.join("rocket.png")).unwrap();
     assert_eq!((png.width(), png.height()), (640, 427 + 32));
+    for stem in scenes {
+        let png = image::open(out.join(format!("{stem}.png"))).unwrap();
+        assert_eq!((png.width(), png.height()), (224, 128 + 16));
+    }
 }
 
 #[test]
