@@ -274,7 +274,11 @@ fn the_embedded_demo_model_scores_the_examples() {
     // the three photos and the three procedural scenes; their label maps (labels/*.png, marked by
     // tools/make_scenes.py like travpro's own PNGs) are skipped
     assert!(!out.join("labels").exists(), "{t}");
-    let scenes = ["mini-heldout-0004", "mini-heldout-0016", "mini-heldout-0035"];
+    let scenes = [
+        "mini-heldout-0004",
+        "mini-heldout-0016",
+        "mini-heldout-0035",
+    ];
     for stem in ["grass", "gravel", "rocket"].into_iter().chain(scenes) {
         let (shape, d) = npy(&out.join(format!("{stem}.preference.npy")));
         assert_eq!(shape, vec![8, 14]); // the demo: 128 × 224 pixels, patch 16
