@@ -37,19 +37,13 @@
 //! [`gpu`] → [`ops`] → [`model`] → [`pipeline`] → the `travpro` binary and the C ABI (the
 //! workspace member `capi/`, libtravpro.so). The user guide is the mdBook in `docs/`.
 
-pub mod gpu;
 pub mod metrics;
-pub mod model;
-pub mod ops;
 pub mod pipeline;
-pub mod seed;
-pub mod util;
+
+// the layers that run on any GPU (and in a browser) are the crate travpro-core; their paths
+// stay travpro::gpu, travpro::ops, travpro::model, …
+pub use travpro_core::{gpu, model, ops, overlay, seed, util, DEMO_MODEL};
 
 pub use model::Maps;
 pub use ops::frame::{Frame, PixelFormat};
-pub use pipeline::engine::{Engine, EngineOptions, SiteId};
-
-/// The demo model shipped in `weights/`: the mini pipeline's student (`examples/mini/run.sh`, a tiny
-/// DINOv3 trained on the procedural mini dataset at 128 × 224; not the paper's model). It makes the
-/// guide's first commands work on a fresh clone; `tools/make_demo.sh` made it (2026-12-22).
-pub const DEMO_MODEL: &[u8] = include_bytes!("../weights/demo.safetensors");
+pub use pipeline::engine::{Engine, EngineExt, EngineOptions, SiteId};

@@ -107,18 +107,33 @@ fn cycle_from(g: &BTreeMap<String, BTreeSet<String>>, start: &str) -> Option<Vec
     None
 }
 
+/// The cycles of the crate whose sources are under `src` (its `crate::` paths are its own).
+fn cycles_of(src: &Path) -> (BTreeMap<String, BTreeSet<String>>, Vec<Vec<String>>) {
+    let g = edges(&modules(src));
+    let cycles = g.keys().filter_map(|m| cycle_from(&g, m)).collect();
+    (g, cycles)
+}
+
 #[test]
 fn the_library_has_no_module_cycles() {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
-    let mods = modules(&src);
-    assert!(mods.contains_key("model::lora") && mods.contains_key("pipeline"));
-    let g = edges(&mods);
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    // travpro-core (gpu, ops, model, engine, overlay): its own crate, so `crate::` is its own
+    let (g, cycles) = cycles_of(&root.join("core/src"));
+    assert!(g.contains_key("model::lora") && g.contains_key("engine"));
     // the detector sees the edges it must see
     for to in ["model::lora", "model::weights", "model::tensor"] {
         assert!(g["model::load"].contains(to), "{:?}", g["model::load"]);
     }
-    let cycles: Vec<Vec<String>> = g.keys().filter_map(|m| cycle_from(&g, m)).collect();
-    assert!(cycles.is_empty(), "module cycles: {cycles:?}");
+    assert!(cycles.is_empty(), "travpro-core module cycles: {cycles:?}");
+    // the travpro crate (pipeline, metrics) over it
+    let (g, cycles) = cycles_of(&root.join("src"));
+    assert!(g.contains_key("pipeline::engine") && g.contains_key("pipeline"));
+    assert!(
+        g["pipeline::engine"].contains("pipeline::evaluate"),
+        "{:?}",
+        g["pipeline::engine"]
+    );
+    assert!(cycles.is_empty(), "travpro module cycles: {cycles:?}");
 }
 
 #[test]

@@ -4,7 +4,7 @@
 //! and the site with its metadata ([`fit_site`]). The student runs without a site: the fit is of
 //! d′ = d + wᵀφ + b on the student's own d.
 
-use super::engine::Engine;
+use super::engine::{Engine, EngineExt};
 use super::evaluate::{self, Evaluation, Request};
 use super::pairs::{LineError, Pair};
 use crate::model::adapt::{self, AdaptOptions, AdaptResult, Moments, PairDiff};

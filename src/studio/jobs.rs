@@ -16,7 +16,7 @@ use travpro::pipeline::adapt::{self, PairSet, Step};
 use travpro::pipeline::evaluate::{self, Request};
 use travpro::pipeline::pairs::{self, Pair};
 use travpro::seed::Rng;
-use travpro::{Engine, SiteId};
+use travpro::{Engine, EngineExt, SiteId};
 
 fn internal(e: anyhow::Error) -> HttpError {
     HttpError::internal(format!("{e:#}"))

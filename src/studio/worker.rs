@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use tokio::sync::oneshot;
 use travpro::gpu::Gpu as Device;
 use travpro::pipeline::command::{load_site, ModelSource};
-use travpro::{Engine, Maps, SiteId};
+use travpro::{Engine, EngineExt, Maps, SiteId};
 
 /// A test hook: the worker sleeps this many milliseconds before each job, so a test can fill the
 /// queue, or make a review or an adapt run outlast the header timeout, on a fast device.

@@ -2,6 +2,7 @@
 
 use super::{load_site, print_errors, ModelSource, Outcome};
 use crate::gpu::Gpu;
+use crate::pipeline::engine::EngineExt;
 use crate::pipeline::evaluate::{self, Request};
 use crate::pipeline::{inputs, pairs};
 use anyhow::Result;

@@ -115,8 +115,8 @@ impl Kernel {
             },
             cache: gpu.pipeline_cache(),
         });
-        let invalid = pollster::block_on(scope.pop());
-        let failed = pollster::block_on(internal.pop());
+        let invalid = crate::gpu::settled(scope.pop());
+        let failed = crate::gpu::settled(internal.pop());
         if let Some(err) = invalid.or(failed) {
             anyhow::bail!("compiling kernel {name}: {err}");
         }

@@ -196,10 +196,10 @@ impl Scorer {
             }
             enc.copy_buffer_to_buffer(&self.out, 0, &self.readback, 0, Some(len as u64 * 4));
             g.queue.submit([enc.finish()]);
-            if let Some(e) = pollster::block_on(invalid.pop()) {
+            if let Some(e) = crate::gpu::settled(invalid.pop()) {
                 bail!("GPU validation error in the k-means kernel over {n} tokens: {e}");
             }
-            if let Some(e) = pollster::block_on(oom.pop()) {
+            if let Some(e) = crate::gpu::settled(oom.pop()) {
                 bail!("GPU out of memory in the k-means kernel over {n} tokens: {e}; try a smaller chunk");
             }
             out.extend(g.read_mapped(&self.readback, len)?);

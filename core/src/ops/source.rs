@@ -261,6 +261,16 @@ impl KernelSource {
         );
         let (pipeline, layout) = gpu.kernel_cache(&cache_key, || {
             let source = self.wgsl()?;
+            gpu.record_kernel(crate::gpu::CompiledKernel {
+                name: key.clone(),
+                wgsl: super::with_common(&source),
+                entry: self.entry.to_string(),
+                constants: self
+                    .constants
+                    .iter()
+                    .map(|&(n, v)| (n.to_string(), v))
+                    .collect(),
+            });
             let kernel = Kernel::build(
                 gpu,
                 &key,

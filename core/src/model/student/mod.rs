@@ -80,6 +80,10 @@ pub struct Pending {
     want_features: bool,
     /// the submit that copies this batch's maps out: reading them back waits for it alone
     submission: wgpu::SubmissionIndex,
+    /// in a browser, the submit's error scopes, known only once the event loop has run:
+    /// awaited with the read-back (natively they were settled by the submit)
+    #[cfg(target_arch = "wasm32")]
+    scopes: crate::gpu::ScopeErrors,
 }
 
 impl Pending {
@@ -287,7 +291,7 @@ impl Student {
             .device
             .push_error_scope(wgpu::ErrorFilter::OutOfMemory);
         let plan = self.build_plan(batch);
-        if let Some(e) = pollster::block_on(oom.pop()) {
+        if let Some(e) = crate::gpu::settled(oom.pop()) {
             bail!(
                 "GPU out of memory allocating the activations of a batch of {batch}: {e}; try --batch {}",
                 (batch / 2).max(1)
@@ -578,8 +582,7 @@ impl Student {
         let batch = key.0;
         let cp = self.config.heads.channels;
         let total = batch * self.config.cells();
-        let oom = g.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
-        let invalid = g.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let scopes = crate::gpu::Scopes::push(&g.device);
         let mut enc = g.device.create_command_encoder(&Default::default());
         {
             let mut pass = enc.begin_compute_pass(&Default::default());
@@ -622,31 +625,39 @@ impl Student {
             );
         }
         let submission = g.queue.submit([enc.finish()]);
-        if let Some(e) = pollster::block_on(invalid.pop()) {
-            bail!("GPU validation error while scoring a batch of {batch}: {e}");
-        }
-        if let Some(e) = pollster::block_on(oom.pop()) {
-            bail!(
-                "GPU out of memory scoring a batch of {batch}: {e}; try --batch {}",
-                (batch / 2).max(1)
-            );
-        }
+        let scopes = scopes.pop();
+        #[cfg(not(target_arch = "wasm32"))]
+        scope_errors(crate::gpu::wait(scopes)?, batch)?;
         plan.busy = true;
         Ok(Pending {
             key,
             want_features,
             submission,
+            #[cfg(target_arch = "wasm32")]
+            scopes,
         })
     }
 
-    /// Waits for a submitted batch and reads its maps back.
+    /// Waits for a submitted batch and reads its maps back (blocking: native only; a browser
+    /// awaits [`Student::finish_async`]).
     pub fn finish(&mut self, pending: Pending) -> Result<Vec<Maps>> {
-        self.gpu.alive()?;
-        self.read_back(pending).map_err(|e| self.lost_or(e))
+        crate::gpu::wait(self.finish_async(pending))?
     }
 
-    fn read_back(&mut self, pending: Pending) -> Result<Vec<Maps>> {
+    /// [`Student::finish`] as the one async read-back under it: in a browser the submit's
+    /// error scopes, then the maps, resolve when the event loop runs.
+    pub async fn finish_async(&mut self, pending: Pending) -> Result<Vec<Maps>> {
+        self.gpu.alive()?;
+        match self.read_back(pending).await {
+            Ok(maps) => Ok(maps),
+            Err(e) => Err(self.lost_or(e)),
+        }
+    }
+
+    async fn read_back(&mut self, pending: Pending) -> Result<Vec<Maps>> {
         let (batch, cells) = (pending.key.0, self.config.cells());
+        #[cfg(target_arch = "wasm32")]
+        scope_errors(pending.scopes.await, batch)?;
         let cp = self.config.heads.channels;
         let total = batch * cells;
         let len = if pending.want_features {
@@ -661,7 +672,8 @@ impl Student {
         plan.busy = false;
         let data = self
             .gpu
-            .read_mapped_after(&plan.readback, len, Some(pending.submission))?;
+            .read_mapped_async(&plan.readback, len, Some(pending.submission))
+            .await?;
         if self.gpu.unified_memory {
             // the batch is done with the frame buffer: map it for the slot's next frames now,
             // so that submit_frames finds it mapped and does not wait
@@ -748,6 +760,20 @@ impl Student {
             .map(|(d, t)| (d.family, t, d.cost))
             .collect())
     }
+}
+
+/// A submit's (validation, out-of-memory) errors as the caller's error.
+fn scope_errors(errors: crate::gpu::ScopeResult, batch: usize) -> Result<()> {
+    if let Some(e) = errors.0 {
+        bail!("GPU validation error while scoring a batch of {batch}: {e}");
+    }
+    if let Some(e) = errors.1 {
+        bail!(
+            "GPU out of memory scoring a batch of {batch}: {e}; try --batch {}",
+            (batch / 2).max(1)
+        );
+    }
+    Ok(())
 }
 
 /// Asks for `st.buf` to be mapped for writing; `st.mapped` is set when the next poll completes it.

@@ -411,10 +411,10 @@ impl Teacher {
             enc.copy_buffer_to_buffer(a, 0, rb, 0, Some((n * k) as u64 * 4));
         }
         g.queue.submit([enc.finish()]);
-        if let Some(e) = pollster::block_on(invalid.pop()) {
+        if let Some(e) = crate::gpu::settled(invalid.pop()) {
             bail!("GPU validation error in the teacher readout of {n} tokens: {e}");
         }
-        if let Some(e) = pollster::block_on(oom.pop()) {
+        if let Some(e) = crate::gpu::settled(oom.pop()) {
             bail!(
                 "GPU out of memory in the teacher readout of {n} tokens: {e}; try a smaller chunk"
             );

@@ -2,6 +2,9 @@
 //!
 //! Nothing here knows about the model; ops build on it.
 
+// a browser's wgpu objects are !Send (one thread): the Arc<Gpu> is shared, never sent, there
+#![cfg_attr(target_arch = "wasm32", allow(clippy::arc_with_non_send_sync))]
+
 use anyhow::{anyhow, bail, Context, Result};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -32,6 +35,18 @@ pub struct Gpu {
     lost: Arc<std::sync::Mutex<Option<String>>>,
     /// every kernel compiled on this device, by `ops::KernelSource` key
     kernels: KernelCache,
+    /// the modules of those kernels as the device received them, in compile order
+    compiled: std::sync::Mutex<Vec<CompiledKernel>>,
+}
+
+/// One kernel as a device received it: the complete WGSL module, its entry point and its
+/// override constants (what a browser test compiles with its own WebGPU device).
+#[derive(Clone, Debug)]
+pub struct CompiledKernel {
+    pub name: String,
+    pub wgsl: String,
+    pub entry: String,
+    pub constants: Vec<(String, f64)>,
 }
 
 /// Compiled pipelines and their bind-group layouts, by kernel key (`ops::KernelSource::key`).
@@ -49,6 +64,123 @@ pub struct DeviceLost(pub String);
 /// Whether `e` (or an error it wraps) is [`DeviceLost`].
 pub fn is_device_lost(e: &anyhow::Error) -> bool {
     e.chain().any(|c| c.is::<DeviceLost>())
+}
+
+/// Runs `f` to completion. Natively it blocks (pollster), which is how every native caller
+/// uses the async bottom of this crate; a browser cannot block, so there it is `Ok` only when
+/// `f` is already done at its first poll, and otherwise says to use the async API.
+pub fn wait<F: std::future::Future>(f: F) -> Result<F::Output> {
+    #[cfg(not(target_arch = "wasm32"))]
+    {
+        Ok(pollster::block_on(f))
+    }
+    #[cfg(target_arch = "wasm32")]
+    {
+        let mut f = std::pin::pin!(f);
+        let mut cx = std::task::Context::from_waker(std::task::Waker::noop());
+        match f.as_mut().poll(&mut cx) {
+            std::task::Poll::Ready(v) => Ok(v),
+            std::task::Poll::Pending => {
+                bail!("this call waits on the GPU, which a browser cannot block on: use the async API")
+            }
+        }
+    }
+}
+
+/// What an error scope caught, as far as is known now: natively its pop is waited for; in a
+/// browser a scope resolves only when the event loop runs, so an error not yet reported is not
+/// seen here: it reaches the submit's scopes ([`Scopes`]), which are awaited with the
+/// read-back.
+pub fn settled(pop: impl std::future::Future<Output = Option<wgpu::Error>>) -> Option<wgpu::Error> {
+    wait(pop).ok().flatten()
+}
+
+/// The out-of-memory and validation scopes around one submit. Natively they are settled at
+/// once (the submit fails); in a browser they are popped at once and awaited with the
+/// read-back, which then fails with the same message.
+pub struct Scopes {
+    oom: wgpu::ErrorScopeGuard,
+    invalid: wgpu::ErrorScopeGuard,
+}
+
+/// What a submit's two scopes caught: (validation, out of memory).
+pub type ScopeResult = (Option<wgpu::Error>, Option<wgpu::Error>);
+
+/// A submit's popped scopes, awaited later.
+pub struct ScopeErrors(std::pin::Pin<Box<dyn std::future::Future<Output = ScopeResult>>>);
+
+impl std::fmt::Debug for ScopeErrors {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ScopeErrors")
+    }
+}
+
+impl std::future::Future for ScopeErrors {
+    type Output = ScopeResult;
+    fn poll(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Self::Output> {
+        self.0.as_mut().poll(cx)
+    }
+}
+
+impl Scopes {
+    pub fn push(device: &wgpu::Device) -> Scopes {
+        let oom = device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let invalid = device.push_error_scope(wgpu::ErrorFilter::Validation);
+        Scopes { oom, invalid }
+    }
+
+    /// Pops both (innermost first): (validation, out of memory) errors, when they are known.
+    pub fn pop(self) -> ScopeErrors {
+        let invalid = self.invalid.pop();
+        let oom = self.oom.pop();
+        ScopeErrors(Box::pin(async move { (invalid.await, oom.await) }))
+    }
+}
+
+/// A one-shot slot a wgpu callback (`map_async`) fills and a future awaits: the future is ready
+/// once the callback has run; natively, where the device was polled to completion before it is
+/// first polled, an empty slot is `None` (the callback will not run).
+struct Callback<T>(Arc<std::sync::Mutex<(Option<T>, Option<std::task::Waker>)>>);
+
+impl<T> Clone for Callback<T> {
+    fn clone(&self) -> Self {
+        Callback(self.0.clone())
+    }
+}
+
+impl<T> Callback<T> {
+    fn new() -> Callback<T> {
+        Callback(Arc::new(std::sync::Mutex::new((None, None))))
+    }
+
+    fn set(&self, v: T) {
+        let mut slot = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        slot.0 = Some(v);
+        if let Some(w) = slot.1.take() {
+            w.wake();
+        }
+    }
+}
+
+impl<T> std::future::Future for Callback<T> {
+    type Output = Option<T>;
+    fn poll(
+        self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<T>> {
+        let mut slot = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        match slot.0.take() {
+            Some(v) => std::task::Poll::Ready(Some(v)),
+            None if cfg!(not(target_arch = "wasm32")) => std::task::Poll::Ready(None),
+            None => {
+                slot.1 = Some(cx.waker().clone());
+                std::task::Poll::Pending
+            }
+        }
+    }
 }
 
 /// Registers wgpu's device-lost callback, which records the reason in the returned cell.
@@ -149,7 +281,7 @@ pub fn power_preference_from_env() -> Result<wgpu::PowerPreference> {
 pub fn list_adapters() -> Result<Vec<wgpu::Adapter>> {
     let backends = backends_from_env()?;
     let instance = instance_from_env();
-    Ok(pollster::block_on(instance.enumerate_adapters(backends)))
+    wait(instance.enumerate_adapters(backends))
 }
 
 /// The adapter index `--gpu` / [`select_gpu`] asked for (`usize::MAX`: none).
@@ -331,15 +463,53 @@ impl Gpu {
         cache_dir: Option<&Path>,
     ) -> Result<Arc<Gpu>> {
         let adapter = pick_adapter(index)?;
+        wait(Gpu::open_adapter(adapter, unified_memory, cache_dir))?
+    }
+
+    /// The browser's WebGPU adapter (high performance) and a device with its limits: no
+    /// pipeline cache, no unified memory, no SUBGROUP (the emulated cooperative-matrix kernels
+    /// stay native), SHADER_F16 where the browser offers `shader-f16`.
+    #[cfg(target_arch = "wasm32")]
+    pub async fn new_web() -> Result<Arc<Gpu>> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+            backends: wgpu::Backends::BROWSER_WEBGPU,
+            ..wgpu::InstanceDescriptor::new_without_display_handle()
+        });
+        let adapter = instance
+            .request_adapter(&wgpu::RequestAdapterOptions {
+                power_preference: wgpu::PowerPreference::HighPerformance,
+                ..Default::default()
+            })
+            .await
+            .map_err(|_| {
+                anyhow!(
+                    "this browser has WebGPU but gave no WebGPU adapter (it may be switched off: \
+                     Chromium on Linux needs --enable-unsafe-webgpu --enable-features=Vulkan; \
+                     chrome://gpu says why)"
+                )
+            })?;
+        Gpu::open_adapter(adapter, Some(false), None).await
+    }
+
+    /// Requests a device from `adapter` with the adapter's own limits (see [`Gpu::new`]).
+    pub async fn open_adapter(
+        adapter: wgpu::Adapter,
+        unified_memory: Option<bool>,
+        cache_dir: Option<&Path>,
+    ) -> Result<Arc<Gpu>> {
         let info = adapter.get_info();
         let limits = adapter.limits();
         let mappable = wgpu::Features::MAPPABLE_PRIMARY_BUFFERS;
         let unified = unified_memory.unwrap_or(info.device_type == wgpu::DeviceType::IntegratedGpu)
             && adapter.features().contains(mappable);
-        let mut wanted = wgpu::Features::SHADER_F16
-            | wgpu::Features::SUBGROUP
-            | wgpu::Features::TIMESTAMP_QUERY
-            | wgpu::Features::PIPELINE_CACHE;
+        let mut wanted = if cfg!(target_arch = "wasm32") {
+            wgpu::Features::SHADER_F16
+        } else {
+            wgpu::Features::SHADER_F16
+                | wgpu::Features::SUBGROUP
+                | wgpu::Features::TIMESTAMP_QUERY
+                | wgpu::Features::PIPELINE_CACHE
+        };
         if unified {
             wanted |= mappable;
         }
@@ -348,21 +518,23 @@ impl Gpu {
             wanted |= wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
         }
         let features = adapter.features() & wanted;
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("travpro"),
-            required_features: features,
-            required_limits: limits.clone(),
-            experimental_features: if coop {
-                // SAFETY: the only experimental feature requested is cooperative matrices, used
-                // only by `ops::coop` (its own kernels, validated by naga in tests/coop.rs).
-                unsafe { wgpu::ExperimentalFeatures::enabled() }
-            } else {
-                wgpu::ExperimentalFeatures::disabled()
-            },
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .with_context(|| format!("requesting a device from adapter {:?}", info.name))?;
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("travpro"),
+                required_features: features,
+                required_limits: limits.clone(),
+                experimental_features: if coop {
+                    // SAFETY: the only experimental feature requested is cooperative matrices, used
+                    // only by `ops::coop` (its own kernels, validated by naga in tests/coop.rs).
+                    unsafe { wgpu::ExperimentalFeatures::enabled() }
+                } else {
+                    wgpu::ExperimentalFeatures::disabled()
+                },
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            })
+            .await
+            .with_context(|| format!("requesting a device from adapter {:?}", info.name))?;
         device.on_uncaptured_error(Arc::new(|e| {
             eprintln!("travpro: GPU error: {e}");
         }));
@@ -403,6 +575,7 @@ impl Gpu {
             lost: watch_lost(&device),
             device,
             kernels: Default::default(),
+            compiled: Default::default(),
         }))
     }
 
@@ -432,6 +605,7 @@ impl Gpu {
             lost: Arc::new(std::sync::Mutex::new(None)),
             device,
             kernels: Default::default(),
+            compiled: Default::default(),
         })
     }
 
@@ -465,6 +639,22 @@ impl Gpu {
         let k = build()?;
         map.insert(key.to_string(), k.clone());
         Ok(k)
+    }
+
+    /// Keeps `k` in [`Gpu::compiled_kernels`] (called once per kernel compiled).
+    pub fn record_kernel(&self, k: CompiledKernel) {
+        self.compiled
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(k);
+    }
+
+    /// Every kernel compiled on this device so far, in compile order.
+    pub fn compiled_kernels(&self) -> Vec<CompiledKernel> {
+        self.compiled
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     /// The pipeline cache every kernel is compiled through, if any.
@@ -625,7 +815,21 @@ impl Gpu {
 
     /// [`Gpu::read_mapped`], waiting only for `submission` (the one that copied into `buf`) when
     /// given: a batch read back while the next one is in flight does not wait for that one.
+    /// Blocks ([`wait`]): native only; a browser awaits [`Gpu::read_mapped_async`].
     pub fn read_mapped_after(
+        &self,
+        buf: &wgpu::Buffer,
+        len: usize,
+        submission: Option<wgpu::SubmissionIndex>,
+    ) -> Result<Vec<f32>> {
+        wait(self.read_mapped_async(buf, len, submission))?
+    }
+
+    /// The one read-back: maps `buf`, reads `len` floats, unmaps. Natively it drives the device
+    /// (polls until `submission`, or everything, is done, so the map callback has fired when it
+    /// is first polled); in a browser `poll` does nothing and the map resolves when the event
+    /// loop runs, so it is awaited.
+    pub async fn read_mapped_async(
         &self,
         buf: &wgpu::Buffer,
         len: usize,
@@ -633,18 +837,20 @@ impl Gpu {
     ) -> Result<Vec<f32>> {
         let bytes = (len * 4) as u64;
         let slice = buf.slice(..bytes.max(4));
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        self.device
-            .poll(wgpu::PollType::Wait {
-                submission_index: submission,
-                timeout: None,
-            })
-            .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
-        rx.recv()
-            .map_err(|_| anyhow!("GPU readback never completed"))?
+        let mapped = Callback::new();
+        let done = mapped.clone();
+        slice.map_async(wgpu::MapMode::Read, move |r| done.set(r));
+        if cfg!(not(target_arch = "wasm32")) {
+            self.device
+                .poll(wgpu::PollType::Wait {
+                    submission_index: submission,
+                    timeout: None,
+                })
+                .map_err(|e| anyhow!("GPU poll failed: {e}"))?;
+        }
+        mapped
+            .await
+            .ok_or_else(|| anyhow!("GPU readback never completed"))?
             .map_err(|e| anyhow!("mapping a readback buffer failed: {e}"))?;
         let out = {
             let view = slice
