@@ -18,14 +18,13 @@ apt-get install -y -qq libvulkan1 libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/nul
 # dependencies), cached and keyed by the package version
 ver=$(apt-cache policy chromium-common | sed -n 's/^ *Candidate: *//p')
 [ -n "$ver" ] && [ "$ver" != "(none)" ] || { echo "ci: drivers: apt has no chromium-common (SwiftShader)" >&2; exit 1; }
-ss="${TRAVPRO_CI_CACHE:-/var/cache/travpro-ci}/swiftshader-$ver"
-if [ ! -f "$ss/.complete" ]; then
-  echo "ci: drivers: extracting SwiftShader from chromium-common $ver into $ss" >&2
-  rm -rf "$ss"
-  mkdir -p "$ss"
-  (cd "$ss" && apt-get download -qq "chromium-common=$ver" 2>/dev/null && dpkg -x chromium-common_*.deb root && rm -f chromium-common_*.deb)
-  touch "$ss/.complete"
-fi
+source .ci/cache.sh
+ss="$CI_CACHE/swiftshader-$ver"
+extract_swiftshader() ( # a subshell: its cd stays inside
+  cd "$CACHED" && apt-get download -qq "chromium-common=$ver" 2>/dev/null &&
+    dpkg -x chromium-common_*.deb root && rm -f chromium-common_*.deb
+)
+cached "$ss" "SwiftShader (from chromium-common $ver)" extract_swiftshader
 icd="$ss/root/usr/lib/chromium/vk_swiftshader_icd.json"
 [ -f "$icd" ] || { echo "ci: drivers: no SwiftShader ICD at $icd" >&2; exit 1; }
 

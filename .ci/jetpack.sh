@@ -13,15 +13,9 @@ ZIGBUILD=0.24.0
 
 rustup target add "$TARGET" >/dev/null
 # zig and cargo-zigbuild in a small venv cached beside the CI venv, keyed by their versions
-tools="${TRAVPRO_CI_CACHE:-/var/cache/travpro-ci}/zigbuild-$ZIGLANG-$ZIGBUILD"
-if [ ! -f "$tools/.complete" ]; then
-  echo "ci: installing ziglang $ZIGLANG and cargo-zigbuild $ZIGBUILD into $tools" >&2
-  rm -rf "$tools"
-  mkdir -p "$(dirname "$tools")"
-  python3 -m venv "$tools"
-  "$tools/bin/pip" install -q --disable-pip-version-check "ziglang==$ZIGLANG" "cargo-zigbuild==$ZIGBUILD"
-  touch "$tools/.complete"
-fi
+source .ci/cache.sh
+tools="$CI_CACHE/zigbuild-$ZIGLANG-$ZIGBUILD"
+pip_tools "$tools" "ziglang==$ZIGLANG" "cargo-zigbuild==$ZIGBUILD"
 export PATH="$tools/bin:$PATH"
 # no debuginfo for the cross build (release keeps line tables for backtraces here): faster to
 # build and link, and what ships to the robot

@@ -11,13 +11,12 @@ source .ci/venv.sh
 source .ci/wheel.sh python/
 # Ray Data for python/tests/test_scale.py, cached beside the CI venv (numpy pinned to the venv's,
 # so the copy pulled in by pandas is the same one); its test fails, not skips, without it
-ray="${TRAVPRO_CI_CACHE:-/var/cache/travpro-ci}/ray-2.60.0"
-if [ ! -f "$ray/.complete" ]; then
-  echo "ci: installing ray[data] 2.60.0 into $ray (first run on this machine)" >&2
-  rm -rf "$ray"
-  "$VENV/bin/pip" install --quiet --disable-pip-version-check --target "$ray" "ray[data]==2.60.0" numpy==2.4.6
-  touch "$ray/.complete"
-fi
+source .ci/cache.sh
+ray="$CI_CACHE/ray-2.60.0"
+install_ray() {
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check --target "$CACHED" "ray[data]==2.60.0" numpy==2.4.6
+}
+cached "$ray" "ray[data] 2.60.0" install_ray
 # the studio's HTTP server stays out of the wheel (the `studio` feature is the binary's only): the
 # extension (stripped by maturin, so no symbol table) holds no source path of tokio, hyper, hyper-util or axum,
 # which every linked crate leaves in its panic locations; wgpu-core's must be there

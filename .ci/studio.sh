@@ -14,15 +14,9 @@ if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; the
   apt-get install -y -qq chromium chromium-driver >/dev/null
 fi
 echo "ci: studio: $(chromium --version 2>/dev/null | head -1), $(chromedriver --version | head -1) after $((SECONDS - start)) s"
-tools="${TRAVPRO_CI_CACHE:-/var/cache/travpro-ci}/selenium-$SELENIUM-pytest-$PYTEST"
-if [ ! -f "$tools/.complete" ]; then
-  echo "ci: installing selenium $SELENIUM and pytest $PYTEST into $tools" >&2
-  rm -rf "$tools"
-  mkdir -p "$(dirname "$tools")"
-  python3 -m venv "$tools"
-  "$tools/bin/pip" install -q --disable-pip-version-check "selenium==$SELENIUM" "pytest==$PYTEST"
-  touch "$tools/.complete"
-fi
+source .ci/cache.sh
+tools="$CI_CACHE/selenium-$SELENIUM-pytest-$PYTEST"
+pip_tools "$tools" "selenium==$SELENIUM" "pytest==$PYTEST"
 export TRAVPRO_BIN=${TRAVPRO_BIN:-$PWD/target/release/travpro}
 [ -x "$TRAVPRO_BIN" ] || cargo build --release --locked
 # the server's crates stay out of the C library: no symbol of tokio, hyper, hyper-util or axum (the wheel's

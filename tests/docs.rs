@@ -182,6 +182,13 @@ fn claims() -> Vec<Claim> {
     let c = |page, text: String| Claim { page, text };
     #[allow(unused_mut)]
     let mut claims = vec![
+        c(
+            "embedding/browser.md",
+            format!(
+                "a zero or oversized frame (at most {} pixels a side)",
+                travpro::ops::frame::MAX_SIDE
+            ),
+        ),
         c(b, format!("| hidden_size (config.json / packed metadata) | 1 ..= {MAX_HIDDEN} |")),
         c(b, format!("| num_hidden_layers | 1 ..= {MAX_LAYERS}, ")),
         c(b, format!("| num_attention_heads | 1 ..= {MAX_HEADS} ")),

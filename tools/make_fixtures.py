@@ -72,7 +72,7 @@ def seeded(name, shape, scale, offset=0.0):
 
 
 def seeded_scale(name, shape):
-    """(scale, offset) per tensor kind; must match src/model/synthetic.rs."""
+    """(scale, offset) per tensor kind; must match core/src/model/synthetic.rs."""
     if name.endswith("layer_scale1.lambda1") or name.endswith("layer_scale2.lambda1"):
         return 0.05, 0.1
     if "norm" in name.split(".")[-2] and name.endswith(".weight"):

@@ -4,6 +4,24 @@ use anyhow::{Context, Result};
 use std::io::Write;
 use std::path::Path;
 
+/// A file's bytes, read-only: memory-mapped natively (a multi-GB checkpoint is not copied);
+/// read into memory on wasm32, where a browser has no files (the call fails there: the web
+/// build loads models and sites from bytes).
+pub fn map_file(path: &Path) -> Result<impl std::ops::Deref<Target = [u8]>> {
+    #[cfg(not(target_arch = "wasm32"))]
+    {
+        let file =
+            std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+        // SAFETY: the map is read-only; a concurrent truncation of the file is the only hazard,
+        // as with any mmap reader (callers drop it before they return)
+        unsafe { memmap2::Mmap::map(&file) }.with_context(|| format!("reading {}", path.display()))
+    }
+    #[cfg(target_arch = "wasm32")]
+    {
+        std::fs::read(path).with_context(|| format!("reading {}", path.display()))
+    }
+}
+
 /// Writes `bytes` to `path` atomically: a temporary file in the same directory, then a rename,
 /// so a killed process never leaves a truncated file behind.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {

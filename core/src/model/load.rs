@@ -110,10 +110,8 @@ pub fn canonical_backbone_names(
 fn check_layer_count(dir: &Path, cfg_path: &Path, layers: usize) -> Result<()> {
     let mut held = 0usize;
     for f in backbone_files(dir)? {
-        let file = std::fs::File::open(&f).with_context(|| format!("opening {}", f.display()))?;
-        // SAFETY: read-only map, dropped at the end of the iteration (as in TensorFile::read)
-        let map = unsafe { memmap2::Mmap::map(&file) }
-            .with_context(|| format!("reading {}", f.display()))?;
+        // mapped, dropped at the end of the iteration
+        let map = crate::util::map_file(&f)?;
         let (_, meta) = SafeTensors::read_metadata(&map[..])
             .map_err(|e| anyhow!("{}: not a valid safetensors file: {e}", f.display()))?;
         for name in meta.tensors().keys() {

@@ -63,12 +63,7 @@ impl TensorFile {
 
     /// Reads (memory-maps) and parses a safetensors file.
     pub fn read(path: &Path) -> Result<TensorFile> {
-        let file =
-            std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-        // SAFETY: the map is read-only and dropped before this function returns; a concurrent
-        // truncation of the file is the only hazard, as with any mmap reader.
-        let map = unsafe { memmap2::Mmap::map(&file) }
-            .with_context(|| format!("reading {}", path.display()))?;
+        let map = crate::util::map_file(path)?;
         TensorFile::parse(&map, &path.display().to_string())
     }
 }

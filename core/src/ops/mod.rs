@@ -455,6 +455,7 @@ pub fn catalog() -> Vec<KernelSource> {
 /// Writes every kernel of [`catalog`] into `dir` as `<key>.wgsl`: the module as the device
 /// receives it, behind a header naming its entry point, override constants and bounds checks.
 /// Returns how many.
+#[cfg(not(target_arch = "wasm32"))]
 pub fn dump_kernels(dir: &std::path::Path) -> Result<usize> {
     std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("creating {}: {e}", dir.display()))?;
     let kernels = catalog();
