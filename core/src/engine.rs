@@ -2,10 +2,10 @@
 //!
 //! ```no_run
 //! # use std::path::Path;
-//! # use travpro::{Engine, EngineOptions, Frame, Maps, PixelFormat};
+//! # use travpro_core::{Engine, EngineOptions, Frame, Maps, PixelFormat};
 //! # fn plan(_: Maps) {}
 //! # fn main() -> anyhow::Result<()> {
-//! # let weights = travpro::model::StudentWeights::read_packed(Path::new("travpro.safetensors"))?;
+//! # let weights = travpro_core::model::StudentWeights::read_packed(Path::new("travpro.safetensors"))?;
 //! # let (pixels, width, height, stride) = (&[0u8; 3][..], 1, 1, 3);
 //! # let camera: Vec<Frame> = Vec::new();
 //! let mut engine = Engine::new(&weights, EngineOptions::default())?;

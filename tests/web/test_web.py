@@ -189,17 +189,36 @@ def odd_frames(tmp):
     return out
 
 
-def test_every_kernel_the_web_build_creates_compiles_in_tint(page):
+def converted(tmp, name):
+    """A parity fixture packed by the native `travpro convert` (LoRA merged where it has one)."""
+    f = FIXTURES / name
+    model = tmp / f"{name}.safetensors"
+    if not model.exists():
+        args = ["convert", "--backbone", f / "backbone", "--heads", f / "heads.safetensors", "-o", model]
+        if (f / "lora").is_dir():
+            args += ["--lora", f / "lora"]
+        run(*args)
+    return model
+
+
+def test_every_kernel_the_web_build_creates_compiles_in_tint(page, tmp_path):
+    # the demo model and the two parity fixtures (other head dims, registers, a gated MLP, LoRA)
+    models = [None] + [b64(converted(tmp_path, n).read_bytes()) for n in ["a_hd48_reg4", "c_hd24_reg1_gated"]]
     r = call(
         page,
         """
-        const e = await tp.Engine.create();
-        await e.score(new Uint8Array(4 * 64 * 48).fill(128), 64, 48);
-        const kernels = e.kernels();
+        const bytes = (s) => Uint8Array.from(atob(s), (c) => c.charCodeAt(0));
+        const kernels = new Map();
+        for (const m of args[0]) {
+          const e = await tp.Engine.create(m ? bytes(m) : undefined);
+          await e.score(new Uint8Array(4 * 64 * 48).fill(128), 64, 48);
+          for (const k of e.kernels()) kernels.set(k.name, k);
+          e.free();
+        }
         const adapter = await navigator.gpu.requestAdapter();
         const device = await adapter.requestDevice();
         const bad = [];
-        for (const k of kernels) {
+        for (const k of kernels.values()) {
           const module = device.createShaderModule({label: k.name, code: k.wgsl});
           const info = await module.getCompilationInfo();
           for (const m of info.messages) bad.push(`${k.name}: ${m.type}: ${m.message}`);
@@ -208,13 +227,14 @@ def test_every_kernel_the_web_build_creates_compiles_in_tint(page):
           const err = await device.popErrorScope();
           if (err) bad.push(`${k.name}: pipeline: ${err.message}`);
         }
-        e.free();
-        return {names: kernels.map((k) => k.name), bad, adapter: adapter.info ? adapter.info.architecture : ''};
+        return {names: [...kernels.keys()], bad};
         """,
+        models,
     )
     assert "error" not in r, r
-    assert len(r["names"]) >= 8, r["names"]
-    assert any(n.startswith("linear") for n in r["names"]) and any("attention" in n for n in r["names"]), r["names"]
+    names = r["names"]
+    assert len(names) >= 8, names
+    assert any(n.startswith("linear") for n in names) and any("attention" in n for n in names), names
     assert r["bad"] == [], "\n".join(r["bad"])
 
 
@@ -257,13 +277,9 @@ const e = window.engines.demo || (window.engines.demo = await tp.Engine.create()
 
 
 def test_the_parity_fixtures_pass_through_the_web_engine(page, tmp_path):
-    for name, lora in [("a_hd48_reg4", True), ("c_hd24_reg1_gated", False)]:
+    for name in ["a_hd48_reg4", "c_hd24_reg1_gated"]:
         f = FIXTURES / name
-        model = tmp_path / f"{name}.safetensors"
-        args = ["convert", "--backbone", f / "backbone", "--heads", f / "heads.safetensors", "-o", model]
-        if lora:
-            args += ["--lora", f / "lora"]
-        run(*args)
+        model = converted(tmp_path, name)
         want = safetensors(f / "expected.safetensors")
         for i in range(2):
             pi, d = web_maps(page, rgba_of(f / f"img{i}.png"), model=model)
@@ -276,8 +292,7 @@ def test_the_parity_fixtures_pass_through_the_web_engine(page, tmp_path):
 
 def test_a_site_adapter_gives_score_adapter_maps(page, tmp_path):
     f = FIXTURES / "a_hd48_reg4"
-    model = tmp_path / "a.safetensors"
-    run("convert", "--backbone", f / "backbone", "--lora", f / "lora", "--heads", f / "heads.safetensors", "-o", model)
+    model = converted(tmp_path, "a_hd48_reg4")
     png = f / "img1.png"
     out = tmp_path / "site-out"
     run("score", png, "-o", out, "--model", model, "--adapter", f / "site.safetensors", "--save", "preference,nonground")

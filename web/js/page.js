@@ -43,6 +43,9 @@ async function show(name, blob) {
     canvas.width = overlay.width;
     canvas.height = overlay.height;
     canvas.getContext("2d").putImageData(overlay, 0, 0);
+    // small frames (the mini scenes are 224 wide) drawn larger, pixels kept square
+    const zoom = Math.max(1, Math.min(3, Math.floor(720 / overlay.width)));
+    canvas.style.width = `${overlay.width * zoom}px`;
     $("status").textContent = `${name}: ${img.width}×${img.height} → ${maps.rows}×${maps.cols} cells in ${page.ms.toFixed(1)} ms`;
     $("status").dataset.state = "ready";
   } catch (e) {

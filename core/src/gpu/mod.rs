@@ -140,26 +140,44 @@ impl Scopes {
     }
 }
 
-/// A one-shot slot a wgpu callback (`map_async`) fills and a future awaits: the future is ready
-/// once the callback has run; natively, where the device was polled to completion before it is
-/// first polled, an empty slot is `None` (the callback will not run).
-struct Callback<T>(Arc<std::sync::Mutex<(Option<T>, Option<std::task::Waker>)>>);
+/// A one-shot slot a wgpu callback (`map_async`) fills through its [`Fill`] and a future
+/// awaits: ready with `Some` once the callback has run, `None` if wgpu dropped the callback
+/// unrun. Natively the device was polled to completion first, so the callback has run, or is
+/// running on another thread that polled the same device (then the wait is short).
+struct Callback<T>(Arc<std::sync::Mutex<Slot<T>>>);
 
-impl<T> Clone for Callback<T> {
-    fn clone(&self) -> Self {
-        Callback(self.0.clone())
+struct Slot<T> {
+    value: Option<T>,
+    dropped: bool,
+    waker: Option<std::task::Waker>,
+}
+
+/// The callback's end of a [`Callback`]; dropped unfilled, it ends the wait with `None`.
+struct Fill<T>(Arc<std::sync::Mutex<Slot<T>>>);
+
+impl<T> Callback<T> {
+    fn new() -> (Callback<T>, Fill<T>) {
+        let slot = Arc::new(std::sync::Mutex::new(Slot {
+            value: None,
+            dropped: false,
+            waker: None,
+        }));
+        (Callback(slot.clone()), Fill(slot))
     }
 }
 
-impl<T> Callback<T> {
-    fn new() -> Callback<T> {
-        Callback(Arc::new(std::sync::Mutex::new((None, None))))
+impl<T> Fill<T> {
+    fn set(self, v: T) {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).value = Some(v);
+        // Drop wakes the waiting future
     }
+}
 
-    fn set(&self, v: T) {
+impl<T> Drop for Fill<T> {
+    fn drop(&mut self) {
         let mut slot = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        slot.0 = Some(v);
-        if let Some(w) = slot.1.take() {
+        slot.dropped = true;
+        if let Some(w) = slot.waker.take() {
             w.wake();
         }
     }
@@ -172,11 +190,11 @@ impl<T> std::future::Future for Callback<T> {
         cx: &mut std::task::Context<'_>,
     ) -> std::task::Poll<Option<T>> {
         let mut slot = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        match slot.0.take() {
+        match slot.value.take() {
             Some(v) => std::task::Poll::Ready(Some(v)),
-            None if cfg!(not(target_arch = "wasm32")) => std::task::Poll::Ready(None),
+            None if slot.dropped => std::task::Poll::Ready(None),
             None => {
-                slot.1 = Some(cx.waker().clone());
+                slot.waker = Some(cx.waker().clone());
                 std::task::Poll::Pending
             }
         }
@@ -837,9 +855,8 @@ impl Gpu {
     ) -> Result<Vec<f32>> {
         let bytes = (len * 4) as u64;
         let slice = buf.slice(..bytes.max(4));
-        let mapped = Callback::new();
-        let done = mapped.clone();
-        slice.map_async(wgpu::MapMode::Read, move |r| done.set(r));
+        let (mapped, fill) = Callback::new();
+        slice.map_async(wgpu::MapMode::Read, move |r| fill.set(r));
         if cfg!(not(target_arch = "wasm32")) {
             self.device
                 .poll(wgpu::PollType::Wait {
