@@ -369,7 +369,7 @@ impl Student {
     }
 
     /// The most pixel bytes one submit may stage (a frame larger than this must be shrunk on
-    /// the CPU first: [`crate::pipeline::preprocess::shrink_for_gpu`]).
+    /// the CPU first: the `travpro` crate's `pipeline::preprocess::shrink_for_gpu`).
     pub fn max_frame_bytes(&self) -> usize {
         (self.gpu.max_binding() as usize).saturating_sub(1 << 16)
     }
